@@ -1,0 +1,62 @@
+# vsm-jax. `make train` and `make test` create the virtual environment when it is missing.
+PY ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+export PYTHONUNBUFFERED := 1
+
+.PHONY: venv train test lint format collect evaluate plan damage clean \
+        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
+
+venv: $(STAMP)
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	$(VPY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+train: venv
+	$(VPY) -m experiments.train $(ARGS)
+
+test: venv
+	$(VPY) -m pytest tests $(ARGS)
+
+lint: venv
+	$(VPY) -m ruff check vsm_jax experiments tests
+	$(VPY) -m ruff format --check vsm_jax experiments tests
+
+format: venv
+	$(VPY) -m ruff format vsm_jax experiments tests
+	$(VPY) -m ruff check --fix vsm_jax experiments tests
+
+collect: venv
+	$(VPY) -m experiments.collect $(ARGS)
+
+evaluate: venv
+	$(VPY) -m experiments.evaluate $(ARGS)
+
+plan: venv
+	$(VPY) -m experiments.plan $(ARGS)
+
+damage: venv
+	$(VPY) -m experiments.damage $(ARGS)
+
+# Benchmarks write JSON under bench/ (named by the machine they ran on).
+bench-collect: venv
+	$(VPY) -m experiments.bench collect $(ARGS)
+bench-train: venv
+	$(VPY) -m experiments.bench train $(ARGS)
+bench-query: venv
+	$(VPY) -m experiments.bench query $(ARGS)
+bench-eval: venv
+	$(VPY) -m experiments.bench eval $(ARGS)
+bench-plan: venv
+	$(VPY) -m experiments.bench plan $(ARGS)
+bench-damage: venv
+	$(VPY) -m experiments.bench damage $(ARGS)
+bench-scaling: venv
+	$(VPY) -m experiments.bench scaling $(ARGS)
+
+clean:
+	rm -rf runs .pytest_cache .ruff_cache
