@@ -1,0 +1,28 @@
+"""vsm-jax: full-body visual self-models of robots in functional JAX.
+
+    params = vsm_jax.load_checkpoint("runs/default")      # or vsm_jax.load_pretrained()
+    d = vsm_jax.query_sdf(params, x, a)                     # metres, radians
+"""
+
+from vsm_jax.model import (
+    ModelConfig as ModelConfig,
+    init_params as init_params,
+    kinematic_features as kinematic_features,
+    query_sdf as query_sdf,
+)
+from vsm_jax.robot import Robot as Robot, load_robot as load_robot
+
+
+def load_checkpoint(path):
+    """Loads the `params` pytree that `query_sdf` takes from a training run directory, one of
+    its step directories, or an exported model directory."""
+    from vsm_jax.checkpoint import load_checkpoint as _load
+
+    return _load(path)
+
+
+def load_pretrained(robot: str = "widowx200"):
+    """The self-model shipped with the package (assets/pretrained/<robot>/)."""
+    from vsm_jax.checkpoint import load_pretrained as _load
+
+    return _load(robot)

@@ -1,0 +1,190 @@
+"""The self-model: a SIREN signed distance field F(C(x), K(a)) conditioned on joint angles.
+
+`params` is a pytree {"net": Flax weights, "norm": normalisation}; `query_sdf(params, x, a)`
+is the pure function other JAX code calls, in metres and radians. The architecture is read
+back from the weights' shapes, so `params` alone is enough to evaluate the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# The paper's scene box (metres): x, y in +-0.45, z in 0..0.84.
+PAPER_SCENE_BOX = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    num_joints: int = 4  # J, the moved joints
+    coord_width: int = 128  # coordinate net C: sine layers 3 -> coord_width
+    coord_layers: int = 1
+    kin_width: int = 128  # kinematic net K: sine layers J -> kin_width
+    kin_layers: int = 4
+    head_width: int = 256  # on concat(C, K): sine layers, then linear -> 1
+    head_layers: int = 3
+    omega0: float = 30.0  # SIREN frequency
+    matmul_dtype: str = "float32"  # "bfloat16" runs the matmuls in bf16 with f32 accumulation
+
+
+def _siren_init(fan_in: int, first: bool, omega0: float):
+    bound = 1.0 / fan_in if first else math.sqrt(6.0 / fan_in) / omega0
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _bias_init(fan_in: int):
+    # PyTorch nn.Linear's default bias init, as in the SIREN reference code.
+    bound = 1.0 / math.sqrt(fan_in)
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+class SineLayer(nn.Module):
+    features: int
+    first: bool
+    omega0: float
+    matmul_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, h, omega0):
+        fan_in = h.shape[-1]
+        w = self.param("kernel", _siren_init(fan_in, self.first, self.omega0), (fan_in, self.features))
+        b = self.param("bias", _bias_init(fan_in), (self.features,))
+        # omega0 folded into the weights: one scale of W instead of one per activation.
+        w = w * omega0
+        if self.matmul_dtype == "bfloat16":
+            z = jnp.dot(h.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+        else:
+            z = h @ w
+        return jnp.sin(z + omega0 * b)
+
+
+class SelfModel(nn.Module):
+    cfg: ModelConfig
+
+    def setup(self):
+        c = self.cfg
+        self.coord = [SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, name=f"coord_{i}") for i in range(c.coord_layers)]
+        self.kin = [SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, name=f"kin_{i}") for i in range(c.kin_layers)]
+        self.head = [SineLayer(c.head_width, False, c.omega0, c.matmul_dtype, name=f"head_{i}") for i in range(c.head_layers)]
+        self.out = nn.Dense(1, kernel_init=_siren_init(c.head_width, False, c.omega0),
+                            bias_init=_bias_init(c.head_width), name="out")
+
+    def kinematic(self, a_n, omega0):
+        h = a_n
+        for layer in self.kin:
+            h = layer(h, omega0)
+        return h
+
+    def sdf(self, x_n, k, omega0):
+        h = x_n
+        for layer in self.coord:
+            h = layer(h, omega0)
+        h = jnp.concatenate([h, jnp.broadcast_to(k, h.shape[:-1] + k.shape[-1:])], -1)
+        for layer in self.head:
+            h = layer(h, omega0)
+        return self.out(h)[..., 0]
+
+    def __call__(self, x_n, a_n, omega0):
+        return self.sdf(x_n, self.kinematic(a_n, omega0), omega0)
+
+
+def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
+    """Positions to [-1, 1] with ONE isotropic scale (so the output stays a true distance);
+    joint angles divided by pi."""
+    lo, hi = np.asarray(scene_box[0], np.float32), np.asarray(scene_box[1], np.float32)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise ValueError(f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}")
+    return {
+        "center": jnp.asarray((lo + hi) / 2),
+        "scale": jnp.asarray(2.0 / np.max(hi - lo), jnp.float32),  # 1 / largest half-extent
+        "angle_scale": jnp.asarray(1.0 / np.pi, jnp.float32),
+    }
+
+
+def init_params(key, cfg: ModelConfig = ModelConfig(), scene_box=PAPER_SCENE_BOX) -> dict:
+    """SIREN-initialised params from one dummy point and pose."""
+    net = SelfModel(cfg).init(key, jnp.zeros((3,)), jnp.zeros((cfg.num_joints,)), cfg.omega0)["params"]
+    norm = make_normalization(scene_box)
+    norm["omega0"] = jnp.asarray(cfg.omega0, jnp.float32)
+    return {"net": net, "norm": norm}
+
+
+def config_from_params(params: dict, matmul_dtype: str | None = None) -> ModelConfig:
+    """Reads the architecture back from the weights' shapes (static under jit)."""
+    net = params["net"]
+
+    def count(prefix):
+        return sum(1 for k in net if k.startswith(prefix + "_"))
+
+    c, k, h = count("coord"), count("kin"), count("head")
+    if min(c, k, h) == 0 or "out" not in net:
+        raise ValueError(f"params do not look like a vsm_jax self-model (layers: {sorted(net)})")
+    return ModelConfig(
+        num_joints=net["kin_0"]["kernel"].shape[0],
+        coord_width=net["coord_0"]["kernel"].shape[1],
+        coord_layers=c,
+        kin_width=net["kin_0"]["kernel"].shape[1],
+        kin_layers=k,
+        head_width=net["head_0"]["kernel"].shape[1],
+        head_layers=h,
+        matmul_dtype=matmul_dtype or "float32",
+    )
+
+
+def num_params(params: dict) -> int:
+    return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(params["net"])))
+
+
+def _module(params, matmul_dtype=None) -> SelfModel:
+    return SelfModel(config_from_params(params, matmul_dtype))
+
+
+def kinematic_features(params: dict, a, matmul_dtype: str | None = None):
+    """The kinematic branch K(a): a f32[J] radians -> f32[kin_width]. The end-effector head
+    of the planners sits on these frozen features."""
+    n = params["norm"]
+    return _module(params, matmul_dtype).apply(
+        {"params": params["net"]}, a * n["angle_scale"], n["omega0"], method=SelfModel.kinematic
+    )
+
+
+def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None):
+    """F(C(x), k) in metres for precomputed kinematic features k (one pose, any points)."""
+    n = params["norm"]
+    x_n = (x - n["center"]) * n["scale"]
+    f_n = _module(params, matmul_dtype).apply(
+        {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
+    )
+    return f_n / n["scale"]
+
+
+def query_sdf(params: dict, x, a, matmul_dtype: str | None = None):
+    """Signed distance (metres, negative inside) of the robot body at x f32[3] (metres, robot
+    base frame) for joint angles a f32[J] (radians). Pure; jit/vmap/grad in x and a.
+    `jax.vmap(query_sdf, in_axes=(None, 0, None))` evaluates the kinematic branch once."""
+    return sdf_from_features(params, x, kinematic_features(params, a, matmul_dtype), matmul_dtype)
+
+
+def check_query(params: dict, x, a) -> None:
+    """Eager shape/value checks for user-facing entry points (query_sdf itself stays pure)."""
+    J = params["net"]["kin_0"]["kernel"].shape[0]
+    x, a = np.asarray(x), np.asarray(a)
+    if x.shape[-1:] != (3,):
+        raise ValueError(f"x must have shape (..., 3) in metres; got {x.shape}")
+    if a.shape[-1:] != (J,):
+        raise ValueError(f"joint angles must have shape (..., {J}) in radians; got {a.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a))):
+        raise ValueError("x or joint angles contain NaN or infinite values")
