@@ -1,0 +1,88 @@
+"""Training losses: SIREN's SDF boundary-value loss (the paper's) and our metric variant.
+
+All terms are computed in the network's normalised units (positions scaled into [-1, 1]),
+where the paper's weights were set. Each term is returned separately for logging.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from vsm_jax.model import kinematic_features, sdf_from_features
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    kind: str = "metric"  # "paper": SIREN's loss alone; "metric": + observed free-space distances
+    w_surface: float = 3e3  # on-surface |f|
+    w_normal: float = 1e2  # on-surface 1 - cos(grad f, n)
+    w_offsurface: float = 1e2  # off-surface exp(-100 |f|) (paper); 0 by default for "metric"
+    w_eikonal: float = 5e1  # | |grad f| - 1 | on all points
+    w_observed: float = 1e3  # metric: |f - d_obs| at observed off-surface samples
+    offsurface_alpha: float = 100.0
+
+    def weights(self) -> dict:
+        paper = self.kind == "paper"
+        if self.kind not in ("paper", "metric"):
+            raise ValueError(f"loss kind must be 'paper' or 'metric'; got {self.kind!r}")
+        return {
+            "surface": self.w_surface,
+            "normal": self.w_normal,
+            "offsurface": self.w_offsurface if paper else 0.0,
+            "eikonal": self.w_eikonal,
+            "observed": 0.0 if paper else self.w_observed,
+        }
+
+
+def _safe_norm(x):
+    """Norm that is safe for gradients at 0."""
+    sq = jnp.sum(x * x, -1)
+    ok = sq > 1e-20
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d):
+    """Unweighted loss terms for ONE pose (means over its points).
+
+    a (J,) radians; surf_x, surf_n (S, 3) observed surface points (metres) and unit normals;
+    free_x (F, 3) uniform points in the scene box; obs_x (O, 3), obs_d (O,) observed
+    off-surface samples and their observation-derived signed distances (metres)."""
+    scale = params["norm"]["scale"]
+    k = kinematic_features(params, a)  # once per pose
+
+    def f(x):  # normalised SDF; its x-gradient equals the metric one (isotropic scale)
+        return sdf_from_features(params, x, k) * scale
+
+    vg = jax.vmap(jax.value_and_grad(f))
+    fs, gs = vg(surf_x)
+    gsn = _safe_norm(gs)
+    cos = jnp.sum(gs * surf_n, -1) / jnp.maximum(gsn, 1e-6)
+    terms = {"surface": jnp.mean(jnp.abs(fs)), "normal": jnp.mean(1.0 - cos)}
+    eik = [jnp.abs(gsn - 1.0)]
+    if cfg.kind == "paper":
+        ff, gf = vg(free_x)
+        terms["offsurface"] = jnp.mean(jnp.exp(-cfg.offsurface_alpha * jnp.abs(ff)))
+        eik.append(jnp.abs(_safe_norm(gf) - 1.0))
+        terms["observed"] = jnp.zeros(())
+    else:
+        fo, go = vg(obs_x)
+        terms["observed"] = jnp.mean(jnp.abs(fo - obs_d * scale))
+        eik.append(jnp.abs(_safe_norm(go) - 1.0))
+        terms["offsurface"] = jnp.zeros(())
+    terms["eikonal"] = jnp.mean(jnp.concatenate(eik))
+    return terms
+
+
+def batch_loss(params, cfg: LossConfig, batch: dict):
+    """Weighted total over a batch of poses (vmap over the pose axis) and its terms."""
+    terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
+        params, cfg, batch["qpos"], batch["surf_x"], batch["surf_n"], batch["free_x"],
+        batch["obs_x"], batch["obs_d"],
+    )
+    terms = {k: jnp.mean(v) for k, v in terms.items()}
+    w = cfg.weights()
+    total = sum(w[k] * terms[k] for k in terms)
+    return total, terms

@@ -1,0 +1,286 @@
+"""Training: train state, jitted multi-step factory, device-resident data, sharding, loop.
+
+The whole dataset lives on the device(s) (replicated); each step draws its poses and points
+there, so the host only launches `steps_per_call` steps at a time (`lax.scan`) and logs.
+Data parallelism: the pose axis of every batch is sharded over a 1-D mesh of all devices
+(`jax.sharding`); params and optimizer state are replicated and XLA inserts the gradient
+all-reduce. Multi-host runs call `jax.distributed.initialize()` first (see `maybe_init_distributed`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from vsm_jax import checkpoint as ckpt
+from vsm_jax.losses import LossConfig, batch_loss
+from vsm_jax.model import ModelConfig, init_params
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000  # optimizer steps in total
+    batch_poses: int = 8  # poses per step (paper: 32); divisible by the device count
+    surface_points: int = 1024  # observed surface points per pose (paper: 4800)
+    offsurface_points: int = 1024  # off-surface points per pose (paper: 4800)
+    lr: float = 3e-4  # peak learning rate (paper: 5e-5 constant)
+    schedule: str = "cosine"  # "cosine" (warm-up + cosine decay) or "constant" (paper)
+    warmup_steps: int = 100
+    steps_per_call: int = 50  # steps per host call, run in lax.scan
+    val_every: int = 500  # steps between validation losses
+    ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
+    seed: int = 0
+
+
+@flax.struct.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    step: jax.Array
+    rng: jax.Array
+
+
+def make_optimizer(cfg: TrainConfig):
+    if cfg.schedule == "constant":
+        lr = cfg.lr
+    elif cfg.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0, cfg.lr, min(cfg.warmup_steps, max(cfg.steps - 1, 1)), max(cfg.steps, 2), end_value=cfg.lr * 0.02
+        )
+    else:
+        raise ValueError(f"schedule must be 'cosine' or 'constant'; got {cfg.schedule!r}")
+    return optax.adam(lr)
+
+
+def data_mesh(devices=None) -> jax.sharding.Mesh:
+    devices = np.asarray(devices if devices is not None else jax.devices())
+    return jax.sharding.Mesh(devices.reshape(-1), ("data",))
+
+
+def maybe_init_distributed() -> bool:
+    """Multi-host: initialise jax.distributed when its environment is set (explicit
+    coordinator variables, or a cluster JAX auto-detects such as SLURM)."""
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") not in ("", "1"):
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def _replicate(x, mesh):
+    """A replicated global array, built the same way on one host or many."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, NamedSharding(mesh, P()), lambda idx: x[idx])
+
+
+def device_data(dataset, mesh, split: str = "train") -> dict:
+    """Puts the arrays training needs on the devices (replicated) with the split's indices."""
+    idx = np.asarray(dataset.split_indices(split), np.int32)
+    if len(idx) == 0:
+        raise ValueError(f"dataset split {split!r} is empty")
+    out = {
+        "qpos": dataset.qpos,
+        "points": dataset.points,
+        "normals": dataset.normals,
+        "index": idx,
+        "box_min": np.asarray(dataset.scene_box[0], np.float32),
+        "box_max": np.asarray(dataset.scene_box[1], np.float32),
+    }
+    if dataset.off_points is not None:
+        out["off_points"] = dataset.off_points
+        out["off_sdf"] = dataset.off_sdf
+    return {k: _replicate(v, mesh) for k, v in out.items()}
+
+
+def draw_batch(key, data: dict, cfg: TrainConfig, need_observed: bool) -> dict:
+    """Random poses of the split and random points of each, drawn on the device."""
+    B, S, F = cfg.batch_poses, cfg.surface_points, cfg.offsurface_points
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    pose = data["index"][jax.random.randint(k1, (B,), 0, data["index"].shape[0])]
+    sidx = jax.random.randint(k2, (B, S), 0, data["points"].shape[1])
+    batch = {
+        "qpos": data["qpos"][pose],
+        "surf_x": data["points"][pose[:, None], sidx],
+        "surf_n": data["normals"][pose[:, None], sidx],
+        "free_x": jax.random.uniform(k3, (B, F, 3), minval=data["box_min"], maxval=data["box_max"]),
+    }
+    if need_observed:
+        oidx = jax.random.randint(k4, (B, F), 0, data["off_points"].shape[1])
+        batch["obs_x"] = data["off_points"][pose[:, None], oidx]
+        batch["obs_d"] = data["off_sdf"][pose[:, None], oidx]
+    else:
+        batch["obs_x"] = batch["free_x"]
+        batch["obs_d"] = jnp.zeros((B, F))
+    return batch
+
+
+def make_train_step(cfg: TrainConfig, loss_cfg: LossConfig, optimizer, mesh=None):
+    """Returns jitted `multi_step(state, data) -> (state, metrics)` running
+    `cfg.steps_per_call` optimizer steps in lax.scan; metrics are per-step arrays."""
+    need_obs = loss_cfg.kind == "metric"
+    shard = NamedSharding(mesh, P("data")) if mesh is not None else None
+
+    def loss_fn(net, norm, batch):
+        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch)
+
+    def one_step(state: TrainState, data):
+        rng, key = jax.random.split(state.rng)
+        batch = draw_batch(key, data, cfg, need_obs)
+        if shard is not None:  # shard the pose axis: data parallelism
+            batch = jax.lax.with_sharding_constraint(batch, shard)
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params["net"], state.params["norm"], batch
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params["net"])
+        net = optax.apply_updates(state.params["net"], updates)
+        new = state.replace(params={**state.params, "net": net}, opt_state=opt_state, step=state.step + 1, rng=rng)
+        return new, {"loss": loss, **terms}
+
+    def multi_step(state, data):
+        return jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=cfg.steps_per_call)
+
+    return jax.jit(multi_step, donate_argnums=0)
+
+
+def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
+    """Jitted mean loss over a few fixed random batches of a split (validation)."""
+    need_obs = loss_cfg.kind == "metric"
+
+    def ev(params, data, key):
+        def body(acc, k):
+            _, terms = batch_loss(params, loss_cfg, draw_batch(k, data, cfg, need_obs))
+            total = sum(loss_cfg.weights()[n] * terms[n] for n in terms)
+            return jax.tree_util.tree_map(jnp.add, acc, {"loss": total, **terms}), None
+
+        zero = {k: jnp.zeros(()) for k in ("loss", "surface", "normal", "offsurface", "eikonal", "observed")}
+        acc, _ = jax.lax.scan(body, zero, jax.random.split(key, batches))
+        return jax.tree_util.tree_map(lambda v: v / batches, acc)
+
+    return jax.jit(ev)
+
+
+def init_state(key, model_cfg: ModelConfig, optimizer, scene_box, mesh=None) -> TrainState:
+    pkey, rkey = jax.random.split(key)
+    params = init_params(pkey, model_cfg, scene_box)
+    state = TrainState(params=params, opt_state=optimizer.init(params["net"]), step=jnp.zeros((), jnp.int32), rng=rkey)
+    if mesh is not None:
+        state = jax.device_put(state, NamedSharding(mesh, P()))
+    return state
+
+
+def run_config(model_cfg: ModelConfig, cfg: TrainConfig, loss_cfg: LossConfig, dataset) -> dict:
+    return {
+        "model": dataclasses.asdict(model_cfg),
+        "train": dataclasses.asdict(cfg),
+        "loss": dataclasses.asdict(loss_cfg),
+        "scene_box": [list(map(float, dataset.scene_box[0])), list(map(float, dataset.scene_box[1]))],
+        "joint_names": list(dataset.joint_names),
+        "dataset": str(dataset.path),
+        "robot": dataset.meta.get("robot"),
+    }
+
+
+def train(
+    dataset,
+    out_dir: str | os.PathLike,
+    cfg: TrainConfig = TrainConfig(),
+    model_cfg: ModelConfig | None = None,
+    loss_cfg: LossConfig = LossConfig(),
+    resume: bool = False,
+    progress: bool = True,
+    log=print,
+) -> tuple[dict, list[dict]]:
+    """Trains a self-model on `dataset`; returns (params, history). Checkpoints go to
+    out_dir every `ckpt_every` steps and at the end; `resume` continues the latest one."""
+    from tqdm.auto import tqdm
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise OSError(f"output directory {out} is not writable: {e}") from e
+    if loss_cfg.kind == "metric" and dataset.off_points is None:
+        raise ValueError(f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper")
+    model_cfg = model_cfg or ModelConfig(num_joints=dataset.qpos.shape[1])
+    if model_cfg.num_joints != dataset.qpos.shape[1]:
+        raise ValueError(f"model has {model_cfg.num_joints} joints, dataset {dataset.qpos.shape[1]}")
+    mesh = data_mesh()
+    ndev = mesh.devices.size
+    if cfg.batch_poses % ndev:
+        raise ValueError(f"batch_poses={cfg.batch_poses} must be divisible by the {ndev} devices")
+    spc = min(cfg.steps_per_call, cfg.steps)
+    while cfg.steps % spc:  # every host call runs whole scans and lands exactly on cfg.steps
+        spc -= 1
+    cfg = dataclasses.replace(cfg, steps_per_call=spc)
+    optimizer = make_optimizer(cfg)
+    state = init_state(jax.random.PRNGKey(cfg.seed), model_cfg, optimizer, dataset.scene_box, mesh)
+    config = run_config(model_cfg, cfg, loss_cfg, dataset)
+    history: list[dict] = []
+    if resume:
+        last = ckpt.latest_step_dir(out)
+        if last is None:
+            log(f"--resume: no checkpoint in {out}; starting from scratch")
+        else:
+            restored = ckpt.restore_state(last, target=_as_dict(state))
+            state = TrainState(**restored)
+            hist_path = out / "history.json"
+            if hist_path.is_file():
+                history = [h for h in json.loads(hist_path.read_text()) if h["step"] <= int(state.step)]
+            log(f"resumed from {last} at step {int(state.step)}")
+    ckpt.atomic_write_json(out / "config.json", config)
+
+    data = device_data(dataset, mesh, "train")
+    has_val = len(dataset.split_indices("val")) > 0
+    val_data = device_data(dataset, mesh, "val") if has_val else None
+    step_fn = make_train_step(cfg, loss_cfg, optimizer, mesh)
+    eval_fn = make_eval_loss(cfg, loss_cfg)
+    pts_per_step = cfg.batch_poses * (cfg.surface_points + cfg.offsurface_points)
+
+    start = int(state.step)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True)
+    t_last, step_last, t0 = time.perf_counter(), start, time.perf_counter()
+    while int(state.step) < cfg.steps:
+        state, metrics = step_fn(state, data)
+        step = int(state.step)
+        m = {k: float(v[-1]) for k, v in jax.device_get(metrics).items()}
+        if not math.isfinite(m["loss"]):
+            raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint kept in {out}")
+        now = time.perf_counter()
+        rate = (step - step_last) * pts_per_step / max(now - t_last, 1e-9)
+        t_last, step_last = now, step
+        rec = {"step": step, "time_s": now - t0, **m, "points_per_s": rate}
+        if has_val and (step % cfg.val_every < cfg.steps_per_call or step >= cfg.steps):
+            v = jax.device_get(eval_fn(state.params, val_data, jax.random.PRNGKey(1234)))
+            rec.update({f"val_{k}": float(x) for k, x in v.items()})
+        history.append(rec)
+        bar.update(cfg.steps_per_call)
+        bar.set_postfix(
+            loss=f"{m['loss']:.3g}", surf=f"{m['surface']:.2g}", eik=f"{m['eikonal']:.2g}",
+            obs=f"{m['observed']:.2g}", pts_s=f"{rate:.3g}", refresh=False,
+        )
+        if step % cfg.ckpt_every < cfg.steps_per_call or step >= cfg.steps:
+            ckpt.save_state(out, step, _as_dict(state))
+            ckpt.atomic_write_json(out / "history.json", history)
+    bar.close()
+    params = jax.device_get(state.params)
+    ckpt.export_model(params, out / "model", config)
+    return params, history
+
+
+def _as_dict(state: TrainState) -> dict:
+    return {"params": state.params, "opt_state": state.opt_state, "step": state.step, "rng": state.rng}
