@@ -201,9 +201,14 @@ def train(
     resume: bool = False,
     progress: bool = True,
     log=print,
+    init_from: dict | None = None,
+    callback=None,
 ) -> tuple[dict, list[dict]]:
     """Trains a self-model on `dataset`; returns (params, history). Checkpoints go to
-    out_dir every `ckpt_every` steps and at the end; `resume` continues the latest one."""
+    out_dir every `ckpt_every` steps and at the end; `resume` continues the latest one.
+    `init_from` starts from existing params (fine-tuning; the architecture is read from
+    them); `callback(step, params, record)` runs on the host after every scanned call and
+    may return True to stop early (e.g. converged)."""
     from tqdm.auto import tqdm
 
     out = Path(out_dir)
@@ -216,6 +221,10 @@ def train(
         raise OSError(f"output directory {out} is not writable: {e}") from e
     if loss_cfg.kind == "metric" and dataset.off_points is None:
         raise ValueError(f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper")
+    if init_from is not None:
+        from vsm_jax.model import config_from_params
+
+        model_cfg = config_from_params(init_from, (model_cfg or ModelConfig()).matmul_dtype)
     model_cfg = model_cfg or ModelConfig(num_joints=dataset.qpos.shape[1])
     if model_cfg.num_joints != dataset.qpos.shape[1]:
         raise ValueError(f"model has {model_cfg.num_joints} joints, dataset {dataset.qpos.shape[1]}")
@@ -229,6 +238,9 @@ def train(
     cfg = dataclasses.replace(cfg, steps_per_call=spc)
     optimizer = make_optimizer(cfg)
     state = init_state(jax.random.PRNGKey(cfg.seed), model_cfg, optimizer, dataset.scene_box, mesh)
+    if init_from is not None:
+        params0 = jax.device_put(jax.tree_util.tree_map(jnp.asarray, init_from), NamedSharding(mesh, P()))
+        state = state.replace(params=params0, opt_state=jax.device_put(optimizer.init(params0["net"]), NamedSharding(mesh, P())))
     config = run_config(model_cfg, cfg, loss_cfg, dataset)
     history: list[dict] = []
     if resume:
@@ -273,9 +285,12 @@ def train(
             loss=f"{m['loss']:.3g}", surf=f"{m['surface']:.2g}", eik=f"{m['eikonal']:.2g}",
             obs=f"{m['observed']:.2g}", pts_s=f"{rate:.3g}", refresh=False,
         )
-        if step % cfg.ckpt_every < cfg.steps_per_call or step >= cfg.steps:
+        stop = bool(callback(step, state.params, rec)) if callback is not None else False
+        if stop or step % cfg.ckpt_every < cfg.steps_per_call or step >= cfg.steps:
             ckpt.save_state(out, step, _as_dict(state))
             ckpt.atomic_write_json(out / "history.json", history)
+        if stop:
+            break
     bar.close()
     params = jax.device_get(state.params)
     ckpt.export_model(params, out / "model", config)
