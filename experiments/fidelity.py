@@ -8,7 +8,10 @@ elbow, wrist_angle uniform within their limits, wrist_rotate = 0). For each pose
 world-frame surface mesh of each model (URDF: its STL meshes; ours: box / capsule / sphere
 primitives), sample points uniformly on the surfaces, and report the symmetric Chamfer-L1
 distance ``0.5 * (mean_nn(pred -> ref) + mean_nn(ref -> pred))`` in metres, overall and per link
-(points of a link against the other model's points of the same link). The FK check is the
+(each link's share: the whole-arm nearest-neighbour distances averaged over the points sampled
+on that link, both directions). Our model's points are drawn on the surface of the union of its
+primitives (points inside another primitive are rejected), which is what rendering and the
+ground-truth SDF see. The FK check is the
 largest distance between same-named body frames over all poses; it must be ~0.
 
 The reference files are only read from where they are; nothing is copied into the project.
@@ -129,40 +132,104 @@ def primitive_mesh(m: mujoco.MjModel, g: int) -> trimesh.Trimesh:
     raise ValueError(f"geom {name!r} has unsupported type {int(t)} (only box/capsule/sphere)")
 
 
-def world_points(
-    parts: list[tuple[int, int, trimesh.Trimesh]],
-    d: mujoco.MjData,
-    n: int,
-    rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sample ``n`` points uniformly (by area) on the union of posed parts.
-
-    ``parts`` is a list of (geom id, body id, local mesh). Returns points (n, 3), body ids (n,).
-    Points are drawn per triangle in the local frame and then moved with geom_xpos / geom_xmat.
-    """
-    tri_list, body_list, area_list = [], [], []
+def _triangles_world(parts, d):
+    tri_list, body_list, area_list, geom_list = [], [], [], []
     for g, body, mesh in parts:
         R = d.geom_xmat[g].reshape(3, 3)
-        p = d.geom_xpos[g]
-        tris = mesh.triangles @ R.T + p  # (F, 3, 3) world
-        tri_list.append(tris)
+        tri_list.append(mesh.triangles @ R.T + d.geom_xpos[g])  # (F, 3, 3) world
         area_list.append(mesh.area_faces)
-        body_list.append(np.full(len(tris), body, dtype=np.int64))
-    tris = np.concatenate(tri_list)
-    areas = np.concatenate(area_list)
-    bodies = np.concatenate(body_list)
+        body_list.append(np.full(len(mesh.faces), body, dtype=np.int64))
+        geom_list.append(np.full(len(mesh.faces), g, dtype=np.int64))
+    return (
+        np.concatenate(tri_list),
+        np.concatenate(area_list),
+        np.concatenate(body_list),
+        np.concatenate(geom_list),
+    )
+
+
+def _sample_triangles(tris, areas, n, rng):
     idx = rng.choice(len(tris), size=n, p=areas / areas.sum())
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1.0
     u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
     t = tris[idx]
-    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    return pts, bodies[idx]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), idx
+
+
+def primitive_sdf(m: mujoco.MjModel, d: mujoco.MjData, g: int, p: np.ndarray) -> np.ndarray:
+    """Exact signed distance of world points ``p`` (n, 3) to posed primitive geom ``g``."""
+    q = (p - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)  # world -> geom frame
+    t, size = m.geom_type[g], m.geom_size[g]
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        e = np.abs(q) - size[:3]
+        return np.linalg.norm(np.maximum(e, 0.0), axis=1) + np.minimum(e.max(axis=1), 0.0)
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        z = np.clip(q[:, 2], -size[1], size[1])
+        return np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2 + (q[:, 2] - z) ** 2) - size[0]
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return np.linalg.norm(q, axis=1) - size[0]
+    raise ValueError(f"unsupported geom type {int(t)}")
+
+
+def world_points(
+    parts: list[tuple[int, int, trimesh.Trimesh]],
+    d: mujoco.MjData,
+    n: int,
+    rng: np.random.Generator,
+    m_union: mujoco.MjModel | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sample ``n`` points uniformly (by area) on the posed parts.
+
+    ``parts`` is a list of (geom id, link index, local mesh). Returns points (n, 3) and the link
+    index each point was sampled from (n,). Triangles are moved with geom_xpos / geom_xmat.
+
+    With ``m_union`` (our primitive model) the points are drawn on the surface of the *union* of
+    the primitives: points that lie inside another primitive (or on a coincident face of an
+    earlier one) are rejected, so overlapping primitives do not add hidden interior surface.
+    That union is what the renderer and the ground-truth SDF see.
+    """
+    tris, areas, links, geoms = _triangles_world(parts, d)
+    if m_union is None:
+        pts, idx = _sample_triangles(tris, areas, n, rng)
+        return pts, links[idx]
+    got_p, got_l, have = [], [], 0
+    eps = 1e-7
+    gids = np.array([g for g, _, _ in parts])
+    # Only primitive pairs whose bounding spheres meet can hide each other's surface.
+    c, rb = d.geom_xpos[gids], m_union.geom_rbound[gids]
+    meet = np.linalg.norm(c[:, None] - c[None], axis=-1) <= rb[:, None] + rb[None] + 1e-6
+    while have < n:
+        k = int(1.6 * (n - have)) + 1024
+        pts, idx = _sample_triangles(tris, areas, k, rng)
+        src = geoms[idx]
+        keep = np.ones(k, dtype=bool)
+        for a, ga in enumerate(gids):  # points sampled on ga ...
+            on_a = np.flatnonzero(src == ga)
+            for b in np.flatnonzero(meet[a]):  # ... hidden inside (or under) gb?
+                gb = gids[b]
+                if gb == ga or len(on_a) == 0:
+                    continue
+                s = primitive_sdf(m_union, d, gb, pts[on_a])
+                hidden = (s < -eps) | ((np.abs(s) <= eps) & (gb < ga))
+                keep[on_a[hidden]] = False
+                on_a = on_a[~hidden]
+        got_p.append(pts[keep])
+        got_l.append(links[idx][keep])
+        have += int(keep.sum())
+    return np.concatenate(got_p)[:n], np.concatenate(got_l)[:n]
+
+
+def nn_distances(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour distances a -> b and b -> a."""
+    da, _ = cKDTree(b, balanced_tree=False, compact_nodes=False).query(a, workers=-1)
+    db, _ = cKDTree(a, balanced_tree=False, compact_nodes=False).query(b, workers=-1)
+    return da, db
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    da, _ = cKDTree(b).query(a, workers=-1)
-    db, _ = cKDTree(a).query(b, workers=-1)
+    """Symmetric Chamfer-L1: 0.5 * (mean nn distance a -> b + mean nn distance b -> a)."""
+    da, db = nn_distances(a, b)
     return 0.5 * (float(da.mean()) + float(db.mean()))
 
 
@@ -226,12 +293,15 @@ def evaluate(
             float(np.linalg.norm(d_ref.xpos[bid_ref] - d_ours.xpos[bid_ours], axis=1).max()),
         )
         p_ref, l_ref = world_points(ref_parts, d_ref, samples, rng)
-        p_ours, l_ours = world_points(ours_parts, d_ours, samples, rng)
-        per_pose.append(chamfer(p_ours, p_ref))
+        p_ours, l_ours = world_points(ours_parts, d_ours, samples, rng, m_union=m_ours)
+        d_pred, d_gt = nn_distances(p_ours, p_ref)
+        per_pose.append(0.5 * (float(d_pred.mean()) + float(d_gt.mean())))
+        # Per link: the whole-arm nearest-neighbour distances of the points sampled on that link
+        # (ours -> reference and reference -> ours), i.e. each link's share of the arm's error.
         for i, n in enumerate(LINKS):
-            a, b = p_ours[l_ours == i], p_ref[l_ref == i]
+            a, b = d_pred[l_ours == i], d_gt[l_ref == i]
             if len(a) and len(b):
-                per_link[n].append(chamfer(a, b))
+                per_link[n].append(0.5 * (float(a.mean()) + float(b.mean())))
 
     per_pose = np.array(per_pose)
     return {
