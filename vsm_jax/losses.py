@@ -44,19 +44,19 @@ def _safe_norm(x):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
-def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d):
-    """Unweighted loss terms for ONE pose (means over its points).
+def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, scale):
+    """Unweighted loss terms of one field f(x f32[3] metres) -> SDF in metres, for one pose.
+    Values enter the loss in normalised units (x scale); gradients are metric, so the
+    Eikonal target |grad f| = 1 holds in both (the scale is isotropic).
 
-    a (J,) radians; surf_x, surf_n (S, 3) observed surface points (metres) and unit normals;
-    free_x (F, 3) uniform points in the scene box; obs_x (O, 3), obs_d (O,) observed
-    off-surface samples and their observation-derived signed distances (metres)."""
-    scale = params["norm"]["scale"]
-    k = kinematic_features(params, a)  # once per pose
+    surf_x, surf_n (S, 3) observed surface points (metres) and unit normals; free_x (F, 3)
+    uniform points in the scene box; obs_x (O, 3), obs_d (O,) observed off-surface samples and
+    their observation-derived signed distances (metres); scale: metres -> normalised units."""
+    def f_n(x):
+        v, g = jax.value_and_grad(f)(x)
+        return v * scale, g
 
-    def f(x):  # normalised SDF; its x-gradient equals the metric one (isotropic scale)
-        return sdf_from_features(params, x, k) * scale
-
-    vg = jax.vmap(jax.value_and_grad(f))
+    vg = jax.vmap(f_n)
     fs, gs = vg(surf_x)
     gsn = _safe_norm(gs)
     cos = jnp.sum(gs * surf_n, -1) / jnp.maximum(gsn, 1e-6)
@@ -74,6 +74,17 @@ def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, o
         terms["offsurface"] = jnp.zeros(())
     terms["eikonal"] = jnp.mean(jnp.concatenate(eik))
     return terms
+
+
+def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d):
+    """`sdf_loss_terms` of the self-model at joint angles a (J,) radians."""
+    scale = params["norm"]["scale"]
+    k = kinematic_features(params, a)  # once per pose
+
+    def f(x):
+        return sdf_from_features(params, x, k)
+
+    return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale)
 
 
 def batch_loss(params, cfg: LossConfig, batch: dict):

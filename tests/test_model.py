@@ -1,0 +1,147 @@
+"""The self-model network, query_sdf, losses and checkpoints (issue 3)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+try:
+    from jax import enable_x64
+except ImportError:  # older jax
+    from jax.experimental import enable_x64
+
+from vsm_jax import checkpoint as ckpt
+from vsm_jax.losses import LossConfig, sdf_loss_terms
+from vsm_jax.model import (
+    ModelConfig,
+    SelfModel,
+    check_query,
+    init_params,
+    num_params,
+    query_sdf,
+)
+
+TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init_params(jax.random.PRNGKey(0))
+
+
+def test_paper_parameter_count(params):
+    assert num_params(params) == 248_321
+
+
+def test_siren_init_statistics(params):
+    net = params["net"]
+    w0 = np.asarray(net["coord_0"]["kernel"])  # first layer: U(+-1/fan_in)
+    assert np.abs(w0).max() <= 1 / 3 + 1e-7 and np.abs(w0).max() > 0.3
+    w = np.asarray(net["head_1"]["kernel"])  # hidden: U(+-sqrt(6/fan_in)/omega0)
+    bound = np.sqrt(6 / 256) / 30
+    assert np.abs(w).max() <= bound + 1e-7
+    np.testing.assert_allclose(w.std(), bound / np.sqrt(3), rtol=0.02)
+    # SIREN's point: with arcsine-distributed inputs, omega0 * W h is ~N(0, 1) at every layer.
+    h = jnp.sin(jax.random.uniform(jax.random.PRNGKey(1), (8192, 256), minval=-np.pi, maxval=np.pi))
+    z = np.asarray(30 * (h @ net["head_1"]["kernel"]))
+    assert 0.9 < z.std() < 1.1 and abs(z.mean()) < 0.05
+
+
+def test_query_sdf_matches_network_on_normalised_inputs(params):
+    x = jnp.array([0.12, -0.05, 0.31])
+    a = jnp.array([0.3, -0.4, 1.0, 0.2])
+    n = params["norm"]
+    np.testing.assert_allclose(float(n["scale"]), 1 / 0.45, rtol=1e-6)
+    raw = SelfModel(ModelConfig()).apply({"params": params["net"]}, (x - n["center"]) * n["scale"], a / np.pi, 30.0)
+    np.testing.assert_allclose(float(query_sdf(params, x, a)), float(raw) * 0.45, rtol=1e-5, atol=1e-8)
+
+
+def test_gradients_match_finite_differences(params):
+    with enable_x64():
+        p64 = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), params)
+        x = jnp.array([0.1, 0.05, 0.3], jnp.float64)
+        a = jnp.array([0.2, -0.3, 0.5, 0.1], jnp.float64)
+        gx, ga = jax.grad(query_sdf, argnums=(1, 2))(p64, x, a)
+        h = 1e-6
+        for i in range(3):
+            e = jnp.zeros(3, jnp.float64).at[i].set(h)
+            fd = (query_sdf(p64, x + e, a) - query_sdf(p64, x - e, a)) / (2 * h)
+            np.testing.assert_allclose(float(gx[i]), float(fd), rtol=1e-5, atol=1e-8)
+        for j in range(4):
+            e = jnp.zeros(4, jnp.float64).at[j].set(h)
+            fd = (query_sdf(p64, x, a + e) - query_sdf(p64, x, a - e)) / (2 * h)
+            np.testing.assert_allclose(float(ga[j]), float(fd), rtol=1e-5, atol=1e-8)
+
+
+def test_jit_vmap_grad_finite_at_edge_cases(params):
+    xs = jnp.array([[0, 0, 0.42], [0.45, 0.45, 0.84], [-0.45, -0.45, 0.0], [3.0, -3.0, 5.0], [0, 0, 0]], jnp.float32)
+    a_lim = jnp.array([np.pi, 1.9722, -1.6232, 1.7453], jnp.float32)
+    f = jax.jit(jax.vmap(query_sdf, in_axes=(None, 0, None)))
+    g = jax.jit(jax.vmap(jax.grad(query_sdf, argnums=(1, 2)), in_axes=(None, 0, None)))
+    assert np.all(np.isfinite(np.asarray(f(params, xs, a_lim))))
+    gx, ga = g(params, xs, a_lim)
+    assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(ga)))
+    # The kinematic branch is evaluated once per pose, not once per point.
+    jaxpr = jax.make_jaxpr(jax.vmap(query_sdf, in_axes=(None, 0, None)))(params, xs, a_lim)
+    kin_dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general" and e.outvars[0].aval.shape == (128,)]
+    assert len(kin_dots) >= 3  # unbatched (128,) outputs: K(a) computed on the pose alone
+
+
+def test_sphere_sdf_loss_is_near_its_minimum():
+    r, scale = 0.1, 1 / 0.45
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(512, 3))
+    n = d / np.linalg.norm(d, axis=1, keepdims=True)
+    surf = jnp.asarray(r * n, jnp.float32)
+    free = jnp.asarray(rng.uniform(-0.45, 0.45, (512, 3)), jnp.float32)
+    obs_d = jnp.linalg.norm(free, axis=-1) - r
+
+    def sphere(radius):
+        return lambda x: jnp.sqrt(jnp.sum(x * x)) - radius
+
+    for kind in ("metric", "paper"):
+        cfg = LossConfig(kind=kind)
+        w = cfg.weights()
+
+        def total(f):
+            t = sdf_loss_terms(f, cfg, surf, jnp.asarray(n, jnp.float32), free, free, obs_d, scale)
+            return sum(w[k] * float(v) for k, v in t.items()), t
+
+        best, t = total(sphere(r))
+        assert float(t["surface"]) < 1e-6 and float(t["normal"]) < 1e-6 and float(t["eikonal"]) < 1e-5
+        worse, _ = total(sphere(r + 0.01))
+        assert worse > best + 10
+
+
+def test_bad_query_input_raises(params):
+    with pytest.raises(ValueError, match="shape"):
+        check_query(params, np.zeros(2), np.zeros(4))
+    with pytest.raises(ValueError, match="shape"):
+        check_query(params, np.zeros(3), np.zeros(5))
+    with pytest.raises(ValueError, match="NaN"):
+        check_query(params, np.zeros(3), np.array([0, np.nan, 0, 0.0]))
+
+
+def test_export_load_identical_outputs(tmp_path):
+    p = init_params(jax.random.PRNGKey(3), TINY)
+    ckpt.export_model(p, tmp_path / "m", {"note": "test"})
+    q = ckpt.load_checkpoint(tmp_path / "m")
+    x, a = jnp.array([0.1, 0.0, 0.2]), jnp.array([0.1, 0.2, 0.3, 0.4])
+    assert float(query_sdf(p, x, a)) == float(query_sdf(q, x, a))
+
+
+def test_missing_and_corrupt_checkpoints(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ckpt.load_checkpoint(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no params.npz"):
+        ckpt.load_checkpoint(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "params.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="corrupt"):
+        ckpt.load_checkpoint(bad)
+    p = init_params(jax.random.PRNGKey(3), TINY)
+    p["net"]["out"]["bias"] = p["net"]["out"]["bias"] * np.nan
+    ckpt.export_model(p, tmp_path / "nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        ckpt.load_checkpoint(tmp_path / "nan")
