@@ -48,9 +48,9 @@ def home_qpos(robot: Robot) -> np.ndarray:
     return np.clip(np.zeros(robot.num_joints, np.float32), robot.lower, robot.upper)
 
 
-def cube_surface_points(cube: Cube, per_edge: int = 11) -> np.ndarray:
+def cube_surface_points(cube: Cube, per_edge: int = 7) -> np.ndarray:
     """A regular grid on the cube's six faces (per_edge x per_edge each, shared edges once),
-    (P, 3) metres. With per_edge = 11 the spacing is 2 cm."""
+    (P, 3) metres. per_edge = 7 gives 218 points 3.3 cm apart; tau absorbs the gaps."""
     t = np.linspace(-1.0, 1.0, per_edge)
     g = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
     g = g[np.any(np.abs(g) == 1.0, axis=-1)]  # keep the boundary of the cube only
