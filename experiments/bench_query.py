@@ -1,0 +1,60 @@
+"""Query throughput of the self-model: points/s for one pose, forward only and with the
+x-gradient, f32 (XLA default precision), f32 'highest' and bf16 matmuls.
+
+    python -m experiments.bench query [--points 16777216 --chunk 4194304]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+
+from experiments._benchutil import timed, write_json
+from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.bench query")
+    p.add_argument("--points", type=int, default=1 << 24)
+    p.add_argument("--chunk", type=int, default=1 << 22)
+    p.add_argument("--variants", default="default,highest,bf16")
+    p.add_argument("--out", default="bench")
+    a = p.parse_args(argv)
+    if jax.devices()[0].platform == "cpu" and a.points == 1 << 24:
+        a.points, a.chunk = 1 << 18, 1 << 16  # keep the CPU run short
+    params = init_params(jax.random.PRNGKey(0), ModelConfig())
+    x = jax.random.uniform(jax.random.PRNGKey(1), (a.points // a.chunk, a.chunk, 3), minval=-0.4, maxval=0.4)
+    q = jnp.array([0.3, -0.2, 0.5, 0.1])
+    rows = []
+    for v in a.variants.split(","):
+        md = "bfloat16" if v == "bf16" else "float32"
+
+        def fwd(params, x, q, md=md):
+            k = kinematic_features(params, q, md)
+            f = jax.vmap(lambda c: jax.vmap(lambda p: sdf_from_features(params, p, k, md))(c))
+            return jax.lax.map(f, x[:, None])[:, 0].sum()
+
+        def grad(params, x, q, md=md):
+            k = kinematic_features(params, q, md)
+            g = jax.vmap(jax.value_and_grad(lambda p: sdf_from_features(params, p, k, md)))
+            return jax.lax.map(lambda c: jnp.sum(g(c)[1]), x).sum()
+
+        prec = "highest" if v == "highest" else None
+        for name, fn in (("forward", fwd), ("with_grad", grad)):
+            f = jax.jit(fn)
+            if prec:
+                with jax.default_matmul_precision(prec):
+                    first, t, _ = timed(f, params, x, q, repeats=5)
+            else:
+                first, t, _ = timed(f, params, x, q, repeats=5)
+            rows.append({"variant": v, "mode": name, "points": a.points, "compile_and_first_call_s": first,
+                         "seconds": t, "points_per_s": a.points / t})
+            print(f"{v:8s} {name:9s} {a.points / t:10.3g} points/s  ({t * 1e3:.2f} ms for {a.points} points; "
+                  f"compile+first {first:.1f} s)")
+    write_json("query", {"results": rows}, a.out)
+
+
+if __name__ == "__main__":
+    main()

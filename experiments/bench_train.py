@@ -1,0 +1,88 @@
+"""Train-step benchmark at the paper's batch: 32 poses x (4,800 surface + 4,800 off-surface)
+= 307,200 points per step, the paper's network, f32 (XLA default precision, TF32 on
+Ampere/Hopper), f32 'highest' precision, and bf16 matmuls. Compile time reported apart.
+
+    python -m experiments.bench train [--poses 32 --points 4800 --steps-per-call 10 --loss metric]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+
+import jax
+import numpy as np
+
+from experiments._benchutil import timed, write_json
+from vsm_jax import train as T
+from vsm_jax.losses import LossConfig
+from vsm_jax.model import PAPER_SCENE_BOX, ModelConfig
+
+
+def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
+    rng = np.random.default_rng(seed)
+    n = rng.normal(size=(n_poses, P, 3)).astype(np.float32)
+    return types.SimpleNamespace(
+        qpos=rng.uniform(-1, 1, (n_poses, J)).astype(np.float32),
+        points=rng.uniform(-0.3, 0.3, (n_poses, P, 3)).astype(np.float32) + np.float32([0, 0, 0.4]),
+        normals=n / np.linalg.norm(n, axis=-1, keepdims=True),
+        off_points=rng.uniform(-0.4, 0.4, (n_poses, M, 3)).astype(np.float32) + np.float32([0, 0, 0.42]),
+        off_sdf=rng.uniform(-0.01, 0.2, (n_poses, M)).astype(np.float32),
+        scene_box=PAPER_SCENE_BOX,
+        split_indices=lambda name: np.arange(n_poses),
+    )
+
+
+def bench_step(model_cfg, cfg, loss_cfg, ds, precision=None):
+    mesh = T.data_mesh()
+    opt = T.make_optimizer(cfg)
+    ctx = jax.default_matmul_precision(precision) if precision else _null()
+    with ctx:
+        state = T.init_state(jax.random.PRNGKey(0), model_cfg, opt, ds.scene_box, mesh)
+        data = T.device_data(ds, mesh)
+        step = T.make_train_step(cfg, loss_cfg, opt, mesh)
+        holder = {"s": state}
+
+        def call():
+            holder["s"], m = step(holder["s"], data)
+            return m["loss"]
+
+        first, per_call, loss = timed(call, repeats=5)
+    return first, per_call / cfg.steps_per_call, float(np.asarray(loss)[-1])
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.bench train")
+    p.add_argument("--poses", type=int, default=32)
+    p.add_argument("--points", type=int, default=4800, help="surface points per pose (same off-surface)")
+    p.add_argument("--steps-per-call", type=int, default=10)
+    p.add_argument("--loss", choices=["metric", "paper"], default="metric")
+    p.add_argument("--variants", default="default,highest,bf16")
+    p.add_argument("--out", default="bench")
+    a = p.parse_args(argv)
+    cfg = T.TrainConfig(batch_poses=a.poses, surface_points=a.points, offsurface_points=a.points,
+                        steps_per_call=a.steps_per_call, steps=10**6)
+    ds = fake_dataset()
+    rows = []
+    for v in a.variants.split(","):
+        mcfg = ModelConfig(matmul_dtype="bfloat16") if v == "bf16" else ModelConfig()
+        prec = "highest" if v == "highest" else None
+        first, step_s, loss = bench_step(mcfg, cfg, LossConfig(kind=a.loss), ds, prec)
+        pts = a.poses * 2 * a.points
+        rows.append({"variant": v, "compile_and_first_call_s": first, "step_ms": step_s * 1e3,
+                     "points_per_step": pts, "points_per_s": pts / step_s, "loss": loss})
+        print(f"{v:8s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)")
+    write_json("train", {"config": dataclasses.asdict(cfg), "loss": a.loss, "results": rows}, a.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""Training: the jitted scanned step, sharding, checkpoints and resume (issue 3)."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from tests._synth import make_synth
+from vsm_jax import checkpoint as ckpt
+from vsm_jax import robot as R
+from vsm_jax import train as T
+from vsm_jax.losses import LossConfig
+from vsm_jax.model import ModelConfig
+
+TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
+CFG = T.TrainConfig(steps=40, batch_poses=2, surface_points=64, offsurface_points=64, lr=1e-3,
+                    steps_per_call=20, val_every=20, ckpt_every=20)
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def synth():
+    return make_synth(R.load_robot(), n_poses=5, n_points=256, n_off=256)
+
+
+def test_training_drives_loss_down(synth, tmp_path):
+    cfg = dataclasses.replace(CFG, steps=300, batch_poses=3, surface_points=128, offsurface_points=128,
+                              steps_per_call=50, ckpt_every=300)
+    _, hist = T.train(synth, tmp_path, cfg, TINY, LossConfig(kind="metric"), progress=False)
+    first, last = hist[0], hist[-1]
+    assert last["loss"] < 0.5 * first["loss"]
+    assert last["surface"] < 0.02  # normalised units (x 0.45 m): under 9 mm
+    assert last["observed"] < 0.7 * first["observed"]
+    assert "val_loss" in last and np.isfinite(last["val_loss"])
+    assert (tmp_path / "model" / "params.npz").is_file() and (tmp_path / "300").is_dir()
+
+
+def test_resume_continues_the_same_run(synth, tmp_path):
+    full, _ = T.train(synth, tmp_path / "a", CFG, TINY, progress=False)
+    # "Killed" after step 20: same config, stopped by the host callback.
+    T.train(synth, tmp_path / "b", CFG, TINY, progress=False, callback=lambda step, p, r: step >= 20)
+    resumed, hist = T.train(synth, tmp_path / "b", CFG, TINY, resume=True, progress=False)
+    assert [h["step"] for h in hist] == [20, 40]
+    assert ckpt.latest_step_dir(tmp_path / "b").name == "40"
+    a = jax.tree_util.tree_leaves(full["net"])
+    b = jax.tree_util.tree_leaves(resumed["net"])
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
+def test_checkpoint_roundtrip_identical_outputs(synth, tmp_path):
+    params, _ = T.train(synth, tmp_path, dataclasses.replace(CFG, steps=20), TINY, progress=False)
+    from vsm_jax.model import query_sdf
+
+    x, a = np.array([0.1, 0.0, 0.3], np.float32), synth.qpos[0]
+    for loaded in (ckpt.load_checkpoint(tmp_path), ckpt.load_checkpoint(tmp_path / "model"),
+                   ckpt.load_checkpoint(tmp_path / "20")):
+        assert float(query_sdf(loaded, x, a)) == float(query_sdf(params, x, a))
+
+
+def test_corrupt_step_checkpoint_is_named(synth, tmp_path):
+    T.train(synth, tmp_path, dataclasses.replace(CFG, steps=20), TINY, progress=False)
+    for f in (tmp_path / "20" / "state").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="20"):
+        ckpt.load_checkpoint(tmp_path / "20")
+
+
+def test_bad_training_input(synth, tmp_path):
+    no_off = dataclasses.replace(synth, off_points=None, off_sdf=None)
+    with pytest.raises(ValueError, match="off_points"):
+        T.train(no_off, tmp_path, CFG, TINY, LossConfig(kind="metric"), progress=False)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    os.chmod(ro, 0o500)
+    if os.access(ro, os.W_OK):  # root ignores permissions: use a path under a file instead
+        ro = tmp_path / "file"
+        ro.write_text("")
+        ro = ro / "sub"
+    with pytest.raises(OSError, match="not writable"):
+        T.train(synth, ro, CFG, TINY, progress=False)
+
+
+SHARDED = textwrap.dedent('''
+    import os, sys, json
+    sys.path.insert(0, {root!r})
+    import jax, numpy as np
+    from tests._synth import make_synth
+    from vsm_jax import robot as R, train as T
+    from vsm_jax.losses import LossConfig
+    from tests.test_train import TINY, CFG
+    assert len(jax.devices()) == 2, jax.devices()
+    ds = make_synth(R.load_robot(), n_poses=5, n_points=256, n_off=256)
+    opt = T.make_optimizer(CFG)
+    out = {{}}
+    for n in (1, 2):
+        mesh = T.data_mesh(jax.devices()[:n])
+        state = T.init_state(jax.random.PRNGKey(0), TINY, opt, ds.scene_box, mesh)
+        data = T.device_data(ds, mesh)
+        step = T.make_train_step(CFG, LossConfig(), opt, mesh)
+        state, m = step(state, data)
+        out[n] = (np.asarray(m["loss"]), [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)])
+    np.testing.assert_allclose(out[1][0], out[2][0], rtol=2e-5)
+    for a, b in zip(out[1][1], out[2][1]):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    print("SHARDED_OK")
+''')
+
+
+def test_two_device_sharded_step_equals_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", SHARDED.format(root=str(ROOT))], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert "SHARDED_OK" in r.stdout, r.stdout + r.stderr
