@@ -74,8 +74,13 @@ def travelling_chamfer(pred, gt, gt_body, bodies, gt_tree: cKDTree | None = None
     whole = _result(d_pg.mean(), pred_tree.query(gt, workers=-1)[0].mean())
     p_sel = np.isin(gt_body[nearest], bodies)
     g_sel = np.isin(gt_body, bodies)
-    if not p_sel.any() or not g_sel.any():
+    if not g_sel.any():
         return whole, dict(_NAN)
+    if not p_sel.any():
+        # Nothing predicted near the travelling links: accuracy is undefined; completeness
+        # to the whole prediction (a lower bound) stands for the Chamfer, not NaN.
+        comp = pred_tree.query(gt[g_sel], workers=-1)[0].mean()
+        return whole, {"chamfer": float(comp), "accuracy": float("nan"), "completeness": float(comp)}
     comp = _tree(pred[p_sel]).query(gt[g_sel], workers=-1)[0].mean()
     return whole, _result(d_pg[p_sel].mean(), comp)
 
@@ -199,17 +204,34 @@ def baseline_indices(train_idx, train_qpos, test_qpos, seed: int = 0) -> tuple[n
 
 
 def split_indices(dataset, name: str) -> np.ndarray:
-    """Indices of a split ("train", "val", "test"), from `dataset.meta["split"]` or
-    `dataset.split`."""
-    split = None
-    meta = getattr(dataset, "meta", None) or {}
-    if isinstance(meta, dict) and isinstance(meta.get("split"), dict):
-        split = meta["split"]
-    elif isinstance(getattr(dataset, "split", None), dict):
-        split = dataset.split
-    if split is None or name not in split:
-        raise ValueError(f"dataset has no {name!r} split (meta['split'] with train/val/test index lists)")
-    return np.asarray(split[name], np.int64)
+    """Row indices (into dataset.qpos) of a split ("train", "val", "test"), from
+    `dataset.split` or `dataset.meta["split"]`. Splits name pose ids; where the dataset
+    holds `index` (the pose id of each loaded row) they are mapped to rows."""
+    split = getattr(dataset, "split", None)
+    if not isinstance(split, dict):
+        meta = getattr(dataset, "meta", None) or {}
+        split = meta.get("split") if isinstance(meta, dict) else None
+    if not isinstance(split, dict) or name not in split:
+        raise ValueError(f"dataset has no {name!r} split (dataset.split or meta['split'] with train/val/test ids)")
+    ids = np.asarray(split[name], np.int64)
+    index = getattr(dataset, "index", None)
+    if index is None:
+        return ids
+    index = np.asarray(index)
+    rows = np.searchsorted(index, ids)
+    ok = (rows < len(index)) & (index[np.minimum(rows, len(index) - 1)] == ids)
+    return rows[ok]
+
+
+def dataset_scene_box(dataset):
+    """The dataset's scene box ((x,y,z)_min, (x,y,z)_max), or the paper's."""
+    box = getattr(dataset, "scene_box", None)
+    if box is None:
+        meta = getattr(dataset, "meta", None) or {}
+        box = meta.get("scene_box") if isinstance(meta, dict) else None
+    if isinstance(box, dict):
+        box = (box["min"], box["max"])
+    return mesh_mod.PAPER_SCENE_BOX if box is None else tuple(tuple(map(float, b)) for b in box)
 
 
 def _cloud(dataset, i) -> np.ndarray | None:
@@ -255,8 +277,7 @@ def evaluate_field(
     test = test[: n_poses or len(test)]
     n_sdf = len(test) if n_sdf_poses is None else min(n_sdf_poses, len(test))
     if scene_box is None:
-        meta = getattr(dataset, "meta", None) or {}
-        scene_box = meta.get("scene_box", mesh_mod.PAPER_SCENE_BOX)
+        scene_box = dataset_scene_box(dataset)
     nn, rnd = baseline_indices(train, qpos[train], qpos[test], seed)
     trav = travelling_bodies(robot)
     rng = np.random.default_rng(seed + 1)
