@@ -1,0 +1,175 @@
+"""Planning: gradients, projection, Task 1 on the exact SDF, the collision checker against
+MuJoCo, RRT* on a small scene, the end-effector head and bad targets."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsm_jax import planning as pl
+from vsm_jax.robot import (
+    ee_position,
+    forward,
+    gt_sdf_numpy,
+    load_robot,
+    mujoco_sphere_distance,
+    sample_qpos,
+)
+
+try:  # jax >= 0.10: a config context manager at the top level
+    from jax import enable_x64 as _enable_x64
+
+    def enable_x64():
+        return _enable_x64(True)
+except ImportError:  # older jax
+    from jax.experimental import enable_x64
+
+TOL_TOUCH = 0.005  # metres: what counts as touching
+TOL_FD = 1e-5  # relative: autodiff vs central differences in float64
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("widowx200")
+
+
+@pytest.fixture(scope="module")
+def sdf(robot):
+    return pl.make_fast_gt_sdf(robot)
+
+
+def test_fast_oracle_matches_mjx_sdf_and_mujoco_fk(robot, sdf):
+    q = sample_qpos(robot, 16, seed=1)
+    x = np.random.default_rng(0).uniform([-0.4, -0.4, 0.0], [0.4, 0.4, 0.6], (64, 3)).astype(np.float32)
+    fast = jax.jit(jax.vmap(sdf, in_axes=(0, None)))
+    for qi in q[:4]:  # gt_sdf_numpy: robot.py's MJX-posed exact SDF
+        np.testing.assert_allclose(fast(x, qi), gt_sdf_numpy(robot, x, qi), atol=1e-5)
+    ee = jax.vmap(pl.make_exact_ee_fn(robot))(jnp.asarray(q))
+    np.testing.assert_allclose(ee, ee_position(robot, q), atol=1e-5)
+
+
+def _fd_check(f, q, h=1e-6):
+    """f: q -> (K,) objectives; one compiled Jacobian and one compiled batch of 2J values."""
+    jac = np.asarray(jax.jit(jax.jacrev(f))(q))
+    steps = h * np.eye(len(q))
+    vals = np.asarray(jax.jit(jax.vmap(f))(jnp.concatenate([q + steps, q - steps])))
+    fd = ((vals[: len(q)] - vals[len(q):]) / (2 * h)).T
+    np.testing.assert_allclose(jac, fd, rtol=TOL_FD, atol=1e-8)
+    assert np.all(np.isfinite(jac))
+
+
+def test_objective_gradients_match_finite_differences(robot):
+    with enable_x64():
+        sdf64 = pl.make_fast_gt_sdf(robot)
+        ee64 = pl.make_exact_ee_fn(robot)
+        q = jnp.asarray([0.3, 0.2, -0.4, 0.5], jnp.float64)
+        target = (jnp.asarray([0.25, 0.1, 0.25], jnp.float64), jnp.asarray(0.02, jnp.float64))
+        objs = (pl.metric_objective(sdf64), pl.paper_objective(sdf64, 8), pl.ee_objective(sdf64, ee64))
+        _fd_check(lambda q: jnp.stack([o(q, target) for o in objs]), q)
+        # Safe math: the end-effector term stays finite with the tip exactly at the centre.
+        at_tip = (ee64(q), jnp.asarray(0.0, jnp.float64))
+        assert np.all(np.isfinite(jax.grad(lambda q: pl.ee_objective(sdf64, ee64)(q, at_tip))(q)))
+
+
+def test_projection_keeps_joints_in_limits(robot):
+    q = jnp.asarray(np.random.default_rng(0).normal(0, 5, (256, 4)), jnp.float32)
+    p = pl.project(q, robot.lower, robot.upper)
+    assert np.all(p >= robot.lower) and np.all(p <= robot.upper)
+
+
+@pytest.fixture(scope="module")
+def touch_any(robot, sdf):
+    solve = jax.jit(pl.make_touch_solver(pl.metric_objective(sdf), robot.lower, robot.upper, num_inits=64,
+                                         iters=150, gap_fn=pl.body_gap(sdf), init_qpos=pl.home_qpos(robot)))
+    centres, _ = pl.sample_targets(robot, 3, seed=5)
+    return [(c, solve(jax.random.PRNGKey(i), (c, pl.SPHERE_RADIUS))) for i, c in enumerate(centres)]
+
+
+def test_task1_reaches_sphere_on_exact_sdf(robot, touch_any):
+    for c, sol in touch_any:
+        assert np.all(np.asarray(sol.candidates) >= robot.lower) and np.all(np.asarray(sol.candidates) <= robot.upper)
+        true = mujoco_sphere_distance(robot, np.asarray(sol.qpos), c, pl.SPHERE_RADIUS)
+        assert abs(true) < TOL_TOUCH, (c, true)
+        assert abs(float(sol.predicted_distance) - true) < 1e-3
+
+
+def test_task2_touches_with_end_effector(robot, sdf):
+    ee = pl.make_exact_ee_fn(robot)
+    solve = jax.jit(pl.make_touch_solver(pl.ee_objective(sdf, ee), robot.lower, robot.upper, num_inits=64,
+                                         iters=150, gap_fn=pl.ee_gap(ee)))
+    c = pl.sample_targets(robot, 1, seed=8)[0][0]
+    sol = solve(jax.random.PRNGKey(0), (c, pl.SPHERE_RADIUS))
+    assert abs(pl.true_ee_distance(robot, sol.qpos, c)) < TOL_TOUCH
+    assert pl.true_sphere_distance(robot, sol.qpos, c) > -TOL_TOUCH  # the body does not cut in
+
+
+@pytest.fixture(scope="module")
+def checker(sdf):
+    cube = pl.Cube()
+    return cube, pl.SdfCollisionChecker(sdf, pl.cube_surface_points(cube), tau=0.015, resolution=0.02)
+
+
+def test_collision_checker_agrees_with_mujoco_on_clear_cases(robot, checker):
+    cube, chk = checker
+    q = sample_qpos(robot, 192, seed=3)
+    true = np.array([pl.mujoco_box_distance(robot, qi, cube) for qi in q])
+    free = chk.clearance(q) >= chk.tau
+    clear_free, clear_hit = true > 0.03, true < -0.01
+    assert clear_free.sum() > 20 and clear_hit.sum() > 5
+    assert np.all(free[clear_free]) and not np.any(free[clear_hit])
+
+
+def test_rrt_finds_collision_free_path_around_cube(robot, checker):
+    cube, chk = checker
+    home = pl.home_qpos(robot)
+    goal = np.array([0.518, -1.482, -0.071, -0.629], np.float32)  # the straight edge hits the cube
+    assert not pl.verify_trajectory(robot, [home, goal], cube)["collision_free"]
+    plan = pl.plan_rrt(chk, robot.lower, robot.upper, home, goal, time_limit=10.0, seed=0)
+    assert plan["solved"] and not plan["direct"]
+    path = plan["path"]
+    np.testing.assert_allclose(path[0], home, atol=1e-6)
+    np.testing.assert_allclose(path[-1], goal, atol=1e-3)
+    assert pl.verify_trajectory(robot, path, cube)["collision_free"]
+
+
+def test_ee_head_trains_and_round_trips(robot, tmp_path):
+    fk = pl.make_chain_fk(robot)
+    # A stand-in for the frozen kinematic features: the link poses (informative, smooth).
+    feats = jax.jit(lambda q: jnp.concatenate([fk(q)[0].ravel(), fk(q)[1].ravel()]))
+    q, ee = pl.ee_dataset(robot, 2200, seed=0)
+    head, info = pl.train_head(feats, q[:2000], ee[:2000], steps=1000)
+    err = pl.head_errors(head, feats, q[2000:], ee[2000:]).mean()
+    scratch, _ = pl.train_head(pl.raw_features, q[:2000], ee[:2000], steps=1000)
+    err_s = pl.head_errors(scratch, pl.raw_features, q[2000:], ee[2000:]).mean()
+    assert err < 0.01 and err < err_s, (err, err_s)
+    pl.save_head(tmp_path, head, {"features": "test"})
+    back, meta = pl.load_head(tmp_path)
+    assert meta["features"] == "test" and meta["in_dim"] == head["w1"].shape[0]
+    x = jnp.asarray(q[:4])
+    np.testing.assert_allclose(jax.vmap(pl.head_ee_fn(back, feats))(x), jax.vmap(pl.head_ee_fn(head, feats))(x),
+                               atol=1e-6)
+    assert pl.plot_generalisation(tmp_path / "g.png", q[:2000], q[2000:], {"test": np.full(200, err)}).is_file()
+
+
+@pytest.mark.parametrize("centre, match", [
+    ([np.nan, 0.0, 0.2], "NaN"),
+    ([3.0, 0.0, 0.3], "unreachable"),
+    ("base", "inside the robot"),
+    ([0.1, 0.2], "shape"),
+])
+def test_bad_targets_raise(robot, centre, match):
+    if centre == "base":  # the centre of the fixed base's first geom
+        centre = forward(robot, np.zeros(robot.num_joints)).geom_xpos[robot.geom_ids[0]].copy()
+    with pytest.raises(ValueError, match=match):
+        pl.check_target(robot, centre)
+
+
+def test_good_target_passes(robot):
+    c = pl.sample_targets(robot, 1, seed=2)[0][0]
+    np.testing.assert_allclose(pl.check_target(robot, c), c)
+
+
+def test_home_is_clear_of_cube(robot):
+    assert pl.mujoco_box_distance(robot, pl.home_qpos(robot), pl.Cube()) > 0.05
+
+
