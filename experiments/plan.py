@@ -27,19 +27,29 @@ TASKS = ("touch-any", "touch-ee", "avoid")
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--task", choices=TASKS, required=True)
     p.add_argument("--targets", help="JSON file: a list of sphere centres [x, y, z] in metres")
     p.add_argument("--checkpoint", help="self-model directory (default: the pretrained model)")
-    p.add_argument("--sdf-source", choices=("model", "gt"), default="model",
-                   help="gt plans on the exact robot SDF (and exact end-effector FK)")
+    p.add_argument(
+        "--sdf-source",
+        choices=("model", "gt"),
+        default="model",
+        help="gt plans on the exact robot SDF (and exact end-effector FK)",
+    )
     p.add_argument("--out", default="runs/plan")
     p.add_argument("--num-targets", type=int, default=100)
     p.add_argument("--inits", type=int, default=2048, help="parallel initialisations B")
     p.add_argument("--iters", type=int, default=500)
     p.add_argument("--lr", type=float, default=0.05)
-    p.add_argument("--objective", choices=("metric", "paper"), default="metric",
-                   help="touch-any: (sdf(c)-r)^2, or the paper's SDF summed over sphere points")
+    p.add_argument(
+        "--objective",
+        choices=("metric", "paper"),
+        default="metric",
+        help="touch-any: (sdf(c)-r)^2, or the paper's SDF summed over sphere points",
+    )
     p.add_argument("--sphere-points", type=int, default=32, help="P for the paper's objective")
     p.add_argument("--radius", type=float, default=pl.SPHERE_RADIUS)
     p.add_argument("--ee-head", help="directory of a trained head (default: train one into OUT)")
@@ -58,10 +68,15 @@ def load_sdf(args, robot):
     from vsm_jax.model import kinematic_features, query_sdf
 
     try:
-        params = vsm_jax.load_checkpoint(args.checkpoint) if args.checkpoint else vsm_jax.load_pretrained()
+        params = (
+            vsm_jax.load_checkpoint(args.checkpoint)
+            if args.checkpoint
+            else vsm_jax.load_pretrained()
+        )
     except (ImportError, FileNotFoundError, AttributeError) as e:
-        raise SystemExit(f"no self-model to plan with ({e}); pass --checkpoint DIR or "
-                         "--sdf-source gt") from e
+        raise SystemExit(
+            f"no self-model to plan with ({e}); pass --checkpoint DIR or --sdf-source gt"
+        ) from e
     src = args.checkpoint or "pretrained"
     return functools.partial(query_sdf, params), functools.partial(kinematic_features, params), src
 
@@ -76,28 +91,45 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
         head, meta = pl.load_head(args.ee_head)
         scratch = None
         if (Path(args.ee_head) / "scratch").is_dir():
-            scratch = pl.head_ee_fn(pl.load_head(Path(args.ee_head) / "scratch")[0], pl.raw_features)
+            scratch = pl.head_ee_fn(
+                pl.load_head(Path(args.ee_head) / "scratch")[0], pl.raw_features
+            )
         return pl.head_ee_fn(head, features_fn), scratch, {"ee_source": str(args.ee_head), **meta}
     q, ee = pl.ee_dataset(robot, 9500, seed=args.seed + 7)
     (qt, et), (q, ee) = (q[9000:], ee[9000:]), (q[:9000], ee[:9000])
     head, info = pl.train_head(features_fn, q, ee, seed=args.seed)
     scratch, info_s = pl.train_head(pl.raw_features, q, ee, seed=args.seed)
-    err, err_s = pl.head_errors(head, features_fn, qt, et), pl.head_errors(scratch, pl.raw_features, qt, et)
-    rep = {"ee_source": "head on frozen kinematic features", "test_error_cm": float(err.mean() * 100),
-           "scratch_test_error_cm": float(err_s.mean() * 100), **info}
+    err, err_s = (
+        pl.head_errors(head, features_fn, qt, et),
+        pl.head_errors(scratch, pl.raw_features, qt, et),
+    )
+    rep = {
+        "ee_source": "head on frozen kinematic features",
+        "test_error_cm": float(err.mean() * 100),
+        "scratch_test_error_cm": float(err_s.mean() * 100),
+        **info,
+    }
     pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})
     pl.save_head(out / "ee_head" / "scratch", scratch, {"features": "raw", **info_s})
-    pl.plot_generalisation(out / "ee_head_generalisation.png", q, qt,
-                           {"self-model features": err, "from scratch": err_s})
-    print(f"end-effector head: test error {rep['test_error_cm']:.2f} cm "
-          f"(from scratch {rep['scratch_test_error_cm']:.2f} cm)")
+    pl.plot_generalisation(
+        out / "ee_head_generalisation.png",
+        q,
+        qt,
+        {"self-model features": err, "from scratch": err_s},
+    )
+    print(
+        f"end-effector head: test error {rep['test_error_cm']:.2f} cm "
+        f"(from scratch {rep['scratch_test_error_cm']:.2f} cm)"
+    )
     return pl.head_ee_fn(head, features_fn), pl.head_ee_fn(scratch, pl.raw_features), rep
 
 
 def load_targets(args, robot, cube):
     if args.targets:
         raw = json.loads(Path(args.targets).read_text())
-        return np.stack([pl.check_target(robot, c, args.radius, f"target {i}") for i, c in enumerate(raw)])
+        return np.stack(
+            [pl.check_target(robot, c, args.radius, f"target {i}") for i, c in enumerate(raw)]
+        )
     centres, _ = pl.sample_targets(robot, args.num_targets, args.seed, args.radius, cube)
     return centres
 
@@ -118,10 +150,13 @@ def run_solver(solve, centres, radius, seed):
 
 def summarise(values, tol=0.005) -> dict:
     v = np.asarray(values, np.float64)
-    return {"median_m": float(np.median(v)), "mean_m": float(np.mean(v)),
-            "median_abs_m": float(np.median(np.abs(v))),
-            "touch_rate": float(np.mean(v <= tol)),  # gap at most 5 mm (penetration counts)
-            "contact_rate": float(np.mean(np.abs(v) <= tol))}  # within 5 mm of the surface
+    return {
+        "median_m": float(np.median(v)),
+        "mean_m": float(np.mean(v)),
+        "median_abs_m": float(np.median(np.abs(v))),
+        "touch_rate": float(np.mean(v <= tol)),  # gap at most 5 mm (penetration counts)
+        "contact_rate": float(np.mean(np.abs(v) <= tol)),
+    }  # within 5 mm of the surface
 
 
 def render(robot, q, centre, radius, path, cube=None, title=""):
@@ -137,17 +172,27 @@ def render(robot, q, centre, radius, path, cube=None, title=""):
     fig = plt.figure(figsize=(5, 5))
     ax = fig.add_subplot(projection="3d")
     for m in posed_geom_meshes(robot, q):
-        ax.add_collection3d(Poly3DCollection(m.triangles, facecolor=(0.3, 0.3, 0.35, 0.6), linewidth=0))
-    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
-    ax.plot_surface(centre[0] + radius * np.cos(u) * np.sin(v), centre[1] + radius * np.sin(u) * np.sin(v),
-                    centre[2] + radius * np.cos(v), color="tab:red")
+        ax.add_collection3d(
+            Poly3DCollection(m.triangles, facecolor=(0.3, 0.3, 0.35, 0.6), linewidth=0)
+        )
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    ax.plot_surface(
+        centre[0] + radius * np.cos(u) * np.sin(v),
+        centre[1] + radius * np.sin(u) * np.sin(v),
+        centre[2] + radius * np.cos(v),
+        color="tab:red",
+    )
     if cube is not None:
         import trimesh
 
         box = trimesh.creation.box(extents=[2 * cube.half_size] * 3)
         box.apply_translation(cube.center)
-        ax.add_collection3d(Poly3DCollection(box.triangles, facecolor=(0.2, 0.5, 0.9, 0.25), linewidth=0))
-    ax.set(xlim=(-0.45, 0.45), ylim=(-0.45, 0.45), zlim=(0, 0.7), xlabel="x", ylabel="y", zlabel="z")
+        ax.add_collection3d(
+            Poly3DCollection(box.triangles, facecolor=(0.2, 0.5, 0.9, 0.25), linewidth=0)
+        )
+    ax.set(
+        xlim=(-0.45, 0.45), ylim=(-0.45, 0.45), zlim=(0, 0.7), xlabel="x", ylabel="y", zlabel="z"
+    )
     ax.set_box_aspect((0.9, 0.9, 0.7))
     ax.set_title(title, fontsize=9)
     fig.savefig(path, dpi=100)
@@ -166,51 +211,95 @@ def main(argv=None) -> dict:
     home = pl.home_qpos(robot)
     rng = np.random.default_rng(args.seed + 99)
     rand_q = sample_qpos(robot, len(centres), rng)
-    result = {"task": args.task, "sdf_source": source, "joint_names": list(robot.joint_names),
-              "radius_m": r, "obstacle": cube.to_json() if cube else None,
-              "settings": {k: v for k, v in vars(args).items()}}
+    result = {
+        "task": args.task,
+        "sdf_source": source,
+        "joint_names": list(robot.joint_names),
+        "radius_m": r,
+        "obstacle": cube.to_json() if cube else None,
+        "settings": {k: v for k, v in vars(args).items()},
+    }
 
     if args.task == "touch-any":
-        objective = (pl.metric_objective(sdf_fn) if args.objective == "metric"
-                     else pl.paper_objective(sdf_fn, args.sphere_points))
-        solve = jax.jit(pl.make_touch_solver(objective, robot.lower, robot.upper, args.inits, args.iters,
-                                             args.lr, gap_fn=pl.body_gap(sdf_fn), init_qpos=home))
+        objective = (
+            pl.metric_objective(sdf_fn)
+            if args.objective == "metric"
+            else pl.paper_objective(sdf_fn, args.sphere_points)
+        )
+        solve = jax.jit(
+            pl.make_touch_solver(
+                objective,
+                robot.lower,
+                robot.upper,
+                args.inits,
+                args.iters,
+                args.lr,
+                gap_fn=pl.body_gap(sdf_fn),
+                init_qpos=home,
+            )
+        )
         sols, compile_s = run_solver(solve, centres, r, args.seed)
-        tasks = [{"target": c.tolist(), "qpos": np.asarray(s.qpos).tolist(),
-                  "predicted_distance": float(s.predicted_distance),
-                  "true_distance": pl.true_sphere_distance(robot, s.qpos, c, r), "time_s": t}
-                 for c, (s, t) in zip(centres, sols)]
+        tasks = [
+            {
+                "target": c.tolist(),
+                "qpos": np.asarray(s.qpos).tolist(),
+                "predicted_distance": float(s.predicted_distance),
+                "true_distance": pl.true_sphere_distance(robot, s.qpos, c, r),
+                "time_s": t,
+            }
+            for c, (s, t) in zip(centres, sols)
+        ]
         true_fn = functools.partial(pl.true_sphere_distance, robot)
     else:
         ee_fn, scratch_fn, head_rep = ee_heads(args, robot, features_fn, out)
         result["ee_head"] = head_rep
         objective = pl.ee_objective(sdf_fn, ee_fn)
-        make = functools.partial(pl.make_touch_solver, lower=robot.lower, upper=robot.upper,
-                                 num_inits=args.inits, iters=args.iters, lr=args.lr, init_qpos=home)
+        make = functools.partial(
+            pl.make_touch_solver,
+            lower=robot.lower,
+            upper=robot.upper,
+            num_inits=args.inits,
+            iters=args.iters,
+            lr=args.lr,
+            init_qpos=home,
+        )
         solve = jax.jit(make(objective, gap_fn=pl.ee_gap(ee_fn)))
         sols, compile_s = run_solver(solve, centres, r, args.seed)
         true_fn = functools.partial(pl.true_ee_distance, robot)
         if args.task == "touch-ee":
-            tasks = [{"target": c.tolist(), "qpos": np.asarray(s.qpos).tolist(),
-                      "predicted_distance": float(s.predicted_distance),
-                      "true_distance": true_fn(s.qpos, c, r),
-                      "true_body_distance": pl.true_sphere_distance(robot, s.qpos, c, r), "time_s": t}
-                     for c, (s, t) in zip(centres, sols)]
+            tasks = [
+                {
+                    "target": c.tolist(),
+                    "qpos": np.asarray(s.qpos).tolist(),
+                    "predicted_distance": float(s.predicted_distance),
+                    "true_distance": true_fn(s.qpos, c, r),
+                    "true_body_distance": pl.true_sphere_distance(robot, s.qpos, c, r),
+                    "time_s": t,
+                }
+                for c, (s, t) in zip(centres, sols)
+            ]
             if scratch_fn is not None:  # the paper's baseline: plan with the from-scratch head
-                sols_s, _ = run_solver(jax.jit(make(pl.ee_objective(sdf_fn, scratch_fn))), centres, r, args.seed)
+                sols_s, _ = run_solver(
+                    jax.jit(make(pl.ee_objective(sdf_fn, scratch_fn))), centres, r, args.seed
+                )
                 result["baseline_scratch_head"] = summarise(
-                    [true_fn(s.qpos, c, r) for c, (s, _) in zip(centres, sols_s)])
+                    [true_fn(s.qpos, c, r) for c, (s, _) in zip(centres, sols_s)]
+                )
         else:
-            tasks, avoid_rep = plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home,
-                                         true_fn)
+            tasks, avoid_rep = plan_avoid(
+                args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn
+            )
             result["collision_checker"] = avoid_rep
     result["tasks"] = tasks
     result["compile_s"] = compile_s
     final = [t["true_distance"] for t in tasks]
-    summary = {"num_tasks": len(tasks), "true_distance": summarise(final),
-               "time_s_mean": float(np.mean([t["time_s"] for t in tasks])),
-               "baseline_home": summarise([true_fn(home, c, r) for c in centres]),
-               "baseline_random": summarise([true_fn(q, c, r) for q, c in zip(rand_q, centres)])}
+    summary = {
+        "num_tasks": len(tasks),
+        "true_distance": summarise(final),
+        "time_s_mean": float(np.mean([t["time_s"] for t in tasks])),
+        "baseline_home": summarise([true_fn(home, c, r) for c in centres]),
+        "baseline_random": summarise([true_fn(q, c, r) for q, c in zip(rand_q, centres)]),
+    }
     if args.task == "avoid":
         found = [t for t in tasks if t["plan_found"]]
         summary["plans_found"] = len(found)
@@ -222,8 +311,15 @@ def main(argv=None) -> dict:
     print_table(result)
     for i, t in enumerate(tasks[: args.num_pngs]):
         q = t["trajectory"][-1] if "trajectory" in t else t["qpos"]
-        render(robot, np.asarray(q), np.asarray(t["target"]), r, out / f"solution_{i}.png", cube,
-               f"{args.task} #{i}: true distance {1000 * t['true_distance']:.1f} mm")
+        render(
+            robot,
+            np.asarray(q),
+            np.asarray(t["target"]),
+            r,
+            out / f"solution_{i}.png",
+            cube,
+            f"{args.task} #{i}: true distance {1000 * t['true_distance']:.1f} mm",
+        )
     print(f"wrote {out / 'results.json'}")
     return result
 
@@ -239,10 +335,17 @@ def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
     else:
         tau, stats = args.tau, {"tau_m": args.tau}
     checker.tau = tau + pl.motion_margin(checker.resolution)
-    rep = {**stats, "tau_states_m": tau, "tau_m": checker.tau, "resolution_rad": checker.resolution,
-           "num_surface_points": int(len(pl.cube_surface_points(cube)))}
-    print(f"collision threshold tau = {checker.tau * 1000:.1f} mm (tuned on held-out poses: "
-          f"{tau * 1000:.1f} mm + motion margin)")
+    rep = {
+        **stats,
+        "tau_states_m": tau,
+        "tau_m": checker.tau,
+        "resolution_rad": checker.resolution,
+        "num_surface_points": int(len(pl.cube_surface_points(cube))),
+    }
+    print(
+        f"collision threshold tau = {checker.tau * 1000:.1f} mm (tuned on held-out poses: "
+        f"{tau * 1000:.1f} mm + motion margin)"
+    )
     if not checker.state_valid(home):
         raise SystemExit("the home pose collides with the obstacle according to the self-model")
     tasks = []
@@ -252,35 +355,56 @@ def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
         obj = np.where(clear >= checker.tau, np.asarray(s.objectives), np.inf)
         goal = np.asarray(s.candidates)[int(np.argmin(obj))]
         t_goal = time.perf_counter() - t0
-        plan = pl.plan_rrt(checker, robot.lower, robot.upper, home, goal, args.time_limit, seed=args.seed + i)
+        plan = pl.plan_rrt(
+            checker, robot.lower, robot.upper, home, goal, args.time_limit, seed=args.seed + i
+        )
         found = plan["solved"] and np.isfinite(obj).any()
         traj = plan["path"] if plan["path"] is not None else np.stack([home])
-        ver = pl.verify_trajectory(robot, traj, cube) if found else {"collision_free": False, "min_clearance": None}
-        tasks.append({"target": c.tolist(), "trajectory": np.asarray(traj).tolist(),
-                      "predicted_distance": float(gap(goal, (c, args.radius))),
-                      "true_distance": true_fn(traj[-1], c, args.radius),
-                      "time_s": t_ik + t_goal + plan["time_s"], "plan_time_s": plan["time_s"],
-                      "plan_found": bool(found), "direct": bool(plan["direct"]),
-                      "collision_free": bool(ver["collision_free"]),
-                      "min_true_clearance": ver["min_clearance"], "edges_checked": plan["edges_checked"]})
+        ver = (
+            pl.verify_trajectory(robot, traj, cube)
+            if found
+            else {"collision_free": False, "min_clearance": None}
+        )
+        tasks.append(
+            {
+                "target": c.tolist(),
+                "trajectory": np.asarray(traj).tolist(),
+                "predicted_distance": float(gap(goal, (c, args.radius))),
+                "true_distance": true_fn(traj[-1], c, args.radius),
+                "time_s": t_ik + t_goal + plan["time_s"],
+                "plan_time_s": plan["time_s"],
+                "plan_found": bool(found),
+                "direct": bool(plan["direct"]),
+                "collision_free": bool(ver["collision_free"]),
+                "min_true_clearance": ver["min_clearance"],
+                "edges_checked": plan["edges_checked"],
+            }
+        )
     return tasks, rep
 
 
 def print_table(result: dict) -> None:
     s = result["summary"]
-    rows = [("ours (" + result["sdf_source"] + ")", s["true_distance"]),
-            ("home pose", s["baseline_home"]), ("random joint angles", s["baseline_random"])]
+    rows = [
+        ("ours (" + result["sdf_source"] + ")", s["true_distance"]),
+        ("home pose", s["baseline_home"]),
+        ("random joint angles", s["baseline_random"]),
+    ]
     if "baseline_scratch_head" in result:
         rows.append(("from-scratch EE head", result["baseline_scratch_head"]))
     print(f"\n{result['task']}: {s['num_tasks']} targets, radius {result['radius_m'] * 100:.0f} cm")
     print(f"{'method':<34}{'median (mm)':>12}{'mean (mm)':>11}{'<=5 mm':>8}")
     for name, v in rows:
-        print(f"{name:<34}{1000 * v['median_m']:>12.2f}{1000 * v['mean_m']:>11.2f}{100 * v['touch_rate']:>7.0f}%")
+        print(
+            f"{name:<34}{1000 * v['median_m']:>12.2f}{1000 * v['mean_m']:>11.2f}{100 * v['touch_rate']:>7.0f}%"
+        )
     print(f"time per task {s['time_s_mean']:.3f} s (compile {result['compile_s']:.1f} s apart)")
     if "plans_found" in s:
-        print(f"plans found {s['plans_found']}/{s['num_tasks']}, collision-free when executed "
-              f"{s['collision_free']} ({100 * s['collision_free_rate']:.1f}%), "
-              f"straight edge free {s['direct_edges']}")
+        print(
+            f"plans found {s['plans_found']}/{s['num_tasks']}, collision-free when executed "
+            f"{s['collision_free']} ({100 * s['collision_free_rate']:.1f}%), "
+            f"straight edge free {s['direct_edges']}"
+        )
 
 
 if __name__ == "__main__":

@@ -40,7 +40,11 @@ def sdf(robot):
 
 def test_fast_oracle_matches_mjx_sdf_and_mujoco_fk(robot, sdf):
     q = sample_qpos(robot, 16, seed=1)
-    x = np.random.default_rng(0).uniform([-0.4, -0.4, 0.0], [0.4, 0.4, 0.6], (64, 3)).astype(np.float32)
+    x = (
+        np.random.default_rng(0)
+        .uniform([-0.4, -0.4, 0.0], [0.4, 0.4, 0.6], (64, 3))
+        .astype(np.float32)
+    )
     fast = jax.jit(jax.vmap(sdf, in_axes=(0, None)))
     for qi in q[:4]:  # gt_sdf_numpy: robot.py's MJX-posed exact SDF
         np.testing.assert_allclose(fast(x, qi), gt_sdf_numpy(robot, x, qi), atol=1e-5)
@@ -53,7 +57,7 @@ def _fd_check(f, q, h=1e-6):
     jac = np.asarray(jax.jit(jax.jacrev(f))(q))
     steps = h * np.eye(len(q))
     vals = np.asarray(jax.jit(jax.vmap(f))(jnp.concatenate([q + steps, q - steps])))
-    fd = ((vals[: len(q)] - vals[len(q):]) / (2 * h)).T
+    fd = ((vals[: len(q)] - vals[len(q) :]) / (2 * h)).T
     np.testing.assert_allclose(jac, fd, rtol=TOL_FD, atol=1e-8)
     assert np.all(np.isfinite(jac))
 
@@ -64,7 +68,11 @@ def test_objective_gradients_match_finite_differences(robot):
         ee64 = pl.make_exact_ee_fn(robot)
         q = jnp.asarray([0.3, 0.2, -0.4, 0.5], jnp.float64)
         target = (jnp.asarray([0.25, 0.1, 0.25], jnp.float64), jnp.asarray(0.02, jnp.float64))
-        objs = (pl.metric_objective(sdf64), pl.paper_objective(sdf64, 8), pl.ee_objective(sdf64, ee64))
+        objs = (
+            pl.metric_objective(sdf64),
+            pl.paper_objective(sdf64, 8),
+            pl.ee_objective(sdf64, ee64),
+        )
         _fd_check(lambda q: jnp.stack([o(q, target) for o in objs]), q)
         # Safe math: the end-effector term stays finite with the tip exactly at the centre.
         at_tip = (ee64(q), jnp.asarray(0.0, jnp.float64))
@@ -79,15 +87,26 @@ def test_projection_keeps_joints_in_limits(robot):
 
 @pytest.fixture(scope="module")
 def touch_any(robot, sdf):
-    solve = jax.jit(pl.make_touch_solver(pl.metric_objective(sdf), robot.lower, robot.upper, num_inits=64,
-                                         iters=150, gap_fn=pl.body_gap(sdf), init_qpos=pl.home_qpos(robot)))
+    solve = jax.jit(
+        pl.make_touch_solver(
+            pl.metric_objective(sdf),
+            robot.lower,
+            robot.upper,
+            num_inits=64,
+            iters=150,
+            gap_fn=pl.body_gap(sdf),
+            init_qpos=pl.home_qpos(robot),
+        )
+    )
     centres, _ = pl.sample_targets(robot, 3, seed=5)
     return [(c, solve(jax.random.PRNGKey(i), (c, pl.SPHERE_RADIUS))) for i, c in enumerate(centres)]
 
 
 def test_task1_reaches_sphere_on_exact_sdf(robot, touch_any):
     for c, sol in touch_any:
-        assert np.all(np.asarray(sol.candidates) >= robot.lower) and np.all(np.asarray(sol.candidates) <= robot.upper)
+        assert np.all(np.asarray(sol.candidates) >= robot.lower) and np.all(
+            np.asarray(sol.candidates) <= robot.upper
+        )
         true = mujoco_sphere_distance(robot, np.asarray(sol.qpos), c, pl.SPHERE_RADIUS)
         assert abs(true) < TOL_TOUCH, (c, true)
         assert abs(float(sol.predicted_distance) - true) < 1e-3
@@ -95,8 +114,16 @@ def test_task1_reaches_sphere_on_exact_sdf(robot, touch_any):
 
 def test_task2_touches_with_end_effector(robot, sdf):
     ee = pl.make_exact_ee_fn(robot)
-    solve = jax.jit(pl.make_touch_solver(pl.ee_objective(sdf, ee), robot.lower, robot.upper, num_inits=64,
-                                         iters=150, gap_fn=pl.ee_gap(ee)))
+    solve = jax.jit(
+        pl.make_touch_solver(
+            pl.ee_objective(sdf, ee),
+            robot.lower,
+            robot.upper,
+            num_inits=64,
+            iters=150,
+            gap_fn=pl.ee_gap(ee),
+        )
+    )
     c = pl.sample_targets(robot, 1, seed=8)[0][0]
     sol = solve(jax.random.PRNGKey(0), (c, pl.SPHERE_RADIUS))
     assert abs(pl.true_ee_distance(robot, sol.qpos, c)) < TOL_TOUCH
@@ -106,7 +133,9 @@ def test_task2_touches_with_end_effector(robot, sdf):
 @pytest.fixture(scope="module")
 def checker(sdf):
     cube = pl.Cube()
-    return cube, pl.SdfCollisionChecker(sdf, pl.cube_surface_points(cube), tau=0.015, resolution=0.02)
+    return cube, pl.SdfCollisionChecker(
+        sdf, pl.cube_surface_points(cube), tau=0.015, resolution=0.02
+    )
 
 
 def test_collision_checker_agrees_with_mujoco_on_clear_cases(robot, checker):
@@ -146,17 +175,23 @@ def test_ee_head_trains_and_round_trips(robot, tmp_path):
     back, meta = pl.load_head(tmp_path)
     assert meta["features"] == "test" and meta["in_dim"] == head["w1"].shape[0]
     x = jnp.asarray(q[:4])
-    np.testing.assert_allclose(jax.vmap(pl.head_ee_fn(back, feats))(x), jax.vmap(pl.head_ee_fn(head, feats))(x),
-                               atol=1e-6)
-    assert pl.plot_generalisation(tmp_path / "g.png", q[:2000], q[2000:], {"test": np.full(200, err)}).is_file()
+    np.testing.assert_allclose(
+        jax.vmap(pl.head_ee_fn(back, feats))(x), jax.vmap(pl.head_ee_fn(head, feats))(x), atol=1e-6
+    )
+    assert pl.plot_generalisation(
+        tmp_path / "g.png", q[:2000], q[2000:], {"test": np.full(200, err)}
+    ).is_file()
 
 
-@pytest.mark.parametrize("centre, match", [
-    ([np.nan, 0.0, 0.2], "NaN"),
-    ([3.0, 0.0, 0.3], "unreachable"),
-    ("base", "inside the robot"),
-    ([0.1, 0.2], "shape"),
-])
+@pytest.mark.parametrize(
+    "centre, match",
+    [
+        ([np.nan, 0.0, 0.2], "NaN"),
+        ([3.0, 0.0, 0.3], "unreachable"),
+        ("base", "inside the robot"),
+        ([0.1, 0.2], "shape"),
+    ],
+)
 def test_bad_targets_raise(robot, centre, match):
     if centre == "base":  # the centre of the fixed base's first geom
         centre = forward(robot, np.zeros(robot.num_joints)).geom_xpos[robot.geom_ids[0]].copy()
@@ -171,5 +206,3 @@ def test_good_target_passes(robot):
 
 def test_home_is_clear_of_cube(robot):
     assert pl.mujoco_box_distance(robot, pl.home_qpos(robot), pl.Cube()) > 0.05
-
-

@@ -9,48 +9,38 @@
 `make_fast_gt_sdf(robot)`. Answers are verified in MuJoCo by the functions of `targets`.
 """
 
-from vsm_jax.planning.ee_head import (
-    apply_head as apply_head,
-    ee_dataset as ee_dataset,
-    head_ee_fn as head_ee_fn,
-    head_errors as head_errors,
-    load_head as load_head,
-    plot_generalisation as plot_generalisation,
-    raw_features as raw_features,
-    save_head as save_head,
-    train_head as train_head,
-)
-from vsm_jax.planning.ik import (
-    Solution as Solution,
-    body_gap as body_gap,
-    ee_gap as ee_gap,
-    ee_objective as ee_objective,
-    make_touch_solver as make_touch_solver,
-    metric_objective as metric_objective,
-    paper_objective as paper_objective,
-    project as project,
-)
-from vsm_jax.planning.oracle import (
-    make_chain_fk as make_chain_fk,
-    make_exact_ee_fn as make_exact_ee_fn,
-    make_fast_gt_sdf as make_fast_gt_sdf,
-)
-from vsm_jax.planning.rrt import (
-    SdfCollisionChecker as SdfCollisionChecker,
-    make_clearance_fn as make_clearance_fn,
-    motion_margin as motion_margin,
-    plan_rrt as plan_rrt,
-    tune_tau as tune_tau,
-)
-from vsm_jax.planning.targets import (
-    SPHERE_RADIUS as SPHERE_RADIUS,
-    Cube as Cube,
-    check_target as check_target,
-    cube_surface_points as cube_surface_points,
-    home_qpos as home_qpos,
-    mujoco_box_distance as mujoco_box_distance,
-    sample_targets as sample_targets,
-    true_ee_distance as true_ee_distance,
-    true_sphere_distance as true_sphere_distance,
-    verify_trajectory as verify_trajectory,
-)
+from vsm_jax.planning.ee_head import apply_head as apply_head
+from vsm_jax.planning.ee_head import ee_dataset as ee_dataset
+from vsm_jax.planning.ee_head import head_ee_fn as head_ee_fn
+from vsm_jax.planning.ee_head import head_errors as head_errors
+from vsm_jax.planning.ee_head import load_head as load_head
+from vsm_jax.planning.ee_head import plot_generalisation as plot_generalisation
+from vsm_jax.planning.ee_head import raw_features as raw_features
+from vsm_jax.planning.ee_head import save_head as save_head
+from vsm_jax.planning.ee_head import train_head as train_head
+from vsm_jax.planning.ik import Solution as Solution
+from vsm_jax.planning.ik import body_gap as body_gap
+from vsm_jax.planning.ik import ee_gap as ee_gap
+from vsm_jax.planning.ik import ee_objective as ee_objective
+from vsm_jax.planning.ik import make_touch_solver as make_touch_solver
+from vsm_jax.planning.ik import metric_objective as metric_objective
+from vsm_jax.planning.ik import paper_objective as paper_objective
+from vsm_jax.planning.ik import project as project
+from vsm_jax.planning.oracle import make_chain_fk as make_chain_fk
+from vsm_jax.planning.oracle import make_exact_ee_fn as make_exact_ee_fn
+from vsm_jax.planning.oracle import make_fast_gt_sdf as make_fast_gt_sdf
+from vsm_jax.planning.rrt import SdfCollisionChecker as SdfCollisionChecker
+from vsm_jax.planning.rrt import make_clearance_fn as make_clearance_fn
+from vsm_jax.planning.rrt import motion_margin as motion_margin
+from vsm_jax.planning.rrt import plan_rrt as plan_rrt
+from vsm_jax.planning.rrt import tune_tau as tune_tau
+from vsm_jax.planning.targets import SPHERE_RADIUS as SPHERE_RADIUS
+from vsm_jax.planning.targets import Cube as Cube
+from vsm_jax.planning.targets import check_target as check_target
+from vsm_jax.planning.targets import cube_surface_points as cube_surface_points
+from vsm_jax.planning.targets import home_qpos as home_qpos
+from vsm_jax.planning.targets import mujoco_box_distance as mujoco_box_distance
+from vsm_jax.planning.targets import sample_targets as sample_targets
+from vsm_jax.planning.targets import true_ee_distance as true_ee_distance
+from vsm_jax.planning.targets import true_sphere_distance as true_sphere_distance
+from vsm_jax.planning.targets import verify_trajectory as verify_trajectory

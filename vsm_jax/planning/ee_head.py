@@ -35,8 +35,10 @@ def init_head(key, in_dim: int, hidden: int = 64) -> dict:
         "w2": jax.random.normal(k2, (hidden, 3)) * np.sqrt(1.0 / hidden),
         "b2": jnp.zeros(3),
         # Standardisation of inputs and outputs; set from the training data, frozen.
-        "x_mean": jnp.zeros(in_dim), "x_std": jnp.ones(in_dim),
-        "y_mean": jnp.zeros(3), "y_std": jnp.ones(3),
+        "x_mean": jnp.zeros(in_dim),
+        "x_std": jnp.ones(in_dim),
+        "y_mean": jnp.zeros(3),
+        "y_std": jnp.ones(3),
     }
 
 
@@ -77,7 +79,9 @@ def train_head(
         raise ValueError(f"need qpos (N, J) and ee (N, 3); got {q_train.shape}, {y.shape}")
     feats = jax.jit(jax.vmap(features_fn))(q_train)  # the features are frozen: compute them once
     head = init_head(jax.random.PRNGKey(seed), feats.shape[-1], hidden)
-    head.update(x_mean=feats.mean(0), x_std=feats.std(0) + 1e-6, y_mean=y.mean(0), y_std=y.std(0) + 1e-6)
+    head.update(
+        x_mean=feats.mean(0), x_std=feats.std(0) + 1e-6, y_mean=y.mean(0), y_std=y.std(0) + 1e-6
+    )
     frozen = {k: head[k] for k in ("x_mean", "x_std", "y_mean", "y_std")}
     weights = {k: head[k] for k in ("w1", "b1", "w2", "b2")}
     opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
@@ -100,8 +104,11 @@ def train_head(
 
     weights, losses = run(weights, jax.random.PRNGKey(seed + 1))
     head = {**weights, **frozen}
-    return head, {"train_rmse_m": float(np.sqrt(np.mean(np.asarray(losses[-100:])))),
-                  "steps": steps, "num_train": int(q_train.shape[0])}
+    return head, {
+        "train_rmse_m": float(np.sqrt(np.mean(np.asarray(losses[-100:])))),
+        "steps": steps,
+        "num_train": int(q_train.shape[0]),
+    }
 
 
 def head_errors(head: dict, features_fn, q, ee) -> np.ndarray:
@@ -115,8 +122,13 @@ def save_head(directory, head: dict, meta: dict | None = None) -> Path:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     np.savez(d / HEAD_FILES[0], **{k: np.asarray(v, np.float32) for k, v in head.items()})
-    cfg = {"in_dim": int(head["w1"].shape[0]), "hidden": int(head["w1"].shape[1]),
-           "activation": "tanh", "units": "metres", **(meta or {})}
+    cfg = {
+        "in_dim": int(head["w1"].shape[0]),
+        "hidden": int(head["w1"].shape[1]),
+        "activation": "tanh",
+        "units": "metres",
+        **(meta or {}),
+    }
     (d / HEAD_FILES[1]).write_text(json.dumps(cfg, indent=2))
     return d
 
@@ -136,7 +148,7 @@ def nearest_train_distance(q_train, q_test, chunk: int = 1024) -> np.ndarray:
     q_train, q_test = np.asarray(q_train), np.asarray(q_test)
     out = []
     for i in range(0, len(q_test), chunk):
-        d = np.linalg.norm(q_test[i:i + chunk, None] - q_train[None], axis=-1)
+        d = np.linalg.norm(q_test[i : i + chunk, None] - q_train[None], axis=-1)
         out.append(d.min(1))
     return np.concatenate(out)
 

@@ -9,7 +9,8 @@ exact `make_gt_sdf(robot)`; `ee_fn(q) -> f32[3]` an end-effector predictor.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -42,10 +42,21 @@ def make_chain_fk(robot: Robot):
         if jnts:
             j = jnts[0]
             a = int(m.jnt_qposadr[j])
-            joint = (tuple(m.jnt_axis[j]), m.jnt_pos[j].astype(np.float32), adr_to_index.get(a),
-                     float(m.qpos0[a]))
-        bodies.append((b, int(m.body_parentid[b]), m.body_pos[b].astype(np.float32),
-                       _quat_mat(m.body_quat[b]).astype(np.float32), joint))
+            joint = (
+                tuple(m.jnt_axis[j]),
+                m.jnt_pos[j].astype(np.float32),
+                adr_to_index.get(a),
+                float(m.qpos0[a]),
+            )
+        bodies.append(
+            (
+                b,
+                int(m.body_parentid[b]),
+                m.body_pos[b].astype(np.float32),
+                _quat_mat(m.body_quat[b]).astype(np.float32),
+                joint,
+            )
+        )
     g = robot.geom_ids
     g_body = m.geom_bodyid[g]
     g_pos = jnp.asarray(m.geom_pos[g], jnp.float32)

@@ -42,8 +42,9 @@ class SdfCollisionChecker:
     """Collision checks against one obstacle through an SDF: state and whole-edge queries,
     each edge in ceil(states / chunk) jitted calls over (chunk, J) states."""
 
-    def __init__(self, sdf_fn, obstacle_points, tau: float, resolution: float = 0.01,
-                 chunk: int = 32):
+    def __init__(
+        self, sdf_fn, obstacle_points, tau: float, resolution: float = 0.01, chunk: int = 32
+    ):
         self.tau = float(tau)
         self.resolution = float(resolution)
         self.chunk = int(chunk)
@@ -55,7 +56,7 @@ class SdfCollisionChecker:
         q = np.asarray(q, np.float32).reshape(-1, np.shape(q)[-1])
         out = []
         for i in range(0, len(q), self.chunk):
-            block = q[i:i + self.chunk]
+            block = q[i : i + self.chunk]
             pad = np.concatenate([block, np.repeat(block[-1:], self.chunk - len(block), 0)])
             out.append(np.asarray(self._clear(pad))[: len(block)])
         return np.concatenate(out)
@@ -67,7 +68,7 @@ class SdfCollisionChecker:
         self.edges_checked += 1
         states = interpolate_edge(q1, q2, self.resolution)
         for i in range(0, len(states), self.chunk):  # stop at the first chunk that collides
-            if np.any(self.clearance(states[i:i + self.chunk]) < self.tau):
+            if np.any(self.clearance(states[i : i + self.chunk]) < self.tau):
                 return False
         return True
 
@@ -75,8 +76,15 @@ class SdfCollisionChecker:
         jax.block_until_ready(self._clear(jnp.zeros((self.chunk, num_joints))))
 
 
-def tune_tau(robot: Robot, cube: Cube, clearance_batch, n: int = 2000, seed: int = 1000,
-             near: float = 0.15, margin: float = 0.002) -> tuple[float, dict]:
+def tune_tau(
+    robot: Robot,
+    cube: Cube,
+    clearance_batch,
+    n: int = 2000,
+    seed: int = 1000,
+    near: float = 0.15,
+    margin: float = 0.002,
+) -> tuple[float, dict]:
     """Picks tau on held-out poses against MuJoCo's exact distance to the cube: the smallest
     threshold that flags every truly colliding pose (plus `margin`). Poses are drawn at random
     and kept when they come within `near` of the cube, where the decision matters.
@@ -148,8 +156,13 @@ def plan_rrt(
     t0 = time.perf_counter()
     edges0 = checker.edges_checked
     if checker.motion_valid(start, goal):
-        return {"path": np.stack([start, goal]).astype(np.float32), "solved": True, "direct": True,
-                "time_s": time.perf_counter() - t0, "edges_checked": 1}
+        return {
+            "path": np.stack([start, goal]).astype(np.float32),
+            "solved": True,
+            "direct": True,
+            "time_s": time.perf_counter() - t0,
+            "edges_checked": 1,
+        }
     J = len(lower)
     space = ob.RealVectorStateSpace(J)
     bounds = ob.RealVectorBounds(J)
@@ -196,7 +209,12 @@ def plan_rrt(
         if solved and simplify:
             og.PathSimplifier(si).simplify(p, 0.25 * time_limit)
         path = np.stack([to_np(st) for st in p.getStates()])
-    out = {"path": path, "solved": solved, "direct": False, "time_s": time.perf_counter() - t0,
-           "edges_checked": checker.edges_checked - edges0}
+    out = {
+        "path": path,
+        "solved": solved,
+        "direct": False,
+        "time_s": time.perf_counter() - t0,
+        "edges_checked": checker.edges_checked - edges0,
+    }
     del planner, pdef, si, validity, motion  # free OMPL objects before the next plan
     return out

@@ -39,8 +39,11 @@ class Cube:
     half_size: float = CUBE_HALF_SIZE
 
     def to_json(self) -> dict:
-        return {"type": "box", "center": [float(c) for c in self.center],
-                "half_size": float(self.half_size)}
+        return {
+            "type": "box",
+            "center": [float(c) for c in self.center],
+            "half_size": float(self.half_size),
+        }
 
 
 def home_qpos(robot: Robot) -> np.ndarray:
@@ -76,14 +79,19 @@ def _reach(robot: Robot) -> tuple[np.ndarray, float, np.ndarray]:
     if id(robot) not in _REACH_CACHE:
         q = sample_qpos(robot, 4096, seed=12345)
         d = forward(robot, np.zeros(robot.num_joints))
-        pivot = d.xpos[robot.model.jnt_bodyid[
-            mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, robot.joint_names[1])]].copy()
+        pivot = d.xpos[
+            robot.model.jnt_bodyid[
+                mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, robot.joint_names[1])
+            ]
+        ].copy()
         reach = float(np.max(np.linalg.norm(ee_position(robot, q) - pivot, axis=-1)))
         _REACH_CACHE[id(robot)] = (pivot, reach + 0.04, q[:128])  # 4 cm for the gripper's corners
     return _REACH_CACHE[id(robot)]
 
 
-def check_target(robot: Robot, center, radius: float = SPHERE_RADIUS, name: str = "target") -> np.ndarray:
+def check_target(
+    robot: Robot, center, radius: float = SPHERE_RADIUS, name: str = "target"
+) -> np.ndarray:
     """Validates a sphere centre (3,) metres; returns it as float32 or raises ValueError for
     NaN, a sphere out of the arm's reach, or one inside the robot's fixed body."""
     c = np.asarray(center, dtype=np.float64)
@@ -96,14 +104,18 @@ def check_target(robot: Robot, center, radius: float = SPHERE_RADIUS, name: str 
     pivot, reach, poses = _reach(robot)
     gap = float(np.linalg.norm(c - pivot)) - radius - reach
     if gap > 0:
-        raise ValueError(f"{name} {c.round(3).tolist()} is unreachable: {gap:.3f} m beyond the arm's "
-                         f"reach ({reach:.3f} m from the shoulder at {pivot.round(3).tolist()})")
+        raise ValueError(
+            f"{name} {c.round(3).tolist()} is unreachable: {gap:.3f} m beyond the arm's "
+            f"reach ({reach:.3f} m from the shoulder at {pivot.round(3).tolist()})"
+        )
     # Inside the robot: the sphere's centre is inside the body whatever the pose (the base
     # and the shoulder, which no joint moves out of the way).
     sd = np.array([gt_sdf_numpy(robot, c[None].astype(np.float32), q)[0] for q in poses[:32]])
     if np.max(sd) < 0:
-        raise ValueError(f"{name} {c.round(3).tolist()} is inside the robot's fixed body "
-                         f"(signed distance {np.max(sd):.3f} m in every pose)")
+        raise ValueError(
+            f"{name} {c.round(3).tolist()} is inside the robot's fixed body "
+            f"(signed distance {np.max(sd):.3f} m in every pose)"
+        )
     return c.astype(np.float32)
 
 
@@ -135,8 +147,9 @@ def sample_targets(
             continue
         if mujoco_sphere_distance(robot, q, c, radius) < -1e-3:
             continue
-        if cube is not None and (box_sphere_gap(cube, c, radius) < 0.02
-                                 or mujoco_box_distance(robot, q, cube) < 0.02):
+        if cube is not None and (
+            box_sphere_gap(cube, c, radius) < 0.02 or mujoco_box_distance(robot, q, cube) < 0.02
+        ):
             continue
         out_c.append(c.astype(np.float32))
         out_q.append(q)
@@ -161,8 +174,14 @@ def add_probe_box(robot: Robot, cube: Cube) -> tuple[mujoco.MjModel, int]:
     if key not in _BOX_CACHE:
         spec = mujoco.MjSpec.from_file(robot.path)
         body = spec.worldbody.add_body(name="_obstacle", pos=list(cube.center))
-        body.add_geom(name="_obstacle_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
-                      size=[cube.half_size] * 3, contype=0, conaffinity=0, rgba=[0.2, 0.5, 0.9, 0.4])
+        body.add_geom(
+            name="_obstacle_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[cube.half_size] * 3,
+            contype=0,
+            conaffinity=0,
+            rgba=[0.2, 0.5, 0.9, 0.4],
+        )
         m = spec.compile()
         _BOX_CACHE[key] = (m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "_obstacle_geom"))
     return _BOX_CACHE[key]
@@ -176,7 +195,9 @@ def mujoco_box_distance(robot: Robot, q, cube: Cube, data: mujoco.MjData | None 
     d.qpos[:] = full_qpos(robot, q)
     mujoco.mj_kinematics(m, d)
     fromto = np.zeros(6)
-    return float(min(mujoco.mj_geomDistance(m, d, int(g), box, 10.0, fromto) for g in robot.geom_ids))
+    return float(
+        min(mujoco.mj_geomDistance(m, d, int(g), box, 10.0, fromto) for g in robot.geom_ids)
+    )
 
 
 def densify(path, max_step: float = np.deg2rad(0.5)) -> np.ndarray:
@@ -198,8 +219,11 @@ def verify_trajectory(robot: Robot, path, cube: Cube, max_step: float = np.deg2r
     d = mujoco.MjData(m)
     dense = densify(path, max_step)
     dist = np.array([mujoco_box_distance(robot, q, cube, d) for q in dense])
-    return {"min_clearance": float(dist.min()), "collision_free": bool(dist.min() > 0.0),
-            "num_states": int(len(dense))}
+    return {
+        "min_clearance": float(dist.min()),
+        "collision_free": bool(dist.min() > 0.0),
+        "num_states": int(len(dense)),
+    }
 
 
 def true_sphere_distance(robot: Robot, q, center, radius: float = SPHERE_RADIUS) -> float:
