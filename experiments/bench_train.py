@@ -30,7 +30,7 @@ def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
         off_points=rng.uniform(-0.4, 0.4, (n_poses, M, 3)).astype(np.float32) + np.float32([0, 0, 0.42]),
         off_sdf=rng.uniform(-0.01, 0.2, (n_poses, M)).astype(np.float32),
         scene_box=PAPER_SCENE_BOX,
-        split_indices=lambda name: np.arange(n_poses),
+        split={"train": np.arange(n_poses)}, index=np.arange(n_poses), path="<fake>",
     )
 
 

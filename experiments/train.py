@@ -64,6 +64,7 @@ def parse_args(argv=None):
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
     p.add_argument("--poses", type=int, help="poses to collect when --data is not given")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-minutes", type=float, help="stop training (with a checkpoint) after this long")
     p.add_argument("--eval-poses", type=int, default=8, help="test poses for the final report")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -93,7 +94,7 @@ def ensure_data(args) -> Path:
         c["poses"] = args.poses
     out = Path("runs") / f"data-{args.preset}"
     print(f"no --data given: collecting {c['poses']} poses at {c['width']}x{c['height']} into {out}")
-    D.collect(out, num_poses=c["poses"], width=c["width"], height=c["height"], points=c["points"],
+    D.collect(out, poses=c["poses"], width=c["width"], height=c["height"], points=c["points"],
               off_points=c["off_points"], seed=args.seed)
     return out
 
@@ -111,11 +112,12 @@ def main(argv=None) -> dict:
     dataset = D.load_dataset(data_dir)
     out = Path(args.out or Path("runs") / args.preset)
     model_cfg = dataclasses.replace(model_cfg, num_joints=dataset.qpos.shape[1])
-    print(f"training {args.preset} ({loss_cfg.kind} loss) on {data_dir}: {len(dataset.split_indices('train'))} "
+    print(f"training {args.preset} ({loss_cfg.kind} loss) on {data_dir}: {len(dataset.split['train'])} "
           f"train poses, {train_cfg.steps} steps -> {out}")
     t1 = time.perf_counter()
     params, history = T.train(dataset, out, train_cfg, model_cfg, loss_cfg, resume=args.resume,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress,
+                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)
     t2 = time.perf_counter()
     robot = R.load_robot(dataset.meta.get("robot") or "widowx200")
     report = travelling_report(params, robot, dataset, split="test", max_poses=args.eval_poses, seed=args.seed)

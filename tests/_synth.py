@@ -22,12 +22,10 @@ class SynthDataset:
     off_sdf: np.ndarray | None
     split: dict
     joint_names: tuple
+    index: np.ndarray
     scene_box: tuple = PAPER_SCENE_BOX
     path: Path = Path("<synthetic>")
     meta: dict = dataclasses.field(default_factory=lambda: {"robot": "widowx200"})
-
-    def split_indices(self, name):
-        return np.asarray(self.split[name], np.int64)
 
 
 def make_synth(robot, n_poses=6, n_points=512, n_off=512, seed=0) -> SynthDataset:
@@ -50,4 +48,4 @@ def make_synth(robot, n_poses=6, n_points=512, n_off=512, seed=0) -> SynthDatase
     n = n_poses
     split = {"train": list(range(n - 2)), "val": [n - 2], "test": [n - 1]}
     return SynthDataset(q, np.stack(pts), np.stack(nrm).astype(np.float32), np.stack(offp),
-                        np.stack(offd).astype(np.float32), split, robot.joint_names)
+                        np.stack(offd).astype(np.float32), split, robot.joint_names, np.arange(n))

@@ -34,7 +34,9 @@ def travelling_probe_points(robot: R.Robot, q, n: int = 2000, seed: int = 0):
 def travelling_report(params, robot: R.Robot, dataset, split: str = "test", max_poses: int = 8,
                       seed: int = 0, n_points: int = 2000) -> dict:
     """Medians in mm over up to `max_poses` poses of `split`."""
-    idx = np.asarray(dataset.split_indices(split))[:max_poses]
+    from vsm_jax.train import split_rows
+
+    idx = split_rows(dataset, split)[:max_poses]
     if len(idx) == 0:
         raise ValueError(f"split {split!r} of {dataset.path} is empty")
     f = jax.jit(jax.vmap(query_sdf, in_axes=(None, 0, None)))

@@ -85,9 +85,20 @@ def _replicate(x, mesh):
     return jax.make_array_from_callback(x.shape, NamedSharding(mesh, P()), lambda idx: x[idx])
 
 
+def split_rows(dataset, split: str) -> np.ndarray:
+    """Row numbers (into the dataset's arrays) of the poses of a split (split lists pose ids)."""
+    if split not in dataset.split:
+        raise ValueError(f"split {split!r} not in {sorted(dataset.split)} of {dataset.path}")
+    ids = np.asarray(dataset.split[split], np.int64)
+    rows = np.searchsorted(dataset.index, ids)
+    if len(ids) and (rows.max() >= len(dataset.index) or np.any(dataset.index[rows] != ids)):
+        raise ValueError(f"split {split!r} of {dataset.path} names poses not in the loaded data")
+    return rows
+
+
 def device_data(dataset, mesh, split: str = "train") -> dict:
     """Puts the arrays training needs on the devices (replicated) with the split's indices."""
-    idx = np.asarray(dataset.split_indices(split), np.int32)
+    idx = split_rows(dataset, split).astype(np.int32)
     if len(idx) == 0:
         raise ValueError(f"dataset split {split!r} is empty")
     out = {
@@ -203,12 +214,14 @@ def train(
     log=print,
     init_from: dict | None = None,
     callback=None,
+    max_seconds: float | None = None,
 ) -> tuple[dict, list[dict]]:
     """Trains a self-model on `dataset`; returns (params, history). Checkpoints go to
     out_dir every `ckpt_every` steps and at the end; `resume` continues the latest one.
     `init_from` starts from existing params (fine-tuning; the architecture is read from
     them); `callback(step, params, record)` runs on the host after every scanned call and
-    may return True to stop early (e.g. converged)."""
+    may return True to stop early (e.g. converged); `max_seconds` stops (and checkpoints)
+    once training has run that long."""
     from tqdm.auto import tqdm
 
     out = Path(out_dir)
@@ -257,7 +270,7 @@ def train(
     ckpt.atomic_write_json(out / "config.json", config)
 
     data = device_data(dataset, mesh, "train")
-    has_val = len(dataset.split_indices("val")) > 0
+    has_val = "val" in dataset.split and len(dataset.split["val"]) > 0
     val_data = device_data(dataset, mesh, "val") if has_val else None
     step_fn = make_train_step(cfg, loss_cfg, optimizer, mesh)
     eval_fn = make_eval_loss(cfg, loss_cfg)
@@ -286,6 +299,7 @@ def train(
             obs=f"{m['observed']:.2g}", pts_s=f"{rate:.3g}", refresh=False,
         )
         stop = bool(callback(step, state.params, rec)) if callback is not None else False
+        stop = stop or (max_seconds is not None and now - t0 > max_seconds)
         if stop or step % cfg.ckpt_every < cfg.steps_per_call or step >= cfg.steps:
             ckpt.save_state(out, step, _as_dict(state))
             ckpt.atomic_write_json(out / "history.json", history)
