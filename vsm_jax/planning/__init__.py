@@ -30,6 +30,7 @@ from vsm_jax.planning.oracle import make_chain_fk as make_chain_fk
 from vsm_jax.planning.oracle import make_exact_ee_fn as make_exact_ee_fn
 from vsm_jax.planning.oracle import make_fast_gt_sdf as make_fast_gt_sdf
 from vsm_jax.planning.rrt import SdfCollisionChecker as SdfCollisionChecker
+from vsm_jax.planning.rrt import interpolate_edge as interpolate_edge
 from vsm_jax.planning.rrt import make_clearance_fn as make_clearance_fn
 from vsm_jax.planning.rrt import motion_margin as motion_margin
 from vsm_jax.planning.rrt import plan_rrt as plan_rrt
