@@ -24,14 +24,23 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--checkpoint", help="trained model (default: untrained init_params)")
     ap.add_argument("--grids", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--sdf-source", choices=("model", "gt"), default="model")
-    ap.add_argument("--dense", action="store_true", help="evaluate every grid point (no narrow band)")
-    ap.add_argument("--chunk", type=int, default=None, help="points per field call (default: 2^16 CPU, 2^18 GPU)")
+    ap.add_argument(
+        "--dense", action="store_true", help="evaluate every grid point (no narrow band)"
+    )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        help="points per field call (default: 2^16 CPU, 2^18 GPU)",
+    )
     ap.add_argument("--out", default="bench")
     args = ap.parse_args(argv)
 
@@ -89,11 +98,33 @@ def main(argv=None) -> None:
             "faces": int(len(m.faces)),
         }
         rows.append(row)
-        print(f"{res}^3 ({row['points'] / 1e6:.1f}M points): first call {first:.2f} s, steady "
-              f"{row['steady_s_mean']:.3f} s (min {row['steady_s_min']:.3f}); stages "
-              + ", ".join(f"{k} {v:.3f}" for k, v in row["stage_s"].items()), flush=True)
-    write_json("eval", {"source": source, "bf16": args.bf16, "narrow_band": not args.dense, "chunk": chunk,
-                        "repeats": args.repeats, "results": rows}, args.out)
+        print(
+            f"{res}^3 ({row['points'] / 1e6:.1f}M points): first call {first:.2f} s, steady "
+            f"{row['steady_s_mean']:.3f} s (min {row['steady_s_min']:.3f}); stages "
+            + ", ".join(f"{k} {v:.3f}" for k, v in row["stage_s"].items()),
+            flush=True,
+        )
+    # One JSON per variant, so a gt / bf16 / dense run does not overwrite the default one.
+    tag = "".join(
+        [
+            "-gt" if args.sdf_source == "gt" else "",
+            "-bf16" if args.bf16 else "",
+            "-dense" if args.dense else "",
+            "-trained" if args.checkpoint else "",
+        ]
+    )
+    write_json(
+        "eval" + tag,
+        {
+            "source": source,
+            "bf16": args.bf16,
+            "narrow_band": not args.dense,
+            "chunk": chunk,
+            "repeats": args.repeats,
+            "results": rows,
+        },
+        args.out,
+    )
 
 
 if __name__ == "__main__":

@@ -116,7 +116,9 @@ def make_grid(scene_box=PAPER_SCENE_BOX, resolution: int = 256) -> Grid:
     cubic box); the other sides get the same spacing, so voxels are cubes."""
     lo, hi = np.asarray(scene_box[0], np.float64), np.asarray(scene_box[1], np.float64)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-        raise ValueError(f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}")
+        raise ValueError(
+            f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}"
+        )
     if not isinstance(resolution, int | np.integer) or resolution < 8:
         raise ValueError(f"resolution must be an integer >= 8; got {resolution!r}")
     h = float(np.max(hi - lo) / (resolution - 1))
@@ -178,7 +180,9 @@ def evaluate_grid(
     half_diag = 0.5 * np.sqrt(3.0) * B * h
     active = np.abs(coarse) <= band * half_diag
     if not active.any():
-        return np.broadcast_to(coarse[0, 0, 0], grid.shape).astype(np.float32).copy(), np.zeros(grid.shape, bool)
+        return np.broadcast_to(coarse[0, 0, 0], grid.shape).astype(np.float32).copy(), np.zeros(
+            grid.shape, bool
+        )
     # Cells of block b need grid points B*b .. B*(b+1): those of point-block b and the first
     # row of point-block b+1, so evaluate the point-blocks of active blocks and of their
     # positive neighbours.
@@ -192,7 +196,11 @@ def evaluate_grid(
     per_chunk = chunk // per
     pad = (-len(blocks)) % per_chunk
     blocks_p = np.concatenate([blocks, np.repeat(blocks[:1], pad, 0)]) * B
-    off = np.stack(np.meshgrid(*[np.arange(B)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+    off = (
+        np.stack(np.meshgrid(*[np.arange(B)] * 3, indexing="ij"), -1)
+        .reshape(-1, 3)
+        .astype(np.int32)
+    )
     off, org, sp = jnp.asarray(off), jnp.asarray(origin), jnp.float32(h)
     blocks_d = jnp.asarray(blocks_p)
     outs = [
@@ -229,10 +237,14 @@ class Mesh:
     @property
     def area(self) -> float:
         t = self.vertices[self.faces]
-        return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+        return float(
+            0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()
+        )
 
 
-def marching_cubes(volume: np.ndarray, grid: Grid, mask: np.ndarray | None = None, level: float = 0.0) -> Mesh:
+def marching_cubes(
+    volume: np.ndarray, grid: Grid, mask: np.ndarray | None = None, level: float = 0.0
+) -> Mesh:
     """Zero level set of a volume (negative inside) as a mesh in metres. Only the bounding
     sub-volume of `mask` is marched (marching cubes costs time per cell, not per face)."""
     from skimage import measure
@@ -328,7 +340,9 @@ def sample_mesh(mesh: Mesh, n: int, seed: int | np.random.Generator = 0) -> np.n
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     tf = t[f]
-    return (tf[:, 0] + u[:, None] * (tf[:, 1] - tf[:, 0]) + v[:, None] * (tf[:, 2] - tf[:, 0])).astype(np.float32)
+    return (
+        tf[:, 0] + u[:, None] * (tf[:, 1] - tf[:, 0]) + v[:, None] * (tf[:, 2] - tf[:, 0])
+    ).astype(np.float32)
 
 
 def export_mesh(mesh: Mesh, path: str | Path) -> Path:

@@ -44,7 +44,11 @@ def _tree(p) -> cKDTree:
 
 
 def _result(acc, comp) -> dict:
-    return {"chamfer": float(0.5 * (acc + comp)), "accuracy": float(acc), "completeness": float(comp)}
+    return {
+        "chamfer": float(0.5 * (acc + comp)),
+        "accuracy": float(acc),
+        "completeness": float(comp),
+    }
 
 
 _NAN = {"chamfer": float("nan"), "accuracy": float("nan"), "completeness": float("nan")}
@@ -60,7 +64,9 @@ def chamfer_l1(pred, gt) -> dict:
     return _result(acc, comp)
 
 
-def travelling_chamfer(pred, gt, gt_body, bodies, gt_tree: cKDTree | None = None) -> tuple[dict, dict]:
+def travelling_chamfer(
+    pred, gt, gt_body, bodies, gt_tree: cKDTree | None = None
+) -> tuple[dict, dict]:
     """(whole-body, travelling-links) Chamfer-L1. For the travelling links each predicted
     point is assigned to the link of its nearest ground-truth point, and only points of
     `bodies` count on both sides. One query pred→gt serves both (a point assigned to a
@@ -80,7 +86,11 @@ def travelling_chamfer(pred, gt, gt_body, bodies, gt_tree: cKDTree | None = None
         # Nothing predicted near the travelling links: accuracy is undefined; completeness
         # to the whole prediction (a lower bound) stands for the Chamfer, not NaN.
         comp = pred_tree.query(gt[g_sel], workers=-1)[0].mean()
-        return whole, {"chamfer": float(comp), "accuracy": float("nan"), "completeness": float(comp)}
+        return whole, {
+            "chamfer": float(comp),
+            "accuracy": float("nan"),
+            "completeness": float(comp),
+        }
     comp = _tree(pred[p_sel]).query(gt[g_sel], workers=-1)[0].mean()
     return whole, _result(d_pg[p_sel].mean(), comp)
 
@@ -98,7 +108,9 @@ def sample_gt_surface(robot, q, n: int = N_SAMPLES, seed: int = 0, floor_z: floa
     return pts[:n], body[:n]
 
 
-def mesh_samples(mesh, n: int = N_SAMPLES, seed: int = 0, floor_z: float | None = FLOOR_Z) -> np.ndarray:
+def mesh_samples(
+    mesh, n: int = N_SAMPLES, seed: int = 0, floor_z: float | None = FLOOR_Z
+) -> np.ndarray:
     """n points on a mesh above the floor (uniform by area)."""
     rng = np.random.default_rng(seed)
     out, have = [], 0
@@ -120,7 +132,9 @@ def travelling_bodies(robot) -> np.ndarray:
     return np.unique(robot.geom_body[robot.travelling])
 
 
-def off_surface_points(robot, q, surf, surf_body, n: int, seed: int = 0, lo: float = 0.01, hi: float = 0.10):
+def off_surface_points(
+    robot, q, surf, surf_body, n: int, seed: int = 0, lo: float = 0.01, hi: float = 0.10
+):
     """Points whose exact distance to the posed robot is in [lo, hi] metres (outside: inside,
     the union-of-primitives SDF is only a bound), each with the link of its nearest surface
     sample. Surface samples plus random offsets of length U(lo, 1.2·hi) in random directions;
@@ -145,7 +159,9 @@ def off_surface_points(robot, q, surf, surf_body, n: int, seed: int = 0, lo: flo
     return np.concatenate(pts)[:n], np.concatenate(dist)[:n], np.concatenate(body)[:n]
 
 
-def per_link_sdf(field_fn, robot, q, q_wrong, n_surface: int = 20_000, n_off: int = 20_000, seed: int = 0) -> dict:
+def per_link_sdf(
+    field_fn, robot, q, q_wrong, n_surface: int = 20_000, n_off: int = 20_000, seed: int = 0
+) -> dict:
     """Per link: median |SDF| at true surface points and median |error| against the exact SDF
     at points 1–10 cm away, for the model at the true pose and (control) at a wrong pose.
     `field_fn(q) -> mesh.Field`. A field that ignores the pose or is flat near zero scores
@@ -162,15 +178,22 @@ def per_link_sdf(field_fn, robot, q, q_wrong, n_surface: int = 20_000, n_off: in
     def summary(sel_s, sel_o):
         return {
             "surface_abs_sdf": float(np.median(s_r[sel_s])) if sel_s.any() else float("nan"),
-            "surface_abs_sdf_wrong_pose": float(np.median(s_w[sel_s])) if sel_s.any() else float("nan"),
+            "surface_abs_sdf_wrong_pose": float(np.median(s_w[sel_s]))
+            if sel_s.any()
+            else float("nan"),
             "off_surface_abs_err": float(np.median(e_r[sel_o])) if sel_o.any() else float("nan"),
-            "off_surface_abs_err_wrong_pose": float(np.median(e_w[sel_o])) if sel_o.any() else float("nan"),
+            "off_surface_abs_err_wrong_pose": float(np.median(e_w[sel_o]))
+            if sel_o.any()
+            else float("nan"),
             "n_surface": int(sel_s.sum()),
             "n_off_surface": int(sel_o.sum()),
         }
 
     for b in np.unique(sb):
-        out["links"][robot.body_name(b)] = {"travelling": int(b) in trav, **summary(sb == b, ob == b)}
+        out["links"][robot.body_name(b)] = {
+            "travelling": int(b) in trav,
+            **summary(sb == b, ob == b),
+        }
     tb = np.array(sorted(trav))
     out["travelling"] = summary(np.isin(sb, tb), np.isin(ob, tb))
     out["all"] = summary(np.ones(len(sb), bool), np.ones(len(ob), bool))
@@ -185,11 +208,15 @@ def nearest_pose(train_qpos, q) -> int:
     train_qpos = np.asarray(train_qpos)
     q = np.asarray(q)
     if train_qpos.ndim != 2 or q.shape != train_qpos.shape[1:]:
-        raise ValueError(f"train_qpos (N, J) and q (J,) expected; got {train_qpos.shape}, {q.shape}")
+        raise ValueError(
+            f"train_qpos (N, J) and q (J,) expected; got {train_qpos.shape}, {q.shape}"
+        )
     return int(np.argmin(np.sum((train_qpos - q) ** 2, axis=1)))
 
 
-def baseline_indices(train_idx, train_qpos, test_qpos, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def baseline_indices(
+    train_idx, train_qpos, test_qpos, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """For each test pose: the dataset index of its nearest training pose and of a random one."""
     train_idx = np.asarray(train_idx)
     train_qpos = np.asarray(train_qpos)
@@ -212,7 +239,9 @@ def split_indices(dataset, name: str) -> np.ndarray:
         meta = getattr(dataset, "meta", None) or {}
         split = meta.get("split") if isinstance(meta, dict) else None
     if not isinstance(split, dict) or name not in split:
-        raise ValueError(f"dataset has no {name!r} split (dataset.split or meta['split'] with train/val/test ids)")
+        raise ValueError(
+            f"dataset has no {name!r} split (dataset.split or meta['split'] with train/val/test ids)"
+        )
     ids = np.asarray(split[name], np.int64)
     index = getattr(dataset, "index", None)
     if index is None:
@@ -285,9 +314,17 @@ def evaluate_field(
     for k, i in enumerate(test):
         q = qpos[i]
         tm: dict = {}
-        m = mesh_mod.extract_mesh(field_fn(q), scene_box, resolution, min_component=min_component, timings=tm)
-        row: dict = {"index": int(i), "qpos": q.tolist(), "nn_index": int(nn[k]), "random_index": int(rnd[k]),
-                     "mesh_faces": int(len(m.faces)), "mesh_seconds": tm["total"]}
+        m = mesh_mod.extract_mesh(
+            field_fn(q), scene_box, resolution, min_component=min_component, timings=tm
+        )
+        row: dict = {
+            "index": int(i),
+            "qpos": q.tolist(),
+            "nn_index": int(nn[k]),
+            "random_index": int(rnd[k]),
+            "mesh_faces": int(len(m.faces)),
+            "mesh_seconds": tm["total"],
+        }
         gt, gb = sample_gt_surface(robot, q, n_samples, seed=seed + int(i), floor_z=floor_z)
         gt_tree = _tree(gt)
         cloud = _cloud(dataset, i)
@@ -302,7 +339,9 @@ def evaluate_field(
                     continue
                 pred = mesh_samples(m, n_samples, seed=seed + int(i), floor_z=floor_z)
             else:
-                pred = sample_gt_surface(robot, qpos[j], n_samples, seed=seed + int(j) + 1, floor_z=floor_z)[0]
+                pred = sample_gt_surface(
+                    robot, qpos[j], n_samples, seed=seed + int(j) + 1, floor_z=floor_z
+                )[0]
             whole, travel = travelling_chamfer(pred, gt, gb, trav, gt_tree)
             row[name] = {"exact": whole, "travelling": travel}
             if cloud is not None:
@@ -316,13 +355,23 @@ def evaluate_field(
         rows.append(row)
         if log:
             o = row["ours"]["exact"]
-            log(f"pose {k + 1}/{len(test)} (#{i}): chamfer ours "
+            log(
+                f"pose {k + 1}/{len(test)} (#{i}): chamfer ours "
                 f"{o['chamfer'] * 1e3 if o else float('nan'):.2f} mm, nearest "
                 f"{row['nearest']['exact']['chamfer'] * 1e3:.2f} mm, random "
-                f"{row['random']['exact']['chamfer'] * 1e3:.2f} mm ({tm['total']:.2f} s mesh)")
-    return {"resolution": resolution, "n_samples": n_samples, "floor_z": floor_z, "min_component": min_component,
-            "scene_box": [list(map(float, b)) for b in scene_box], "test_indices": test.tolist(),
-            "summary": summarize(rows, link_rows), "per_pose": rows, "per_link_per_pose": link_rows}
+                f"{row['random']['exact']['chamfer'] * 1e3:.2f} mm ({tm['total']:.2f} s mesh)"
+            )
+    return {
+        "resolution": resolution,
+        "n_samples": n_samples,
+        "floor_z": floor_z,
+        "min_component": min_component,
+        "scene_box": [list(map(float, b)) for b in scene_box],
+        "test_indices": test.tolist(),
+        "summary": summarize(rows, link_rows),
+        "per_pose": rows,
+        "per_link_per_pose": link_rows,
+    }
 
 
 def summarize(rows: list, link_rows: list) -> dict:
@@ -347,7 +396,9 @@ def summarize(rows: list, link_rows: list) -> dict:
 
 def evaluate_checkpoint(params, dataset, robot, matmul_dtype: str = "float32", **kw) -> dict:
     """`evaluate_field` for a self-model's params (what `load_checkpoint` returns)."""
-    return evaluate_field(lambda q: mesh_mod.model_field(params, q, matmul_dtype), dataset, robot, **kw)
+    return evaluate_field(
+        lambda q: mesh_mod.model_field(params, q, matmul_dtype), dataset, robot, **kw
+    )
 
 
 def evaluate_gt(dataset, robot, **kw) -> dict:
@@ -363,5 +414,9 @@ def synthetic_dataset(robot, n_train: int = 9000, n_test: int = 50, seed: int = 
     from vsm_jax.robot import sample_qpos
 
     q = sample_qpos(robot, n_train + n_test, seed)
-    split = {"train": list(range(n_train)), "val": [], "test": list(range(n_train, n_train + n_test))}
+    split = {
+        "train": list(range(n_train)),
+        "val": [],
+        "test": list(range(n_train, n_train + n_test)),
+    }
     return SimpleNamespace(qpos=q, points=None, meta={"split": split}, split=split)

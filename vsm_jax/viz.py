@@ -23,7 +23,9 @@ def _as_vf(mesh):
     return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
 
 
-def render_meshes(meshes, rgbas=None, view: dict | None = None, size=(480, 480), floor: bool = True) -> np.ndarray:
+def render_meshes(
+    meshes, rgbas=None, view: dict | None = None, size=(480, 480), floor: bool = True
+) -> np.ndarray:
     """Renders meshes (metres, base frame) together into one RGB image."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
@@ -34,20 +36,37 @@ def render_meshes(meshes, rgbas=None, view: dict | None = None, size=(480, 480),
     spec.visual.global_.offwidth, spec.visual.global_.offheight = int(size[1]), int(size[0])
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.45, 0.45, 0.45]
-    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-                     rgb1=[1.0, 1.0, 1.0], rgb2=[0.8, 0.84, 0.9], width=64, height=64)
+    spec.add_texture(
+        name="sky",
+        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=[1.0, 1.0, 1.0],
+        rgb2=[0.8, 0.84, 0.9],
+        width=64,
+        height=64,
+    )
     spec.worldbody.add_light(pos=[0.5, -0.5, 1.8], dir=[-0.3, 0.3, -1.0], diffuse=[0.5, 0.5, 0.5])
     if floor:
-        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.5, 1.5, 0.01],
-                                rgba=[0.92, 0.92, 0.9, 1], contype=0, conaffinity=0)
+        spec.worldbody.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[1.5, 1.5, 0.01],
+            rgba=[0.92, 0.92, 0.9, 1],
+            contype=0,
+            conaffinity=0,
+        )
     for k, (mesh, rgba) in enumerate(zip(meshes, rgbas)):
         v, f = _as_vf(mesh)
         if len(f) == 0:
             continue
         me = spec.add_mesh(name=f"m{k}", uservert=v.ravel(), userface=f.ravel())
         me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL  # open meshes have no volume
-        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m{k}", rgba=list(rgba),
-                                contype=0, conaffinity=0)
+        spec.worldbody.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=f"m{k}",
+            rgba=list(rgba),
+            contype=0,
+            conaffinity=0,
+        )
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -75,7 +94,9 @@ def save_png(img: np.ndarray, path: str | Path) -> Path:
     return path
 
 
-def image_grid(rows: list[list[np.ndarray]], row_labels=None, col_labels=None, title=None, path=None):
+def image_grid(
+    rows: list[list[np.ndarray]], row_labels=None, col_labels=None, title=None, path=None
+):
     """A grid of images with labels (matplotlib); returns the figure, saved if `path`."""
     import matplotlib
 
@@ -83,7 +104,9 @@ def image_grid(rows: list[list[np.ndarray]], row_labels=None, col_labels=None, t
     import matplotlib.pyplot as plt
 
     nr, nc = len(rows), max(len(r) for r in rows)
-    fig, axes = plt.subplots(nr, nc, figsize=(2.4 * nc, 2.4 * nr + (0.4 if title else 0)), squeeze=False)
+    fig, axes = plt.subplots(
+        nr, nc, figsize=(2.4 * nc, 2.4 * nr + (0.4 if title else 0)), squeeze=False
+    )
     for i in range(nr):
         for j in range(nc):
             ax = axes[i][j]
@@ -107,7 +130,9 @@ def image_grid(rows: list[list[np.ndarray]], row_labels=None, col_labels=None, t
     return fig
 
 
-def bar_chart(groups: dict[str, dict[str, tuple[float, float]]], ylabel: str, title: str = "", path=None):
+def bar_chart(
+    groups: dict[str, dict[str, tuple[float, float]]], ylabel: str, title: str = "", path=None
+):
     """Grouped bars with error bars: groups[group][method] = (value, error) (paper Fig. 4A:
     ours vs nearest neighbour vs random)."""
     import matplotlib
@@ -123,12 +148,26 @@ def bar_chart(groups: dict[str, dict[str, tuple[float, float]]], ylabel: str, ti
     for k, m in enumerate(methods):
         vals = [groups[g].get(m, (np.nan, 0.0)) for g in names]
         x = np.arange(len(names)) + (k - (len(methods) - 1) / 2) * w
-        bars = ax.bar(x, [v for v, _ in vals], w, yerr=[e for _, e in vals], capsize=3, label=m,
-                      color=colors.get(m))
+        bars = ax.bar(
+            x,
+            [v for v, _ in vals],
+            w,
+            yerr=[e for _, e in vals],
+            capsize=3,
+            label=m,
+            color=colors.get(m),
+        )
         for b, (v, _) in zip(bars, vals):
             if np.isfinite(v):
-                ax.annotate(f"{v:.1f}", (b.get_x() + b.get_width() / 2, v), ha="center", va="bottom",
-                            fontsize=7, xytext=(0, 2), textcoords="offset points")
+                ax.annotate(
+                    f"{v:.1f}",
+                    (b.get_x() + b.get_width() / 2, v),
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                    xytext=(0, 2),
+                    textcoords="offset points",
+                )
     ax.set_xticks(np.arange(len(names)))
     ax.set_xticklabels(names)
     ax.set_ylabel(ylabel)
