@@ -1,0 +1,114 @@
+"""Damage: identification on the exact SDF oracle, stuck-joint diagnosis, recovery, bad input.
+
+Small CPU sizes; the exact ground-truth SDF stands in for a perfect self-model and
+exact-geometry samples stand in for the cameras, so any error is the search's own.
+"""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from vsm_jax import damage as D
+from vsm_jax import robot as R
+from vsm_jax.model import ModelConfig, init_params
+
+# Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
+SMALL = D.IdentifyConfig(
+    elites=4, samples=128, coarse_steps=4, rounds=24, points=96, chunk=512, shrink=0.7
+)
+ANGLE_TOL_DEG = 3.0
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return D.scene_robot("widowx200")
+
+
+@pytest.fixture(scope="module")
+def gt(robot):
+    return R.make_gt_sdf(robot)
+
+
+def test_random_search_finds_known_angles(robot, gt):
+    q = R.sample_qpos(robot, 2, 5)
+    obs = D.observe(D.Intact(), q, n_points=256, method="exact")
+    for i in range(len(q)):
+        r = D.identify_pose(gt, obs.points[i], robot, SMALL, seed=i)
+        err = np.degrees(np.abs(D.angle_diff(robot, r["angles"], q[i])))
+        assert err.max() < ANGLE_TOL_DEG, (np.degrees(q[i]), err)
+        assert r["cost_m"] < 1e-3
+
+
+def test_stuck_joint_is_identified(robot, gt):
+    scen = D.BrokenMotor("elbow", math.radians(30.0))
+    cmd = np.array(
+        [[0.3, 0.2, -0.8, 0.4], [-1.0, -0.3, 1.2, -0.6], [2.0, 0.6, -0.2, 0.9]], np.float32
+    )  # elbow commanded at -46, 69, -11 deg
+    cur = D.observe(scen, cmd, n_points=256, method="exact", seed=1)
+    intact = D.observe(D.Intact(), R.sample_qpos(robot, 2, 9), n_points=256, method="exact", seed=2)
+    dcfg = D.DetectConfig(points=256)
+    calib = D.calibrate(gt, intact, dcfg)
+    det = D.detect(gt, cur, calib, cfg=dcfg)
+    assert det["detected"] and calib.threshold < 1e-3
+    inferred = np.stack(
+        [D.identify_pose(gt, c, robot, SMALL, seed=i)["angles"] for i, c in enumerate(cur.points)]
+    )
+    diag = D.diagnose(robot, cmd, inferred, det["detected"])
+    assert diag["identified"] == "broken-motor" and diag["joint"] == "elbow", diag
+    assert abs(diag["angle_deg"] - 30.0) < 5.0
+    # All joints follow their commands -> a topology change; nothing detected -> none.
+    assert D.diagnose(robot, cmd, cmd, True)["identified"] == "topology-change"
+    assert D.diagnose(robot, cmd, inferred, False)["identified"] == "none"
+    # And the intact robot raises no alarm.
+    assert not D.detect(gt, intact, calib, cfg=dcfg)["detected"]
+
+
+def test_recovery_lowers_the_error(robot, tmp_path):
+    params = init_params(
+        jax.random.PRNGKey(0),
+        ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=64, head_layers=2),
+    )
+    scen = D.BrokenMotor("shoulder", 0.0)
+    obs = D.observe(
+        scen, R.sample_qpos(robot, 5, 3), n_points=256, n_off=256, method="exact", seed=3
+    )
+    train_obs, held = obs.take(np.arange(4)), obs.take(np.array([4]))
+    cfg = D.RecoverConfig(
+        steps=90,
+        batch_poses=2,
+        surface_points=128,
+        offsurface_points=128,
+        lr=1e-3,
+        steps_per_call=15,
+        eval_every=30,
+        patience=10,
+    )
+    res = D.recover(
+        params,
+        train_obs,
+        held,
+        tmp_path,
+        robot,
+        cfg,
+        D.DetectConfig(points=256),
+        log=lambda *a: None,
+    )
+    curve = [c["error_m"] for c in res["curve"]]
+    assert len(curve) >= 3 and curve[-1] < 0.9 * curve[0], curve
+
+
+def test_bad_input_is_a_clear_error(robot, gt):
+    with pytest.raises(ValueError, match="empty"):
+        D.identify_pose(gt, np.zeros((0, 3), np.float32), robot, SMALL)
+    with pytest.raises(ValueError, match="unknown joint"):
+        D.make_scenario("broken-motor", "knee", 10.0)
+    with pytest.raises(ValueError, match="outside its limits"):
+        D.make_scenario("broken-motor", "elbow", 150.0)
+    with pytest.raises(ValueError, match="outside its limits"):
+        D.observe(D.BrokenMotor("wrist_angle", -3.0), np.zeros((1, 4), np.float32), method="exact")
+    with pytest.raises(ValueError, match="unknown scenario"):
+        D.make_scenario("melted")
+    with pytest.raises(ValueError, match=r"\(P, 3\)"):
+        D.identify_pose(gt, np.zeros((10, 2), np.float32), robot, SMALL)

@@ -1,0 +1,860 @@
+"""Resilience: damage scenarios, and detecting, identifying and recovering from them with
+the self-model.
+
+- Scenarios: `BrokenMotor(joint, angle_rad)` (one joint stays at one angle whatever is
+  commanded) and `ExtendedLink()` (a 10 cm stick on the end effector: a topology change).
+  `observe(scenario, commands)` renders what the cameras see of the changed body.
+- Detect: the model's prediction error on observations at the COMMANDED angles, against a
+  threshold calibrated on intact held-out poses (`calibrate`, `detect`).
+- Identify: for one observed cloud, a batched random search over joint angles with shrinking
+  refinement boxes for the angles that best explain it (`identify_pose`); over a few
+  observations, `diagnose` tells a stuck joint (inferred angle fixed while commanded angles
+  move) from a topology change (inferred angles follow the commands, error stays high).
+- Recover: fine-tune the self-model on new observations of the changed body (`recover`).
+
+A "model" is either self-model params (a dict from `load_checkpoint`) or any pure SDF
+`sdf(x f32[3], a f32[J]) -> f32[]` (e.g. `robot.make_gt_sdf`, the oracle of the tests).
+The cores are pure JAX; jit happens here at the entry points, cached per model kind and
+config so repeated calls do not recompile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsm_jax import robot as R
+from vsm_jax.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+
+KINDS = ("broken-motor", "topology-change", "none")
+
+# --------------------------------------------------------------------------- scenarios
+
+
+@functools.cache
+def scene_robot(scene: str) -> R.Robot:
+    """One loaded Robot per scene name (cached: MJX/JIT caches are keyed on it)."""
+    return R.load_robot(scene)
+
+
+@dataclasses.dataclass(frozen=True)
+class Intact:
+    """The undamaged robot (the control)."""
+
+    kind: ClassVar[str] = "none"
+    scene: ClassVar[str] = "widowx200"
+
+    def validate(self, robot: R.Robot) -> None:
+        pass
+
+    def actual(self, robot: R.Robot, commands) -> np.ndarray:
+        return R.check_qpos(robot, commands, "commands")
+
+
+@dataclasses.dataclass(frozen=True)
+class BrokenMotor:
+    """Joint `joint` stays at `angle_rad` whatever is commanded (the paper: 90 degrees)."""
+
+    joint: str
+    angle_rad: float
+    kind: ClassVar[str] = "broken-motor"
+    scene: ClassVar[str] = "widowx200"
+
+    def validate(self, robot: R.Robot) -> int:
+        if self.joint not in robot.joint_names:
+            raise ValueError(
+                f"unknown joint {self.joint!r}; the moved joints are {robot.joint_names}"
+            )
+        j = robot.joint_names.index(self.joint)
+        a = float(self.angle_rad)
+        if not math.isfinite(a) or not (robot.lower[j] - 1e-6 <= a <= robot.upper[j] + 1e-6):
+            raise ValueError(
+                f"stuck angle {a:.4f} rad ({math.degrees(a):.1f} deg) of {self.joint!r} is outside its "
+                f"limits [{math.degrees(robot.lower[j]):.1f}, {math.degrees(robot.upper[j]):.1f}] deg"
+            )
+        return j
+
+    def actual(self, robot: R.Robot, commands) -> np.ndarray:
+        j = self.validate(robot)
+        q = R.check_qpos(robot, commands, "commands").copy()
+        q[..., j] = self.angle_rad
+        return q
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtendedLink:
+    """The arm with a 10 cm stick on the end-effector link (assets/.../robot_extended.xml)."""
+
+    kind: ClassVar[str] = "topology-change"
+    scene: ClassVar[str] = "widowx200_extended"
+
+    def validate(self, robot: R.Robot) -> None:
+        pass
+
+    def actual(self, robot: R.Robot, commands) -> np.ndarray:
+        return R.check_qpos(robot, commands, "commands")
+
+
+Scenario = Intact | BrokenMotor | ExtendedLink
+
+
+def make_scenario(name: str, joint: str | None = None, angle_deg: float | None = None) -> Scenario:
+    """Scenario from its command-line name ("intact", "broken-motor", "extended-link")."""
+    if name == "broken-motor":
+        if joint is None or angle_deg is None:
+            raise ValueError("broken-motor needs a joint name and a stuck angle")
+        s = BrokenMotor(joint, math.radians(angle_deg))
+        s.validate(scene_robot(s.scene))
+        return s
+    if name == "extended-link":
+        return ExtendedLink()
+    if name == "intact":
+        return Intact()
+    raise ValueError(f"unknown scenario {name!r}; choose broken-motor, extended-link or intact")
+
+
+@dataclasses.dataclass
+class Observation:
+    """What the robot knows after moving: its commands and the fused depth clouds."""
+
+    commands: np.ndarray  # (n, J) radians, what was commanded
+    actual: np.ndarray  # (n, J) radians, where the joints really were (simulation truth)
+    points: np.ndarray  # (n, P, 3) metres, base frame
+    normals: np.ndarray  # (n, P, 3)
+    off_points: np.ndarray | None  # (n, M, 3) observed free-space samples
+    off_sdf: np.ndarray | None  # (n, M) their observation-derived signed distances
+    scene: str
+    method: str  # "cameras" (five-camera pipeline) or "exact" (exact-geometry sampling)
+
+    def __len__(self) -> int:
+        return len(self.commands)
+
+    def take(self, idx) -> Observation:
+        sel = lambda a: None if a is None else a[idx]  # noqa: E731
+        return dataclasses.replace(
+            self,
+            commands=self.commands[idx],
+            actual=self.actual[idx],
+            points=self.points[idx],
+            normals=self.normals[idx],
+            off_points=sel(self.off_points),
+            off_sdf=sel(self.off_sdf),
+        )
+
+
+def _render_cameras(
+    robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed: int, **render_kw
+):
+    from vsm_jax import data  # the dataset's own five-camera pipeline
+
+    obs = data.render_observation(
+        robot, q, points=n_points, off_points=n_off, seed=seed, return_depth=False, **render_kw
+    )
+    return obs["points"], obs["normals"], obs.get("off_points"), obs.get("off_sdf")
+
+
+def _render_exact(robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed: int):
+    """Exact-geometry stand-in for the cameras (tests, and before the pipeline exists): the
+    true outer surface, its normals from the exact SDF, and near + uniform free samples."""
+    gt = R.make_gt_sdf(robot)
+    grad = _cached_grad(robot, gt)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(PAPER_SCENE_BOX[0]), np.asarray(PAPER_SCENE_BOX[1])
+    pts, nrm, offp, offd = [], [], [], []
+    for i, qi in enumerate(q):
+        p, _ = R.sample_surface(robot, qi, n_points, seed=seed + 7919 * i)
+        g = np.asarray(grad(jnp.asarray(p), jnp.asarray(qi)))
+        pts.append(p)
+        nrm.append(g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9))
+        near = p[rng.integers(0, n_points, n_off // 2)] + rng.normal(size=(n_off // 2, 3)) * 0.03
+        uni = lo + rng.random((n_off - n_off // 2, 3)) * (hi - lo)
+        o = np.concatenate([near, uni]).astype(np.float32)
+        offp.append(o)
+        offd.append(R.gt_sdf_numpy(robot, o, qi))
+    return (
+        np.stack(pts),
+        np.stack(nrm).astype(np.float32),
+        np.stack(offp),
+        np.stack(offd).astype(np.float32),
+    )
+
+
+_GRAD_CACHE: dict = {}
+
+
+def _cached_grad(robot, gt):
+    if id(robot) not in _GRAD_CACHE:
+        _GRAD_CACHE[id(robot)] = (robot, jax.jit(jax.vmap(jax.grad(gt), in_axes=(0, None))))
+    return _GRAD_CACHE[id(robot)][1]
+
+
+def cameras_available() -> bool:
+    try:
+        from vsm_jax import data
+    except ImportError:
+        return False
+    return hasattr(data, "render_observation")
+
+
+def observe(
+    scenario: Scenario,
+    commands,
+    n_points: int = 2048,
+    n_off: int = 2048,
+    method: str = "auto",
+    seed: int = 0,
+    **render_kw,
+) -> Observation:
+    """Commands the (possibly damaged) robot and observes it. A broken motor renders the body
+    at the ACTUAL angles (the stuck joint at its stuck angle); the extended link renders the
+    extended scene at the commanded angles. `method`: "cameras" (the dataset's five-camera
+    pipeline; `render_kw` such as width, height, noise go to `data.render_observation`), "exact"
+    (exact-geometry surface samples) or "auto" (cameras when available)."""
+    robot = scene_robot(scenario.scene)
+    scenario.validate(robot)
+    commands = R.check_qpos(robot, np.atleast_2d(np.asarray(commands, np.float32)), "commands")
+    actual = scenario.actual(robot, commands)
+    if method == "auto":
+        method = "cameras" if cameras_available() else "exact"
+    if method == "cameras":
+        pts, nrm, offp, offd = _render_cameras(robot, actual, n_points, n_off, seed, **render_kw)
+    elif method == "exact":
+        pts, nrm, offp, offd = _render_exact(robot, actual, n_points, n_off, seed)
+    else:
+        raise ValueError(f"method must be 'auto', 'cameras' or 'exact'; got {method!r}")
+    asf = lambda a: None if a is None else np.asarray(a, np.float32)  # noqa: E731
+    return Observation(
+        commands, actual, asf(pts), asf(nrm), asf(offp), asf(offd), scenario.scene, method
+    )
+
+
+# --------------------------------------------------------------------------- the model, two-stage
+
+
+def _stages(model, matmul_dtype: str | None = None):
+    """(encode(p, a), decode(p, x, k), p, cache key): the model as pose features then points,
+    so a batch of candidate poses runs the (costly) pose stage once per candidate."""
+    if isinstance(model, dict) and "net" in model:
+        return (
+            lambda p, a: kinematic_features(p, a, matmul_dtype),
+            lambda p, x, k: sdf_from_features(p, x, k, matmul_dtype),
+            model,
+            ("params", matmul_dtype),
+        )
+    if callable(model):
+        return (lambda p, a: a), (lambda p, x, k: model(x, k)), None, ("fn", id(model))
+    raise ValueError("model must be self-model params (a dict with 'net') or a function sdf(x, a)")
+
+
+def _check_cloud(points, name="points") -> np.ndarray:
+    p = np.asarray(points, np.float32)
+    if p.ndim != 2 or p.shape[-1] != 3:
+        raise ValueError(f"{name} must be one point cloud of shape (P, 3) in metres; got {p.shape}")
+    if len(p) == 0:
+        raise ValueError(
+            f"{name} is empty: nothing was observed (check the cameras and the scene box)"
+        )
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return p
+
+
+def subsample(points, n: int, seed: int = 0) -> np.ndarray:
+    """n points of a cloud, without replacement when it has enough (fixed shapes for jit)."""
+    p = _check_cloud(points)
+    rng = np.random.default_rng(seed)
+    idx = rng.permutation(len(p))[:n] if len(p) >= n else rng.integers(0, len(p), n)
+    return p[idx]
+
+
+# --------------------------------------------------------------------------- detect
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectConfig:
+    points: int = 2048  # cloud points per pose the error is measured on
+    tail: float = 0.1  # the "tail" error: mean |SDF| of the worst 10% of points
+    stat: str = "tail"  # which per-pose error the flag uses: "tail" (local damage shows) or "mean"
+    margin: float = 1.5  # threshold = margin x the worst intact held-out pose
+    chunk: int = 8  # poses per jitted call
+
+
+def _pose_errors_core(encode, decode, p, pts, a, tail: float):
+    """Mean and tail-mean |SDF| of the model at one cloud's points for joint angles a."""
+    k = encode(p, a)
+    d = jnp.abs(jax.vmap(decode, in_axes=(None, 0, None))(p, pts, k))
+    n_tail = max(1, int(round(tail * pts.shape[0])))
+    worst = jax.lax.top_k(d, n_tail)[0]
+    return jnp.mean(d), jnp.mean(worst)
+
+
+_JIT: dict = {}
+
+
+def _jitted(key, make):
+    if key not in _JIT:
+        _JIT[key] = make()
+    return _JIT[key]
+
+
+def _off_error_core(encode, decode, p, x, d_obs, a):
+    """Mean |f - d| at observed free-space samples: a field near zero everywhere scores well
+    on surface points alone, not here."""
+    k = encode(p, a)
+    return jnp.mean(jnp.abs(jax.vmap(decode, in_axes=(None, 0, None))(p, x, k) - d_obs))
+
+
+def _batched(fn, arrays, chunk):
+    """fn over the leading axis in fixed-size chunks (last one padded): a few compiled shapes."""
+    n = len(arrays[0])
+    pad = (-n) % chunk
+    arrays = [np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in arrays]
+    outs = [fn(*[jnp.asarray(a[i : i + chunk]) for a in arrays]) for i in range(0, n + pad, chunk)]
+    return jax.tree_util.tree_map(lambda *o: np.concatenate([np.asarray(x) for x in o])[:n], *outs)
+
+
+def pose_errors(
+    model,
+    points,
+    angles,
+    cfg: DetectConfig = DetectConfig(),
+    seed: int = 0,
+    off_points=None,
+    off_sdf=None,
+) -> dict:
+    """Per-pose prediction errors (metres) of the model on clouds (n, P, 3) for angles (n, J):
+    {"mean": (n,), "tail": (n,)} of |SDF| at the cloud points, and "off": (n,) mean |f - d| at
+    observed free-space samples when they are given."""
+    encode, decode, p, key = _stages(model)
+    points = np.asarray(points, np.float32)
+    angles = np.asarray(angles, np.float32)
+    if points.ndim != 3 or len(points) != len(angles):
+        raise ValueError(
+            f"points must be (n, P, 3) with one pose per cloud; got {points.shape}, angles {angles.shape}"
+        )
+    fn = _jitted(
+        ("err", key, cfg.tail),
+        lambda: jax.jit(
+            jax.vmap(
+                lambda p, x, a: _pose_errors_core(encode, decode, p, x, a, cfg.tail),
+                in_axes=(None, 0, 0),
+            )
+        ),
+    )
+    clouds = np.stack([subsample(c, cfg.points, seed + i) for i, c in enumerate(points)])
+    mean, tailv = _batched(functools.partial(fn, p), [clouds, angles], cfg.chunk)
+    out = {"mean": mean, "tail": tailv}
+    if off_points is not None:
+        off = _jitted(
+            ("off", key),
+            lambda: jax.jit(
+                jax.vmap(
+                    lambda p, x, d, a: _off_error_core(encode, decode, p, x, d, a),
+                    in_axes=(None, 0, 0, 0),
+                )
+            ),
+        )
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, off_points.shape[1], cfg.points)
+        out["off"] = _batched(
+            functools.partial(off, p),
+            [
+                np.asarray(off_points, np.float32)[:, idx],
+                np.asarray(off_sdf, np.float32)[:, idx],
+                angles,
+            ],
+            cfg.chunk,
+        )
+    return out
+
+
+def observation_errors(
+    model, obs: Observation, cfg: DetectConfig = DetectConfig(), angles=None
+) -> dict:
+    """`pose_errors` of one Observation at its commands (or at `angles`)."""
+    return pose_errors(
+        model,
+        obs.points,
+        obs.commands if angles is None else angles,
+        cfg,
+        off_points=obs.off_points,
+        off_sdf=obs.off_sdf,
+    )
+
+
+def summary_error(e: dict) -> float:
+    """The recovery metric (metres): surface mean |SDF| plus, when observed, free-space |f - d|."""
+    return float(np.mean(e["mean"]) + (np.mean(e["off"]) if "off" in e else 0.0))
+
+
+@dataclasses.dataclass
+class Calibration:
+    threshold: float  # metres, on the per-set error `stat`
+    stat: str
+    margin: float
+    intact_errors: dict  # per-pose {"mean", "tail"} on the intact held-out poses
+
+    def to_dict(self) -> dict:
+        e = self.intact_errors
+        return {
+            "threshold_m": self.threshold,
+            "stat": self.stat,
+            "margin": self.margin,
+            "intact_mean_m": float(np.mean(e["mean"])),
+            "intact_tail_m": float(np.mean(e["tail"])),
+            "intact_max_m": float(np.max(e[self.stat])),
+            "poses": int(len(e["mean"])),
+        }
+
+
+def calibrate(model, intact: Observation, cfg: DetectConfig = DetectConfig()) -> Calibration:
+    """Threshold from intact held-out poses: margin x the worst pose's error. The flag compares
+    a set's mean error against it, so an intact set can exceed it only if its mean beats the
+    worst single intact pose by the margin."""
+    if cfg.stat not in ("mean", "tail"):
+        raise ValueError(f"stat must be 'mean' or 'tail'; got {cfg.stat!r}")
+    e = pose_errors(model, intact.points, intact.commands, cfg)
+    return Calibration(float(cfg.margin * np.max(e[cfg.stat])), cfg.stat, cfg.margin, e)
+
+
+def detect(
+    model,
+    current: Observation,
+    calib: Calibration,
+    original: Observation | None = None,
+    cfg: DetectConfig = DetectConfig(),
+) -> dict:
+    """Damage flag: the model's error on the current observations (at the commanded angles),
+    averaged over the set, above the calibrated threshold. `original` (the intact
+    observations for the same commands, when the robot has them) is reported beside it."""
+    e = pose_errors(model, current.points, current.commands, cfg)
+    score = float(np.mean(e[calib.stat]))
+    out = {
+        "detected": bool(score > calib.threshold),
+        "score_m": score,
+        "threshold_m": calib.threshold,
+        "stat": calib.stat,
+        "current_mean_m": e["mean"].tolist(),
+        "current_tail_m": e["tail"].tolist(),
+    }
+    if original is not None:
+        e0 = pose_errors(model, original.points, original.commands, cfg)
+        out.update(
+            original_mean_m=e0["mean"].tolist(),
+            original_tail_m=e0["tail"].tolist(),
+            original_score_m=float(np.mean(e0[calib.stat])),
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- identify
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifyConfig:
+    elites: int = 16  # independent searches (multi-start), seeded by the coarse stage
+    samples: int = 512  # candidates per elite per step: a step scores elites x samples poses
+    coarse_steps: int = 16  # steps of uniform candidates over the joint box (16 x 8192 = 131k)
+    rounds: int = 16  # refinement steps around each elite, box shrunk when it fails
+    points: int = 256  # cloud points every candidate is scored on
+    init_width: float | None = None  # first box half-width / joint range; None: ~ coarse spacing
+    shrink: float = 0.6  # box scale after a round with no improvement
+    grad_steps: int = 0  # optional Adam polish of the elites through the model
+    grad_lr: float = 3e-3
+    clip: float = 0.05  # metres: |SDF| clipped so unexplained parts (a stick) cannot dominate
+    chunk: int = 8192  # candidates per vmapped block (memory: chunk x points x width)
+    matmul_dtype: str | None = None  # "bfloat16" for the network's matmuls on GPU
+
+    @property
+    def candidates(self) -> int:
+        return self.elites * self.samples * (self.coarse_steps + self.rounds)
+
+
+def _cloud_cost(encode, decode, p, pts, a, clip):
+    k = encode(p, a)
+    d = jax.vmap(decode, in_axes=(None, 0, None))(p, pts, k)
+    return jnp.mean(jnp.minimum(jnp.abs(d), clip))
+
+
+def _identify_core(encode, decode, cfg: IdentifyConfig, p, pts, lower, upper, key):
+    """Pure: best joint angles for one cloud pts (P, 3).
+
+    One lax.scan of equal steps, each scoring elites x samples candidates (one call site of
+    the model, so it compiles once): the first `coarse_steps` draw uniformly over the joint
+    box and keep the best `elites` seen; the next `rounds` search around each elite on its
+    own (no collapse onto one basin) in a box that shrinks only when a round fails to
+    improve; half the local samples move one joint only, so a joint that moves little of
+    the body (the wrist) is still refined. Optional gradient polish at the end."""
+    J = lower.shape[0]
+    E, M = cfg.elites, cfg.samples
+    span = upper - lower
+    n0 = E * M * cfg.coarse_steps
+    w0 = cfg.init_width if cfg.init_width is not None else 1.5 * max(n0, 1) ** (-1.0 / J)
+
+    def costs(A):
+        return jax.lax.map(
+            lambda a: _cloud_cost(encode, decode, p, pts, a, cfg.clip),
+            A,
+            batch_size=min(cfg.chunk, A.shape[0]),
+        )
+
+    def step(carry, t):
+        elite, elite_c, width, key = carry
+        key, ku, kl, kj = jax.random.split(key, 4)
+        coarse = t < cfg.coarse_steps
+        uni = lower + jax.random.uniform(ku, (E, M, J)) * span
+        one = jax.nn.one_hot(jax.random.randint(kj, (E, M), 0, J), J)
+        mask = jnp.where((jnp.arange(M) < M // 2)[None, :, None], one, 1.0)
+        loc = (
+            elite[:, None]
+            + jax.random.uniform(kl, (E, M, J), minval=-1.0, maxval=1.0)
+            * mask
+            * width[:, None, None]
+            * span
+        )
+        cand = jnp.where(coarse, uni, jnp.clip(loc, lower, upper))
+        cc = costs(cand.reshape(-1, J)).reshape(E, M)
+        # coarse: the best E of (elites | this batch)
+        pool = jnp.concatenate([elite, cand.reshape(-1, J)])
+        pool_c = jnp.concatenate([elite_c, cc.reshape(-1)])
+        top = jax.lax.top_k(-pool_c, E)[1]
+        # refine: each elite keeps its own best
+        best = jnp.argmin(cc, axis=1)
+        bc = jnp.take_along_axis(cc, best[:, None], 1)[:, 0]
+        bx = jnp.take_along_axis(cand, best[:, None, None], 1)[:, 0]
+        better = bc < elite_c
+        r_elite = jnp.where(better[:, None], bx, elite)
+        r_c = jnp.minimum(bc, elite_c)
+        r_w = jnp.where(better, width, width * cfg.shrink)
+        new = (
+            jnp.where(coarse, pool[top], r_elite),
+            jnp.where(coarse, pool_c[top], r_c),
+            jnp.where(coarse, width, r_w),
+            key,
+        )
+        return new, None
+
+    init = (
+        jnp.broadcast_to((lower + upper) / 2, (E, J)),
+        jnp.full((E,), jnp.inf),
+        jnp.full((E,), w0),
+        key,
+    )
+    (elite, elite_c, _, _), _ = jax.lax.scan(step, init, jnp.arange(cfg.coarse_steps + cfg.rounds))
+
+    if cfg.grad_steps:
+        import optax
+
+        opt = optax.adam(cfg.grad_lr)
+        f = jax.vmap(jax.value_and_grad(lambda a: _cloud_cost(encode, decode, p, pts, a, cfg.clip)))
+
+        def gstep(carry, _):
+            a, s, ba, bc = carry
+            c, g = f(a)
+            keep = c < bc  # the best point seen along each descent
+            ba, bc = jnp.where(keep[:, None], a, ba), jnp.minimum(c, bc)
+            u, s = opt.update(g, s)
+            return (jnp.clip(a + u, lower, upper), s, ba, bc), None
+
+        (_, _, elite, elite_c), _ = jax.lax.scan(
+            gstep, (elite, opt.init(elite), elite, elite_c), None, length=cfg.grad_steps
+        )
+
+    i = jnp.argmin(elite_c)
+    return elite[i], elite_c[i], elite, elite_c
+
+
+def make_identify(model, cfg: IdentifyConfig = IdentifyConfig()):
+    """jit(identify)(p, pts (cfg.points, 3), lower, upper, key) for this model kind; also the
+    unjitted pure core, for benchmarks that lower/compile it themselves."""
+    encode, decode, p, key = _stages(model, cfg.matmul_dtype)
+    core = functools.partial(_identify_core, encode, decode, cfg)
+    return _jitted(("id", key, cfg), lambda: jax.jit(core)), p
+
+
+def identify_pose(
+    model, points, robot: R.Robot, cfg: IdentifyConfig = IdentifyConfig(), seed: int = 0
+) -> dict:
+    """The joint angles (radians) that best explain ONE observed cloud (P, 3) under the model,
+    and the cost (clipped mean |SDF| at the cloud's points, metres)."""
+    pts = subsample(points, cfg.points, seed)
+    fn, p = make_identify(model, cfg)
+    a, c, elites, elite_c = fn(
+        p,
+        jnp.asarray(pts),
+        jnp.asarray(robot.lower),
+        jnp.asarray(robot.upper),
+        jax.random.PRNGKey(seed),
+    )
+    return {
+        "angles": np.asarray(a),
+        "cost_m": float(c),
+        "elites": np.asarray(elites),
+        "elite_cost_m": np.asarray(elite_c),
+    }
+
+
+def angle_diff(robot: R.Robot, a, b) -> np.ndarray:
+    """a - b per joint; wrapped to (-pi, pi] on joints whose range is a full turn (the waist)."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    full = (robot.upper - robot.lower) >= 2 * np.pi - 1e-3
+    return np.where(full, (d + np.pi) % (2 * np.pi) - np.pi, d)
+
+
+@dataclasses.dataclass(frozen=True)
+class DiagnoseConfig:
+    follow_tol_deg: float = 6.0  # an inferred angle within this of its command follows it
+    fixed_tol_deg: float = 6.0  # inferred angles within this spread (max - min) stay fixed
+
+
+def diagnose(
+    robot: R.Robot, commands, inferred, detected: bool, cfg: DiagnoseConfig = DiagnoseConfig()
+) -> dict:
+    """Which damage explains the inferred angles of several observations (n, J)?
+    Not detected -> "none". A joint that does not follow its commands and whose inferred angle
+    stays fixed -> "broken-motor" at the median inferred angle. All joints follow (the body
+    moves as commanded yet the model cannot explain it) -> "topology-change"."""
+    commands = np.atleast_2d(np.asarray(commands))
+    inferred = np.atleast_2d(np.asarray(inferred))
+    dev = np.abs(np.degrees(angle_diff(robot, inferred, commands)))  # (n, J)
+    med = np.array([_circ_median(robot, inferred[:, j], j) for j in range(robot.num_joints)])
+    spread = (
+        np.degrees(np.max(np.abs(angle_diff(robot, inferred, med[None])), axis=0)) * 2
+    )  # ~ max - min
+    cmd_spread = np.degrees(np.max(np.abs(angle_diff(robot, commands, med[None])), axis=0))
+    follows = np.max(dev, axis=0) <= cfg.follow_tol_deg
+    fixed = (spread <= cfg.fixed_tol_deg) & (cmd_spread > cfg.follow_tol_deg)
+    out = {
+        "max_deviation_deg": dict(zip(robot.joint_names, np.max(dev, axis=0).round(3).tolist())),
+        "inferred_spread_deg": dict(zip(robot.joint_names, spread.round(3).tolist())),
+        "identified": "none",
+        "joint": None,
+        "angle_deg": None,
+        "angle_rad": None,
+    }
+    if not detected:
+        return out
+    stuck = np.nonzero(~follows & fixed)[0]
+    if len(stuck):
+        j = int(stuck[np.argmax(np.max(dev, axis=0)[stuck])])  # the one that disobeys most
+        out.update(
+            identified="broken-motor",
+            joint=robot.joint_names[j],
+            angle_rad=float(med[j]),
+            angle_deg=float(np.degrees(med[j])),
+        )
+    else:
+        out["identified"] = "topology-change"
+    return out
+
+
+def _circ_median(robot, x, j):
+    full = robot.upper[j] - robot.lower[j] >= 2 * np.pi - 1e-3
+    if not full:
+        return float(np.median(x))
+    c = np.angle(np.mean(np.exp(1j * x)))  # median of the offsets about the circular mean
+    return float(
+        (c + np.median((x - c + np.pi) % (2 * np.pi) - np.pi) + np.pi) % (2 * np.pi) - np.pi
+    )
+
+
+# --------------------------------------------------------------------------- recover
+
+
+@dataclasses.dataclass
+class ObservationDataset:
+    """Observations of the changed body as a training dataset (the `train()` interface).
+    qpos are the COMMANDS: the self-model keeps mapping what the robot commands to the body it
+    then has, which is what planning with commands needs (see docs/damage.md)."""
+
+    qpos: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    off_points: np.ndarray | None
+    off_sdf: np.ndarray | None
+    split: dict  # name -> pose ids
+    joint_names: tuple
+    index: np.ndarray  # pose id of each row
+    scene_box: tuple = PAPER_SCENE_BOX
+    path: Path = Path("<damage observations>")
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def split_indices(self, name):
+        return np.asarray(self.split.get(name, []), np.int64)
+
+    @classmethod
+    def from_observation(
+        cls, obs: Observation, joint_names, scene_box=PAPER_SCENE_BOX
+    ) -> ObservationDataset:
+        n = len(obs)
+        return cls(
+            obs.commands,
+            obs.points,
+            obs.normals,
+            obs.off_points,
+            obs.off_sdf,
+            {"train": list(range(n)), "val": [], "test": []},
+            tuple(joint_names),
+            np.arange(n),
+            scene_box,
+            meta={"robot": obs.scene, "observation": obs.method},
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoverConfig:
+    steps: int = 3000  # most fine-tuning steps
+    batch_poses: int = 8
+    surface_points: int = 1024
+    offsurface_points: int = 1024
+    lr: float = 1e-4
+    schedule: str = "constant"
+    steps_per_call: int = 50
+    eval_every: int = 100  # steps between held-out changed-pose errors (the recovery curve)
+    patience: int = 4  # stop after this many evaluations without `min_rel_gain` improvement
+    min_rel_gain: float = 0.02
+    target_m: float | None = None  # stop as soon as the held-out error reaches this
+    seed: int = 0
+
+
+def recover(
+    params: dict,
+    train_obs: Observation,
+    heldout: Observation,
+    out_dir,
+    robot: R.Robot,
+    cfg: RecoverConfig = RecoverConfig(),
+    detect_cfg: DetectConfig = DetectConfig(),
+    loss_kind: str | None = None,
+    progress: bool = False,
+    log=print,
+) -> dict:
+    """Fine-tunes the self-model on observations of the changed body (at the commanded angles);
+    the held-out changed poses' error (`summary_error`) is logged every `eval_every` steps and training
+    stops when it stops improving. Returns {"params", "curve", "time_s", "steps"}."""
+    from vsm_jax.losses import LossConfig
+    from vsm_jax.train import TrainConfig, train
+
+    if not (isinstance(params, dict) and "net" in params):
+        raise ValueError("recover needs self-model params to fine-tune (not a fixed SDF function)")
+    if len(train_obs) == 0 or len(heldout) == 0:
+        raise ValueError("recover needs at least one training and one held-out observation")
+    ds = ObservationDataset.from_observation(train_obs, robot.joint_names)
+    kind = loss_kind or ("metric" if ds.off_points is not None else "paper")
+    spc = math.gcd(cfg.steps_per_call, cfg.eval_every)
+    tcfg = TrainConfig(
+        steps=cfg.steps,
+        batch_poses=cfg.batch_poses,
+        surface_points=cfg.surface_points,
+        offsurface_points=cfg.offsurface_points,
+        lr=cfg.lr,
+        schedule=cfg.schedule,
+        steps_per_call=spc,
+        val_every=10**9,
+        ckpt_every=10**9,
+        seed=cfg.seed,
+    )
+
+    def point(step, p, t, **kw):
+        e = observation_errors(p, heldout, detect_cfg)
+        return {
+            "step": int(step),
+            "time_s": t,
+            "error_m": summary_error(e),
+            "surface_m": float(np.mean(e["mean"])),
+            "tail_m": float(np.mean(e["tail"])),
+            **({"off_m": float(np.mean(e["off"]))} if "off" in e else {}),
+            **kw,
+        }
+
+    curve = [point(0, params, 0.0)]
+    t0 = time.perf_counter()
+
+    def callback(step, p, rec):  # impure: host-side evaluation and the stopping rule
+        if step % cfg.eval_every:
+            return False
+        curve.append(
+            point(step, jax.device_get(p), time.perf_counter() - t0, loss=float(rec["loss"]))
+        )
+        if cfg.target_m is not None and curve[-1]["error_m"] <= cfg.target_m:
+            return True
+        best_before = min(c["error_m"] for c in curve[: -cfg.patience] or curve[:1])
+        recent = min(c["error_m"] for c in curve[-cfg.patience :])
+        return len(curve) > cfg.patience and recent > best_before * (1 - cfg.min_rel_gain)
+
+    new, _ = train(
+        ds,
+        out_dir,
+        tcfg,
+        loss_cfg=LossConfig(kind=kind),
+        progress=progress,
+        log=log,
+        init_from=params,
+        callback=callback,
+    )
+    return {
+        "params": new,
+        "curve": curve,
+        "time_s": time.perf_counter() - t0,
+        "steps": curve[-1]["step"],
+        "loss_kind": kind,
+        "final_error_m": curve[-1]["error_m"],
+        "best_error_m": min(c["error_m"] for c in curve),
+    }
+
+
+def clamp_joint(params: dict, joint_index: int, angle_rad: float) -> Callable:
+    """The zero-training repair of a broken motor once identified: an SDF function that feeds
+    the model the stuck angle instead of the command for that joint."""
+
+    def sdf(x, a):
+        return sdf_from_features(
+            params, x, kinematic_features(params, a.at[joint_index].set(angle_rad))
+        )
+
+    return sdf
+
+
+def full_pipeline(
+    model,
+    scenario: Scenario,
+    calib: Calibration,
+    commands,
+    rng_seed: int = 0,
+    identify_cfg: IdentifyConfig = IdentifyConfig(),
+    detect_cfg: DetectConfig = DetectConfig(),
+    diagnose_cfg: DiagnoseConfig = DiagnoseConfig(),
+    method: str = "auto",
+    n_points: int = 2048,
+) -> dict[str, Any]:
+    """Observe the scenario at `commands`, detect, identify each observation, diagnose."""
+    robot = scene_robot("widowx200")
+    cur = observe(scenario, commands, n_points=n_points, method=method, seed=rng_seed)
+    orig = observe(Intact(), commands, n_points=n_points, method=method, seed=rng_seed)
+    det = detect(model, cur, calib, orig, detect_cfg)
+    t0 = time.perf_counter()
+    ids = [
+        identify_pose(model, c, robot, identify_cfg, seed=rng_seed + i)
+        for i, c in enumerate(cur.points)
+    ]
+    t_id = (time.perf_counter() - t0) / len(ids)
+    inferred = np.stack([r["angles"] for r in ids])
+    diag = diagnose(robot, cur.commands, inferred, det["detected"], diagnose_cfg)
+    return {
+        "observation": cur,
+        "original": orig,
+        "detect": det,
+        "inferred": inferred,
+        "identify_cost_m": [r["cost_m"] for r in ids],
+        "identify_s_per_obs": t_id,
+        **diag,
+    }
