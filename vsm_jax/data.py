@@ -52,7 +52,7 @@ class ObserveConfig:
     carve_margin: float = 0.003  # a point must be this far in front of a depth to count as free
     coverage_tol: float = 0.005  # depth agreement that counts a point as seen by another camera
     min_cos: float = 0.2  # clamp of |cos incidence| in the footprint weight
-    nn_chunk: int = 256  # off points per brute-force nearest-neighbour block
+    nn_chunk: int = 512  # off points per brute-force nearest-neighbour block
     depth_noise: float = 0.0  # sensor noise std = depth_noise * z^2 (0.002: 2 mm at 1 m); 0 = off
 
     def __post_init__(self):
@@ -148,18 +148,24 @@ def carve_outside(x, depth, rig: Camera, margin: float):
     return jnp.any(jax.vmap(free_in, in_axes=(0, 0))(depth, rig), 0)
 
 
-def nearest_distance(x, ref, chunk: int = 256):
-    """Distance from each x (N, 3) to its nearest ref (R, 3): brute force in blocks of
-    `chunk` queries (exact, memory O(chunk * R))."""
+def nearest_distance(x, ref, chunk: int = 512):
+    """Distance from each x (N, 3) to its nearest ref (R, 3), brute force in blocks of `chunk`
+    queries. |x - r|^2 = |x|^2 + (|r|^2 - 2 x.r): the cross term is a matmul (fast on CPU and
+    GPU) and only a min is reduced (argmin is slow on XLA:CPU). Coordinates are centred on the
+    refs first so float32 cancellation stays below ~0.1 mm at mm distances."""
+    c = jnp.mean(ref, 0)
+    x, ref = x - c, ref - c
     n = x.shape[0]
     pad = (-n) % chunk
     xs = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
+    r2 = jnp.sum(ref * ref, -1)
 
     def block(q):
-        d2 = jnp.sum((q[:, None, :] - ref[None, :, :]) ** 2, -1)
-        return jnp.min(d2, -1)
+        cross = jnp.dot(q, ref.T, precision=jax.lax.Precision.HIGHEST)  # no TF32 on GPUs
+        return jnp.min(r2[None, :] - 2.0 * cross, -1)
 
-    return jnp.sqrt(jax.lax.map(block, xs).reshape(-1)[:n])
+    d2 = jax.lax.map(block, xs).reshape(-1)[:n] + jnp.sum(x * x, -1)
+    return jnp.sqrt(jnp.maximum(d2, 0.0))
 
 
 def observe_depth(depth, rig: Camera, key, cfg: ObserveConfig = ObserveConfig()):
@@ -239,8 +245,12 @@ def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = Tr
     dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
     C, H, W = R.shape[0], rig.height, rig.width
 
+    host = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, host)
+    d0 = mjx.put_data(model, host)  # also serves scenes with no joints (mjx cannot scan those)
+
     def depth(qpos):
-        d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos))
+        d = d0 if model.nq == 0 else mjx.kinematics(mx, d0.replace(qpos=qpos))
 
         def one_camera(args):  # lax.map over cameras bounds the memory to one view at a time
             origin, vecs = args
@@ -327,10 +337,10 @@ class Observer:
             def full(q, index):
                 return from_depth(render(qpos0.at[adr].set(q)), index)
 
-            self._fn = jax.jit(jax.vmap(full))
+            self._fn = jax.jit(_over_poses(full))
         else:
             self._gl = GLDepth(robot.model, self.true_cams)
-            self._fn = jax.jit(jax.vmap(from_depth), donate_argnums=0)
+            self._fn = jax.jit(_over_poses(from_depth), donate_argnums=0)
 
     def __call__(self, qpos, index):
         """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids (seed the noise and
@@ -352,6 +362,14 @@ class Observer:
         C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
         return self._fn.lower(jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
                               jax.ShapeDtypeStruct((batch,), jnp.int32)).compile()
+
+
+def _over_poses(fn):
+    """Batches fn over a leading pose axis: vmap on accelerators; a sequential lax.map on CPU,
+    where XLA runs vmapped batched matmuls and gathers several times slower than one at a time."""
+    if jax.default_backend() != "cpu":
+        return jax.vmap(fn)
+    return lambda *xs: jax.lax.map(lambda a: fn(*a), xs)
 
 
 _OBSERVERS: dict = {}
