@@ -1,0 +1,164 @@
+"""Damage benchmark: identification of one observation and recovery from 50 observations.
+
+    python -m experiments.bench damage                    # full sizes (the GPU targets)
+    python -m experiments.bench damage --size small       # a 2-core CPU
+
+Identification: the jitted search is lowered and compiled first (compile time reported
+apart), then timed on several observations (targets: <= 1 s per observation on one H100).
+Recovery: fine-tuning on `--observations` exact-geometry observations of a broken-motor body
+for `--steps` steps; compile is the first scanned call minus one call's steady time (target:
+<= 60 s on one H100). The model is the pretrained one when shipped, else a SIREN of the
+paper's size at its initialisation (same cost per candidate and per step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments._benchutil import machine_name, timed, write_json
+from vsm_jax import damage as D
+from vsm_jax import robot as R
+
+IDENTIFY = {
+    "full": D.IdentifyConfig(grad_steps=30),
+    "small": D.IdentifyConfig(
+        elites=8, samples=64, coarse_steps=4, rounds=8, points=128, chunk=512
+    ),
+}
+RECOVER = {
+    "full": dict(
+        batch_poses=32, surface_points=4800, offsurface_points=4800, steps=1000, points=8192
+    ),
+    "small": dict(batch_poses=2, surface_points=256, offsurface_points=256, steps=40, points=512),
+}
+
+
+def _model(kind: str):
+    if kind == "pretrained":
+        import vsm_jax
+
+        try:
+            return vsm_jax.load_pretrained(), "pretrained"
+        except (FileNotFoundError, OSError, ValueError) as e:
+            print(f"no pretrained model ({e}); timing a paper-size SIREN at initialisation")
+    from vsm_jax.model import ModelConfig, init_params
+
+    return init_params(jax.random.PRNGKey(0), ModelConfig()), "paper-size-init"
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--size", choices=("full", "small"), default="full")
+    ap.add_argument("--model", choices=("pretrained", "init"), default="pretrained")
+    ap.add_argument("--observations", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32")
+    ap.add_argument("--skip-recovery", action="store_true")
+    ap.add_argument("--out", default="bench")
+    args = ap.parse_args(argv)
+
+    robot = D.scene_robot("widowx200")
+    params, model_name = _model(args.model)
+    icfg = dataclasses.replace(IDENTIFY[args.size], matmul_dtype=args.matmul_dtype)
+    rsz = RECOVER[args.size]
+    scen = D.BrokenMotor("elbow", 0.5)
+    obs = D.observe(
+        scen,
+        R.sample_qpos(robot, args.observations + 1, 7),
+        n_points=rsz["points"],
+        n_off=rsz["points"],
+        method="exact",
+        seed=7,
+    )
+
+    # Identification: compile apart, then steady state per observation.
+    fn, p = D.make_identify(params, icfg)
+    pts = jnp.asarray(D.subsample(obs.points[0], icfg.points))
+    lo, hi = jnp.asarray(robot.lower), jnp.asarray(robot.upper)
+    t0 = time.perf_counter()
+    compiled = fn.lower(p, pts, lo, hi, jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t0
+    _, steady, _ = timed(
+        lambda k: compiled(p, pts, lo, hi, k), jax.random.PRNGKey(1), repeats=args.repeats
+    )
+    rec = {
+        "model": model_name,
+        "size": args.size,
+        "identify": {
+            "config": dataclasses.asdict(icfg),
+            "candidates": icfg.candidates,
+            "compile_s": compile_s,
+            "seconds_per_observation": steady,
+            "candidate_points_per_s": icfg.candidates * icfg.points / steady,
+            "target_s_h100": 1.0,
+        },
+    }
+    print(
+        f"identify: {steady:.3f} s / observation ({icfg.candidates} candidates x {icfg.points} points), "
+        f"compile {compile_s:.1f} s"
+    )
+
+    if not args.skip_recovery:
+        train_obs, held = (
+            obs.take(np.arange(args.observations)),
+            obs.take(np.array([args.observations])),
+        )
+        base = D.RecoverConfig(
+            batch_poses=rsz["batch_poses"],
+            surface_points=rsz["surface_points"],
+            offsurface_points=rsz["offsurface_points"],
+            patience=10**6,
+        )
+        spc = base.steps_per_call
+        with tempfile.TemporaryDirectory() as tmp:
+            one = D.recover(
+                params,
+                train_obs,
+                held,
+                tmp + "/a",
+                robot,
+                dataclasses.replace(base, steps=spc, eval_every=spc),
+                log=lambda *a: None,
+            )
+            full = D.recover(
+                params,
+                train_obs,
+                held,
+                tmp + "/b",
+                robot,
+                dataclasses.replace(base, steps=rsz["steps"], eval_every=rsz["steps"]),
+                log=lambda *a: None,
+            )
+        first_call = one["curve"][-1]["time_s"]
+        steady_step = (full["curve"][-1]["time_s"] - first_call) / max(rsz["steps"] - spc, 1)
+        rec["recovery"] = {
+            "observations": args.observations,
+            "batch_poses": rsz["batch_poses"],
+            "points_per_pose": rsz["surface_points"] + rsz["offsurface_points"],
+            "steps": rsz["steps"],
+            "wall_s_incl_compile": full["curve"][-1]["time_s"],
+            "compile_s_est": max(first_call - spc * steady_step, 0.0),
+            "steady_s_per_step": steady_step,
+            "steps_in_60_s": 60.0 / steady_step,
+            "target_s_h100": 60.0,
+        }
+        print(
+            f"recover: {steady_step * 1e3:.1f} ms / step ({rsz['batch_poses']} poses x "
+            f"{rsz['surface_points'] + rsz['offsurface_points']} points); {60 / steady_step:.0f} steps in 60 s"
+        )
+    rec["machine_name"] = machine_name()
+    write_json("damage", rec, args.out)
+    return rec
+
+
+if __name__ == "__main__":
+    main()
