@@ -14,7 +14,9 @@ BOX = '<geom type="box" pos="0.05 -0.03 0.2" size="0.1 0.08 0.2" material="m"/>'
 def _depth(model, cams, backend):
     if backend == "mjx":
         rig = data.stack_cameras(cams)
-        return np.asarray(jax.jit(data.make_mjx_depth(model, rig))(jnp.asarray(model.qpos0, jnp.float32)))
+        return np.asarray(
+            jax.jit(data.make_mjx_depth(model, rig))(jnp.asarray(model.qpos0, jnp.float32))
+        )
     gl = data.GLDepth(model, cams)
     try:
         return gl(model.qpos0)
@@ -26,7 +28,9 @@ def test_scene_cameras_match_the_paper(robot):
     cams = camlib.cameras_from_model(robot.model, 640, 480)
     assert [c.name for c in cams] == ["cam_pp", "cam_np", "cam_nn", "cam_pn", "cam_top"]
     for c in cams:
-        assert np.isclose(np.degrees(2 * np.arctan(320 / c.fx)), 69.4, atol=0.05)  # D435i horizontal FOV
+        assert np.isclose(
+            np.degrees(2 * np.arctan(320 / c.fx)), 69.4, atol=0.05
+        )  # D435i horizontal FOV
         assert (c.cx, c.cy) == (319.5, 239.5)
         camlib.check_camera(c)
     side = np.array([c.position for c in cams[:4]])
@@ -68,8 +72,10 @@ def _angles(n, ref):
 
 
 def test_normals_on_sphere_and_box(analytic_model):
-    geoms = ('<geom type="sphere" pos="0.15 0 0.3" size="0.1" material="m"/>'
-             '<geom type="box" pos="-0.2 0 0.2" size="0.1 0.1 0.1" euler="0 0 0.5" material="m"/>')
+    geoms = (
+        '<geom type="sphere" pos="0.15 0 0.3" size="0.1" material="m"/>'
+        '<geom type="box" pos="-0.2 0 0.2" size="0.1 0.1 0.1" euler="0 0 0.5" material="m"/>'
+    )
     model = analytic_model(geoms, pos="0 -1 0.8", xyaxes="1 0 0 0 0.6 0.8")  # oblique view
     (cam,) = camlib.cameras_from_model(model, 160, 120)
     depth = jnp.asarray(_depth(model, (cam,), "mjx")[0])

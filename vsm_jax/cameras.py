@@ -92,7 +92,9 @@ def check_camera(cam: Camera) -> Camera:
     if cam.width < 3 or cam.height < 3:
         raise ValueError(f"camera {cam.name!r}: resolution {cam.width}x{cam.height} too small")
     if not (cam.fx > 0 and cam.fy > 0):
-        raise ValueError(f"camera {cam.name!r}: focal lengths must be > 0 px, got {cam.fx}, {cam.fy}")
+        raise ValueError(
+            f"camera {cam.name!r}: focal lengths must be > 0 px, got {cam.fx}, {cam.fy}"
+        )
     T = np.asarray(cam.T_base_cam, np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"camera {cam.name!r}: T_base_cam must be a finite 4x4, got {T.shape}")
@@ -124,13 +126,25 @@ def cameras_from_model(
     for c in ids:
         name = model.cam(c).name or f"cam{c}"
         if model.cam_bodyid[c] != 0:
-            raise ValueError(f"camera {name!r} is attached to a moving body; only world-fixed cameras are supported")
+            raise ValueError(
+                f"camera {name!r} is attached to a moving body; only world-fixed cameras are supported"
+            )
         if np.any(model.cam_sensorsize[c] > 0):
-            raise ValueError(f"camera {name!r} uses sensorsize/focal intrinsics; give it a fovy instead")
+            raise ValueError(
+                f"camera {name!r} uses sensorsize/focal intrinsics; give it a fovy instead"
+            )
         T = np.eye(4)
         T[:3, :3] = d.cam_xmat[c].reshape(3, 3) @ _MJ_TO_CV
         T[:3, 3] = d.cam_xpos[c]
-        cams.append(Camera(name, int(width), int(height), *intrinsics_from_fovy(model.cam_fovy[c], width, height), T))
+        cams.append(
+            Camera(
+                name,
+                int(width),
+                int(height),
+                *intrinsics_from_fovy(model.cam_fovy[c], width, height),
+                T,
+            )
+        )
     if not cams:
         raise ValueError("the model has no cameras")
     return tuple(cams)

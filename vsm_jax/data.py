@@ -83,8 +83,14 @@ def stack_cameras(cams) -> Camera:
         raise ValueError("all cameras of a rig must share one resolution")
     f32 = lambda k: jnp.asarray(np.array([getattr(c, k) for c in cams]), jnp.float32)  # noqa: E731
     return Camera(
-        "+".join(c.name for c in cams), cams[0].width, cams[0].height,
-        f32("fx"), f32("fy"), f32("cx"), f32("cy"), f32("T_base_cam"),
+        "+".join(c.name for c in cams),
+        cams[0].width,
+        cams[0].height,
+        f32("fx"),
+        f32("fy"),
+        f32("cx"),
+        f32("cy"),
+        f32("T_base_cam"),
     )
 
 
@@ -269,7 +275,9 @@ class GLDepth:
     def __init__(self, model: mujoco.MjModel, cams):
         self.cams = tuple(cams)
         W, H = self.cams[0].width, self.cams[0].height
-        self.model = copy.copy(model)  # the offscreen buffer may need to grow; leave the caller's model alone
+        self.model = copy.copy(
+            model
+        )  # the offscreen buffer may need to grow; leave the caller's model alone
         self.model.vis.global_.offwidth = max(W, model.vis.global_.offwidth)
         self.model.vis.global_.offheight = max(H, model.vis.global_.offheight)
         self.data = mujoco.MjData(self.model)
@@ -302,9 +310,17 @@ class Observer:
     `true_cams` render; `cams` (= true_cams, or a miscalibrated copy under noise) are what the
     observer believes, and are what a dataset's meta.json records."""
 
-    def __init__(self, robot: Robot, width: int, height: int, backend: str = "mjx",
-                 cfg: ObserveConfig = ObserveConfig(), noise: NoiseConfig | None = None,
-                 seed: int = 0, include_static: bool = True):
+    def __init__(
+        self,
+        robot: Robot,
+        width: int,
+        height: int,
+        backend: str = "mjx",
+        cfg: ObserveConfig = ObserveConfig(),
+        noise: NoiseConfig | None = None,
+        seed: int = 0,
+        include_static: bool = True,
+    ):
         if backend not in ("mjx", "opengl"):
             raise ValueError(f"backend must be 'mjx' or 'opengl', got {backend!r}")
         self.robot, self.backend = robot, backend
@@ -312,7 +328,10 @@ class Observer:
         self.noise = noise
         if noise is not None:
             rng = np.random.default_rng([seed, 0xCA1])
-            self.cams = tuple(camlib.perturb_camera(c, rng, noise.ext_rot_deg, noise.ext_trans) for c in self.true_cams)
+            self.cams = tuple(
+                camlib.perturb_camera(c, rng, noise.ext_rot_deg, noise.ext_trans)
+                for c in self.true_cams
+            )
             cfg = dataclasses.replace(cfg, depth_noise=noise.depth_noise)
         else:
             self.cams = self.true_cams
@@ -357,11 +376,15 @@ class Observer:
         """The compiled batch function (for benchmarks that time compilation apart)."""
         J = self.robot.num_joints
         if self.backend == "mjx":
-            return self._fn.lower(jax.ShapeDtypeStruct((batch, J), jnp.float32),
-                                  jax.ShapeDtypeStruct((batch,), jnp.int32)).compile()
+            return self._fn.lower(
+                jax.ShapeDtypeStruct((batch, J), jnp.float32),
+                jax.ShapeDtypeStruct((batch,), jnp.int32),
+            ).compile()
         C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
-        return self._fn.lower(jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
-                              jax.ShapeDtypeStruct((batch,), jnp.int32)).compile()
+        return self._fn.lower(
+            jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
+            jax.ShapeDtypeStruct((batch,), jnp.int32),
+        ).compile()
 
 
 def _over_poses(fn):
@@ -375,12 +398,30 @@ def _over_poses(fn):
 _OBSERVERS: dict = {}
 
 
+_ROBOTS: dict = {}
+
+
 def _robot(robot_or_scene) -> Robot:
-    return robot_or_scene if isinstance(robot_or_scene, Robot) else load_robot(robot_or_scene)
+    """A Robot, loading a scene name/path once per process (so its observers stay compiled)."""
+    if isinstance(robot_or_scene, Robot):
+        return robot_or_scene
+    key = str(robot_or_scene)
+    if key not in _ROBOTS:
+        _ROBOTS[key] = load_robot(robot_or_scene)
+    return _ROBOTS[key]
 
 
-def get_observer(robot_or_scene, width=160, height=120, backend="mjx", points=8192,
-                 off_points=4096, noise: bool | NoiseConfig = False, seed=0, **cfg_kw) -> Observer:
+def get_observer(
+    robot_or_scene,
+    width=160,
+    height=120,
+    backend="mjx",
+    points=8192,
+    off_points=4096,
+    noise: bool | NoiseConfig = False,
+    seed=0,
+    **cfg_kw,
+) -> Observer:
     """A cached Observer (compiles once per robot and settings)."""
     robot = _robot(robot_or_scene)
     noise_cfg = NoiseConfig() if noise is True else (noise or None)
@@ -392,22 +433,36 @@ def get_observer(robot_or_scene, width=160, height=120, backend="mjx", points=81
     return hit
 
 
-def render_observation(robot_or_scene, qpos_batch, width=160, height=120, backend="mjx",
-                       points=8192, off_points=4096, noise=False, seed=0, index=None,
-                       batch=16, return_depth=True, **cfg_kw) -> dict:
+def render_observation(
+    robot_or_scene,
+    qpos_batch,
+    width=160,
+    height=120,
+    backend="mjx",
+    points=8192,
+    off_points=4096,
+    noise=False,
+    seed=0,
+    index=None,
+    batch=16,
+    return_depth=True,
+    **cfg_kw,
+) -> dict:
     """Observes the robot at actual joint angles qpos_batch (B, J) radians through the scene's
     cameras and the same pipeline as `collect`. Returns numpy arrays: points (B, P, 3),
     normals (B, P, 3), off_points (B, M, 3), off_sdf (B, M), depth (B, C, H, W), num_observed (B,).
     Pass a changed scene (e.g. "widowx200_extended") or angles a broken motor really
     reached to see what the robot would see."""
-    obs = get_observer(robot_or_scene, width, height, backend, points, off_points, noise, seed, **cfg_kw)
+    obs = get_observer(
+        robot_or_scene, width, height, backend, points, off_points, noise, seed, **cfg_kw
+    )
     q = check_qpos(obs.robot, np.asarray(qpos_batch, np.float32).reshape(-1, obs.robot.num_joints))
     idx = np.arange(len(q)) if index is None else np.asarray(index).reshape(-1)
     if len(idx) != len(q):
         raise ValueError(f"index has {len(idx)} entries for {len(q)} poses")
     outs = []
     for s in range(0, len(q), batch):
-        qb, ib = _pad(q[s:s + batch], batch), _pad(idx[s:s + batch], batch)
+        qb, ib = _pad(q[s : s + batch], batch), _pad(idx[s : s + batch], batch)
         o = obs(qb, ib)
         n = min(batch, len(q) - s)
         outs.append({k: np.asarray(v)[:n] for k, v in o.items() if return_depth or k != "depth"})
@@ -427,8 +482,11 @@ def pose_qpos(robot: Robot, seed: int, indices) -> np.ndarray:
     """Uniform random joint angles within the limits for pose ids `indices`, (n, J) f32.
     Pose i's angles depend only on (seed, i), so a resumed run recomputes the same poses."""
     idx = np.asarray(indices, np.int64).reshape(-1)
-    u = np.stack([np.random.default_rng([int(seed), int(i)]).random(robot.num_joints) for i in idx]) \
-        if len(idx) else np.zeros((0, robot.num_joints))
+    u = (
+        np.stack([np.random.default_rng([int(seed), int(i)]).random(robot.num_joints) for i in idx])
+        if len(idx)
+        else np.zeros((0, robot.num_joints))
+    )
     return (robot.lower + u * (robot.upper - robot.lower)).astype(np.float32)
 
 
@@ -438,7 +496,7 @@ def make_split(n: int, seed: int, fractions=SPLIT_FRACTIONS) -> dict:
     n_val = int(round(fractions[1] * n))
     n_test = int(round(fractions[2] * n))
     n_train = n - n_val - n_test
-    parts = perm[:n_train], perm[n_train:n_train + n_val], perm[n_train + n_val:]
+    parts = perm[:n_train], perm[n_train : n_train + n_val], perm[n_train + n_val :]
     return {k: sorted(int(i) for i in p) for k, p in zip(("train", "val", "test"), parts)}
 
 
@@ -455,7 +513,9 @@ def _atomic_write_bytes(path: Path, write) -> None:
 
 
 def write_meta(out: Path, meta: dict) -> None:
-    _atomic_write_bytes(Path(out) / "meta.json", lambda f: f.write(json.dumps(meta, indent=1).encode()))
+    _atomic_write_bytes(
+        Path(out) / "meta.json", lambda f: f.write(json.dumps(meta, indent=1).encode())
+    )
 
 
 def write_shard(path: Path, arrays: dict) -> None:
@@ -467,27 +527,51 @@ def shard_name(k: int) -> str:
     return f"shard-{k:05d}.npz"
 
 
-def write_dataset(out, qpos, points, normals, joint_names, robot="real", cameras=(),
-                  off_points=None, off_sdf=None, split=None, seed=0, shard_size=500,
-                  scene_box=SCENE_BOX, extra_meta=None) -> Path:
+def write_dataset(
+    out,
+    qpos,
+    points,
+    normals,
+    joint_names,
+    robot="real",
+    cameras=(),
+    off_points=None,
+    off_sdf=None,
+    split=None,
+    seed=0,
+    shard_size=500,
+    scene_box=SCENE_BOX,
+    extra_meta=None,
+) -> Path:
     """Writes arrays in the dataset format (e.g. a real robot's recordings): qpos (n, J)
     radians, points/normals (n, P, 3) metres, base frame. Returns the directory."""
     out = _prepare_out(out)
     qpos, points, normals = (np.asarray(a, np.float32) for a in (qpos, points, normals))
     n = len(qpos)
     meta = {
-        "format_version": FORMAT_VERSION, "robot": str(robot), "joint_names": list(joint_names),
-        "units": dict(UNITS), "cameras": [c.to_dict() if isinstance(c, Camera) else c for c in cameras],
-        "scene_box": scene_box, "split": split or make_split(n, seed),
+        "format_version": FORMAT_VERSION,
+        "robot": str(robot),
+        "joint_names": list(joint_names),
+        "units": dict(UNITS),
+        "cameras": [c.to_dict() if isinstance(c, Camera) else c for c in cameras],
+        "scene_box": scene_box,
+        "split": split or make_split(n, seed),
         "points_per_pose": int(points.shape[1]),
         "off_points_per_pose": None if off_points is None else int(np.shape(off_points)[1]),
-        "num_poses": n, "seed": seed, "shard_size": int(shard_size), **(extra_meta or {}),
+        "num_poses": n,
+        "seed": seed,
+        "shard_size": int(shard_size),
+        **(extra_meta or {}),
     }
     write_meta(out, meta)
     for k, s in enumerate(range(0, n, shard_size)):
         sl = slice(s, s + shard_size)
-        arrays = {"qpos": qpos[sl], "points": points[sl], "normals": normals[sl],
-                  "index": np.arange(s, min(s + shard_size, n), dtype=np.int64)}
+        arrays = {
+            "qpos": qpos[sl],
+            "points": points[sl],
+            "normals": normals[sl],
+            "index": np.arange(s, min(s + shard_size, n), dtype=np.int64),
+        }
         if off_points is not None:
             arrays["off_points"] = np.asarray(off_points, np.float32)[sl]
             arrays["off_sdf"] = np.asarray(off_sdf, np.float32)[sl]
@@ -510,14 +594,38 @@ def _prepare_out(out) -> Path:
 # --------------------------------------------------------------------------- collection
 
 
-_CONFIG_KEYS = ("robot", "joint_names", "num_poses", "seed", "backend", "noise", "points_per_pose",
-                "off_points_per_pose", "shard_size", "width", "height")
+_CONFIG_KEYS = (
+    "robot",
+    "joint_names",
+    "num_poses",
+    "seed",
+    "backend",
+    "noise",
+    "points_per_pose",
+    "off_points_per_pose",
+    "shard_size",
+    "width",
+    "height",
+)
 
 
-def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height: int = 480,
-            backend: str = "mjx", seed: int = 0, points: int = 8192, off_points: int = 4096,
-            shard_size: int = 500, batch: int | None = None, noise: bool = False,
-            progress: bool = True, max_shards: int | None = None, **cfg_kw) -> Path:
+def collect(
+    out,
+    robot="widowx200",
+    poses: int = 10000,
+    width: int = 640,
+    height: int = 480,
+    backend: str = "mjx",
+    seed: int = 0,
+    points: int = 8192,
+    off_points: int = 4096,
+    shard_size: int = 500,
+    batch: int | None = None,
+    noise: bool = False,
+    progress: bool = True,
+    max_shards: int | None = None,
+    **cfg_kw,
+) -> Path:
     """Collects (or resumes) a dataset in `out`; returns the directory.
 
     Shards cover fixed pose-id ranges and pose i depends only on (seed, i), so a resumed run
@@ -529,7 +637,9 @@ def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height
     rob = _robot(robot)
     out = _prepare_out(out)
     if batch is None:
-        batch = default_batch(width, height, len(camlib.cameras_from_model(rob.model, width, height)))
+        batch = default_batch(
+            width, height, len(camlib.cameras_from_model(rob.model, width, height))
+        )
     batch = max(1, min(int(batch), shard_size))
     obs = get_observer(rob, width, height, backend, points, off_points, noise, seed, **cfg_kw)
     meta = {
@@ -558,12 +668,16 @@ def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height
         try:
             old = json.loads(meta_path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{meta_path} is unreadable ({e}); remove it or use another --out") from e
+            raise ValueError(
+                f"{meta_path} is unreadable ({e}); remove it or use another --out"
+            ) from e
         diff = [k for k in _CONFIG_KEYS if old.get(k) != json.loads(json.dumps(meta[k]))]
         if diff:
             k = diff[0]
-            raise ValueError(f"{out} holds a dataset collected with other settings ({k}: {old.get(k)!r}, "
-                             f"now {meta[k]!r}); use another --out")
+            raise ValueError(
+                f"{out} holds a dataset collected with other settings ({k}: {old.get(k)!r}, "
+                f"now {meta[k]!r}); use another --out"
+            )
     write_meta(out, meta)
     for tmp in out.glob("*.tmp"):
         tmp.unlink()  # a killed run's half-written shard
@@ -595,13 +709,17 @@ def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height
 
     def consume(item):
         k, idx, s, n, res = item
-        res = {key: np.asarray(v)[:n] for key, v in res.items() if key != "depth"}  # blocks on the device
+        res = {
+            key: np.asarray(v)[:n] for key, v in res.items() if key != "depth"
+        }  # blocks on the device
         bad = np.nonzero(res["num_observed"] == 0)[0]
         if len(bad):
             raise RuntimeError(f"pose {int(idx[s + bad[0]])} produced no observed surface points")
         for key in ("points", "normals", "off_points", "off_sdf"):
             if not np.all(np.isfinite(res[key])):
-                raise RuntimeError(f"non-finite {key} in poses {int(idx[s])}..{int(idx[s + n - 1])}")
+                raise RuntimeError(
+                    f"non-finite {key} in poses {int(idx[s])}..{int(idx[s + n - 1])}"
+                )
         buf = buffers.setdefault(k, {"parts": [], "have": 0})
         buf["parts"].append((s, res))
         buf["have"] += n
@@ -609,9 +727,12 @@ def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height
             parts = [r for _, r in sorted(buf.pop("parts"), key=lambda p: p[0])]
             del buffers[k]
             arrays = {
-                "qpos": pose_qpos(rob, seed, idx), "index": idx,
-                **{key: np.concatenate([p[key] for p in parts]).astype(np.float32)
-                   for key in ("points", "normals", "off_points", "off_sdf")},
+                "qpos": pose_qpos(rob, seed, idx),
+                "index": idx,
+                **{
+                    key: np.concatenate([p[key] for p in parts]).astype(np.float32)
+                    for key in ("points", "normals", "off_points", "off_sdf")
+                },
             }
             while len(writes) >= 2:
                 writes.popleft().result()
@@ -623,7 +744,7 @@ def collect(out, robot="widowx200", poses: int = 10000, width: int = 640, height
             q = pose_qpos(rob, seed, idx)
             for s in range(0, len(idx), batch):
                 n = min(batch, len(idx) - s)
-                res = obs(_pad(q[s:s + n], batch), _pad(idx[s:s + n], batch))  # async dispatch
+                res = obs(_pad(q[s : s + n], batch), _pad(idx[s : s + n], batch))  # async dispatch
                 pending.append((k, idx, s, n, res))
                 if len(pending) > 1:  # keep one batch queued on the device while the host works
                     consume(pending.popleft())
@@ -701,13 +822,21 @@ class Dataset:
         if name not in self.split:
             raise ValueError(f"split {name!r} not in {sorted(self.split)} of {self.path}")
         rows = np.searchsorted(self.index, self.split[name])
-        ok = (rows < len(self.index)) & (self.index[np.minimum(rows, len(self.index) - 1)] == self.split[name])
+        ok = (rows < len(self.index)) & (
+            self.index[np.minimum(rows, len(self.index) - 1)] == self.split[name]
+        )
         if not ok.all():
             raise ValueError(f"split {name!r} of {self.path} names poses not in the loaded data")
         take = lambda a: None if a is None else a[rows]  # noqa: E731
-        return dataclasses.replace(self, qpos=self.qpos[rows], points=self.points[rows],
-                                   normals=self.normals[rows], index=self.index[rows],
-                                   off_points=take(self.off_points), off_sdf=take(self.off_sdf))
+        return dataclasses.replace(
+            self,
+            qpos=self.qpos[rows],
+            points=self.points[rows],
+            normals=self.normals[rows],
+            index=self.index[rows],
+            off_points=take(self.off_points),
+            off_sdf=take(self.off_sdf),
+        )
 
 
 def _read_shard(path: Path, J: int, P: int, M: int | None, expect_index=None) -> dict:
@@ -727,7 +856,9 @@ def _read_shard(path: Path, J: int, P: int, M: int | None, expect_index=None) ->
     shapes = {"qpos": (n, J), "points": (n, P, 3), "normals": (n, P, 3), "index": (n,)}
     if all(has_off):
         if M is not None and arrays["off_sdf"].ndim == 2 and arrays["off_sdf"].shape[1] != M:
-            raise ValueError(f"{path}: off_sdf has {arrays['off_sdf'].shape[1]} samples per pose, meta says {M}")
+            raise ValueError(
+                f"{path}: off_sdf has {arrays['off_sdf'].shape[1]} samples per pose, meta says {M}"
+            )
         m = arrays["off_sdf"].shape[1] if arrays["off_sdf"].ndim == 2 else -1
         shapes.update(off_points=(n, m, 3), off_sdf=(n, m))
     for k, shape in shapes.items():
@@ -741,9 +872,13 @@ def _read_shard(path: Path, J: int, P: int, M: int | None, expect_index=None) ->
             raise ValueError(f"{path}: {k} contains NaN or infinite values")
     nn = np.linalg.norm(arrays["normals"], axis=-1)
     if n and np.abs(nn - 1).max() > 1e-3:
-        raise ValueError(f"{path}: normals are not unit vectors (|n| in [{nn.min():.4f}, {nn.max():.4f}])")
+        raise ValueError(
+            f"{path}: normals are not unit vectors (|n| in [{nn.min():.4f}, {nn.max():.4f}])"
+        )
     if expect_index is not None and not np.array_equal(arrays["index"], expect_index):
-        raise ValueError(f"{path}: holds poses {arrays['index'][:3]}..., expected {expect_index[0]}..{expect_index[-1]}")
+        raise ValueError(
+            f"{path}: holds poses {arrays['index'][:3]}..., expected {expect_index[0]}..{expect_index[-1]}"
+        )
     return arrays
 
 
@@ -771,7 +906,9 @@ def load_dataset(path, split: str | None = None, robot: Robot | str | None = Non
     if robot is not None:
         robot = _robot(robot)
         if names != robot.joint_names:
-            raise ValueError(f"{meta_path}: joint_names {list(names)} do not match the robot's {list(robot.joint_names)}")
+            raise ValueError(
+                f"{meta_path}: joint_names {list(names)} do not match the robot's {list(robot.joint_names)}"
+            )
     J, P, N = len(names), int(meta["points_per_pose"]), int(meta["num_poses"])
     M = meta.get("off_points_per_pose")
     shards = sorted(path.glob("shard-*.npz"))
@@ -802,17 +939,31 @@ def load_dataset(path, split: str | None = None, robot: Robot | str | None = Non
         have[index] = True
         first = int(np.argmin(have))
         size = meta.get("shard_size")
-        where = f"{shard_name(first // size)} (poses {first // size * size}..)" if size else f"pose {first}"
-        raise FileNotFoundError(f"{path}: missing {N - len(index)} of {N} poses, first missing in {where}")
+        where = (
+            f"{shard_name(first // size)} (poses {first // size * size}..)"
+            if size
+            else f"pose {first}"
+        )
+        raise FileNotFoundError(
+            f"{path}: missing {N - len(index)} of {N} poses, first missing in {where}"
+        )
     order = np.argsort(index, kind="stable")
     cat = lambda k: np.concatenate([p[k] for p in parts])[order]  # noqa: E731
     split_ids = {k: np.asarray(v, np.int64) for k, v in meta.get("split", {}).items()}
     for k, v in split_ids.items():
         if len(v) and (v.min() < 0 or v.max() >= N):
             raise ValueError(f"{meta_path}: split {k!r} has pose ids outside 0..{N - 1}")
-    ds = Dataset(path, meta, cat("qpos"), cat("points"), cat("normals"), index[order],
-                 cat("off_points") if with_off else None, cat("off_sdf") if with_off else None,
-                 split_ids)
+    ds = Dataset(
+        path,
+        meta,
+        cat("qpos"),
+        cat("points"),
+        cat("normals"),
+        index[order],
+        cat("off_points") if with_off else None,
+        cat("off_sdf") if with_off else None,
+        split_ids,
+    )
     return ds.subset(split) if split is not None else ds
 
 

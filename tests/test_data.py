@@ -1,0 +1,216 @@
+"""Dataset pipeline: backends agree, clouds lie on the true surface, off-surface targets match
+the exact SDF, poses span the limits, collection resumes exactly, bad inputs fail clearly."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vsm_jax import data
+from vsm_jax.robot import gt_sdf_numpy
+
+TINY = dict(
+    poses=20,
+    width=64,
+    height=48,
+    points=256,
+    off_points=128,
+    shard_size=8,
+    batch=4,
+    seed=3,
+    progress=False,
+)
+
+
+@pytest.fixture(scope="module")
+def observed(robot):
+    """Three poses observed at 160x120 through both backends (one compile each)."""
+    q = data.pose_qpos(robot, 11, range(3))
+    kw = dict(width=160, height=120, points=2048, off_points=2048, batch=3)
+    return q, {be: data.render_observation(robot, q, backend=be, **kw) for be in ("mjx", "opengl")}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ds"
+    return data.collect(out, **TINY)
+
+
+def test_backends_agree_on_robot_pixels(observed):
+    _, obs = observed
+    a, b = obs["mjx"]["depth"], obs["opengl"]["depth"]
+    robot_px = np.isfinite(a) & np.isfinite(b) & (a < 1.6)  # the robot and nearby floor
+    assert robot_px.sum() > 1000
+    assert np.median(np.abs(a[robot_px] - b[robot_px])) <= 1e-3
+    assert np.mean(np.isfinite(a) != np.isfinite(b)) < 0.01
+
+
+@pytest.mark.parametrize("backend", ["mjx", "opengl"])
+def test_points_lie_on_the_true_surface(robot, observed, backend):
+    q, obs = observed
+    o = obs[backend]
+    assert o["points"].shape == (3, 2048, 3) and o["off_sdf"].shape == (3, 2048)
+    assert np.allclose(np.linalg.norm(o["normals"], axis=-1), 1, atol=1e-4)
+    lo, hi = np.array(data.SCENE_BOX["min"]), np.array(data.SCENE_BOX["max"])
+    assert np.all((o["points"] >= lo) & (o["points"] <= hi)) and o["points"][..., 2].min() >= 0.005
+    for i in range(len(q)):
+        s = gt_sdf_numpy(robot, o["points"][i], q[i])
+        assert np.mean(np.abs(s) <= 2e-3) >= 0.95
+
+
+def test_off_surface_targets_match_exact_sdf(robot, observed):
+    q, obs = observed
+    o = obs["mjx"]
+    true = np.concatenate([gt_sdf_numpy(robot, o["off_points"][i], q[i]) for i in range(len(q))])
+    est = o["off_sdf"].reshape(-1)
+    far = np.abs(true) >= 5e-3
+    assert np.mean(np.sign(true[far]) == np.sign(est[far])) >= 0.95
+    near = far & (np.abs(true) < 0.05)
+    assert np.median(np.abs(est[near] - true[near])) <= 5e-3
+    assert (true < 0).mean() > 0.03  # the near-surface half reaches inside the body
+    assert np.all(np.abs(est) >= np.abs(true) - 2e-3)  # an upper bound, up to sampling
+
+
+def test_poses_span_the_joint_limits(robot):
+    q = data.pose_qpos(robot, 0, range(2000))
+    span = robot.upper - robot.lower
+    assert np.all(span > 1.0)  # radians, not degrees read as radians
+    assert np.all(q.min(0) - robot.lower < 0.02 * span) and np.all(
+        robot.upper - q.max(0) < 0.02 * span
+    )
+    assert np.array_equal(data.pose_qpos(robot, 0, [5, 1999]), q[[5, 1999]])  # pure in (seed, i)
+
+
+def test_split_is_fixed_by_the_seed():
+    a, b, c = data.make_split(1000, 7), data.make_split(1000, 7), data.make_split(1000, 8)
+    assert a == b and a != c
+    assert [len(a[k]) for k in ("train", "val", "test")] == [900, 50, 50]
+    assert sorted(a["train"] + a["val"] + a["test"]) == list(range(1000))
+
+
+def test_collect_writes_a_valid_dataset(reference, robot):
+    ds = data.load_dataset(reference, robot=robot)
+    assert len(ds) == 20 and ds.has_off_surface
+    assert ds.points.shape == (20, 256, 3) and ds.off_sdf.shape == (20, 128)
+    assert np.array_equal(ds.index, np.arange(20))
+    meta = json.loads((reference / "meta.json").read_text())
+    assert meta["split"] == data.make_split(20, 3) and meta["units"] == {
+        "length": "m",
+        "angle": "rad",
+    }
+    assert {c["name"] for c in meta["cameras"]} == {
+        "cam_pp",
+        "cam_np",
+        "cam_nn",
+        "cam_pn",
+        "cam_top",
+    }
+    train = data.load_dataset(reference, split="train")
+    assert list(train.index) == meta["split"]["train"]
+    assert np.array_equal(train.qpos, data.pose_qpos(robot, 3, meta["split"]["train"]))
+
+
+def test_resume_after_interruption_is_identical(reference, tmp_path):
+    out = tmp_path / "ds"
+    data.collect(out, max_shards=1, **TINY)  # "killed" after the first shard
+    assert sorted(p.name for p in out.glob("shard-*.npz")) == ["shard-00000.npz"]
+    (out / "shard-00001.npz.tmp").write_bytes(b"half a shard")  # a killed write
+    shutil.copy(reference / "shard-00002.npz", out / "shard-00002.npz")
+    with open(out / "shard-00002.npz", "r+b") as f:  # a truncated shard
+        f.truncate(1000)
+    data.collect(out, **TINY)
+    assert not list(out.glob("*.tmp"))
+    a, b = data.load_dataset(reference), data.load_dataset(out)
+    for k in ("qpos", "points", "normals", "off_points", "off_sdf", "index"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    with pytest.raises(ValueError, match="other settings"):
+        data.collect(out, **{**TINY, "seed": 4})
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rewrite(path, **changes):
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    np.savez(path, **arrays)
+    return arrays
+
+
+def test_bad_inputs_name_the_offending_file(reference, tmp_path, robot):
+    d = _copy(reference, tmp_path / "missing")
+    (d / "shard-00001.npz").unlink()
+    with pytest.raises(FileNotFoundError, match="shard-00001.npz"):
+        data.load_dataset(d)
+
+    d = _copy(reference, tmp_path / "corrupt")
+    (d / "shard-00001.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="shard-00001.npz.*corrupt"):
+        data.load_dataset(d)
+
+    d = _copy(reference, tmp_path / "nan")
+    with np.load(d / "shard-00002.npz") as z:
+        pts = z["points"].copy()
+    pts[0, 0, 0] = np.nan
+    _rewrite(d / "shard-00002.npz", points=pts)
+    with pytest.raises(ValueError, match="shard-00002.npz: points contains NaN"):
+        data.load_dataset(d)
+
+    d = _copy(reference, tmp_path / "dtype")
+    with np.load(d / "shard-00000.npz") as z:
+        q = z["qpos"].astype(np.float64)
+    _rewrite(d / "shard-00000.npz", qpos=q)
+    with pytest.raises(ValueError, match="shard-00000.npz: qpos has dtype float64"):
+        data.load_dataset(d)
+
+    d = _copy(reference, tmp_path / "names")
+    meta = json.loads((d / "meta.json").read_text())
+    meta["joint_names"] = ["waist", "shoulder", "elbow", "wrist_rotate"]
+    (d / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="meta.json: joint_names"):
+        data.load_dataset(d, robot=robot)
+
+    with pytest.raises(FileNotFoundError, match="meta.json"):
+        data.load_dataset(_copy(reference, tmp_path / "nometa") / "..")
+    with pytest.raises(ValueError, match="outside its limits"):
+        data.render_observation(robot, np.full((1, 4), 10.0, np.float32))
+
+
+def test_unwritable_out_dir_is_a_clear_cli_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.collect",
+            "--out",
+            str(blocker / "ds"),
+            "--poses",
+            "2",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode != 0 and "not writable" in r.stderr and str(blocker) in r.stderr
+
+
+def test_real_data_without_off_surface(tmp_path, robot):
+    q = data.pose_qpos(robot, 0, range(5))
+    pts = np.random.default_rng(0).uniform(-0.1, 0.1, (5, 32, 3)).astype(np.float32)
+    nrm = np.tile(np.float32([0, 0, 1]), (5, 32, 1))
+    out = data.write_dataset(tmp_path / "real", q, pts, nrm, robot.joint_names, shard_size=2)
+    ds = data.load_dataset(out, robot=robot)
+    assert not ds.has_off_surface and ds.off_sdf is None and np.array_equal(ds.points, pts)
