@@ -13,7 +13,6 @@ from vsm_jax import checkpoint as ckpt
 from vsm_jax.losses import LossConfig, sdf_loss_terms
 from vsm_jax.model import (
     ModelConfig,
-    SelfModel,
     check_query,
     init_params,
     num_params,
@@ -46,13 +45,31 @@ def test_siren_init_statistics(params):
     assert 0.9 < z.std() < 1.1 and abs(z.mean()) < 0.05
 
 
+def _reference_network(net, x_n, a_n):
+    """The paper's network written out by hand: concat(C(x), K(a)) -> head -> linear."""
+
+    def layer(h, name):
+        return np.sin(30.0 * (h @ np.asarray(net[name]["kernel"], np.float64) + np.asarray(net[name]["bias"])))
+
+    c = layer(x_n, "coord_0")
+    k = a_n
+    for i in range(4):
+        k = layer(k, f"kin_{i}")
+    h = np.concatenate([c, k])
+    for i in range(3):
+        h = layer(h, f"head_{i}")
+    return float((h @ np.asarray(net["out"]["kernel"]) + np.asarray(net["out"]["bias"]))[0])
+
+
 def test_query_sdf_matches_network_on_normalised_inputs(params):
-    x = jnp.array([0.12, -0.05, 0.31])
-    a = jnp.array([0.3, -0.4, 1.0, 0.2])
+    x = np.array([0.12, -0.05, 0.31])
+    a = np.array([0.3, -0.4, 1.0, 0.2])
     n = params["norm"]
     np.testing.assert_allclose(float(n["scale"]), 1 / 0.45, rtol=1e-6)
-    raw = SelfModel(ModelConfig()).apply({"params": params["net"]}, (x - n["center"]) * n["scale"], a / np.pi, 30.0)
-    np.testing.assert_allclose(float(query_sdf(params, x, a)), float(raw) * 0.45, rtol=1e-5, atol=1e-8)
+    x_n = (x - np.array([0.0, 0.0, 0.42])) / 0.45  # scene box centre, largest half-extent
+    raw = _reference_network(params["net"], x_n, a / np.pi)
+    got = float(query_sdf(params, jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)))
+    np.testing.assert_allclose(got, raw * 0.45, rtol=1e-3, atol=2e-6)
 
 
 def test_gradients_match_finite_differences(params):

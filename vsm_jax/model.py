@@ -58,17 +58,25 @@ class SineLayer(nn.Module):
     matmul_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, h, omega0):
-        fan_in = h.shape[-1]
+    def __call__(self, h, omega0, extra=None):
+        """sin(omega0 (W [h, extra] + b)). `extra` (the pose's kinematic features) is given
+        apart so that its product with W is computed once per pose, not once per point."""
+        fan_in = h.shape[-1] + (0 if extra is None else extra.shape[-1])
         w = self.param("kernel", _siren_init(fan_in, self.first, self.omega0), (fan_in, self.features))
         b = self.param("bias", _bias_init(fan_in), (self.features,))
         # omega0 folded into the weights: one scale of W instead of one per activation.
         w = w * omega0
-        if self.matmul_dtype == "bfloat16":
-            z = jnp.dot(h.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
-        else:
-            z = h @ w
-        return jnp.sin(z + omega0 * b)
+        bias = omega0 * b
+        n = h.shape[-1]
+        if extra is not None:
+            bias = bias + _dot(extra, w[n:], self.matmul_dtype)
+        return jnp.sin(_dot(h, w[:n], self.matmul_dtype) + bias)
+
+
+def _dot(h, w, matmul_dtype):
+    if matmul_dtype == "bfloat16":
+        return jnp.dot(h.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+    return h @ w
 
 
 class SelfModel(nn.Module):
@@ -92,8 +100,8 @@ class SelfModel(nn.Module):
         h = x_n
         for layer in self.coord:
             h = layer(h, omega0)
-        h = jnp.concatenate([h, jnp.broadcast_to(k, h.shape[:-1] + k.shape[-1:])], -1)
-        for layer in self.head:
+        h = self.head[0](h, omega0, extra=k)  # == layer(concat(C(x), k)), k's product per pose
+        for layer in self.head[1:]:
             h = layer(h, omega0)
         return self.out(h)[..., 0]
 
