@@ -132,6 +132,15 @@ def _systematic(cdf, n, u0):
     return jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, cdf.shape[0] - 1)
 
 
+def _next_valid(mask):
+    """For each index, the first index at or after it (else before it) where mask is True."""
+    n = mask.shape[0]
+    ar = jnp.arange(n)
+    after = jax.lax.cummin(jnp.where(mask, ar, n), reverse=True)
+    before = jax.lax.cummax(jnp.where(mask, ar, -1))
+    return jnp.where(after < n, after, jnp.maximum(before, 0))
+
+
 def carve_outside(x, depth, rig: Camera, margin: float):
     """Space carving: True where some camera sees point x (N, 3) in front of its observed
     depth by more than `margin`, or where it projects to a pixel with no return. The
@@ -198,9 +207,12 @@ def observe_depth(depth, rig: Camera, key, cfg: ObserveConfig = ObserveConfig())
     cover = _coverage(pts_f, depth, ok & mask, rig, cfg)
     w = jnp.where(mask_f, flat(area) / cover, 0.0)
     cdf = jnp.cumsum(w)
-    idx = _systematic(cdf, cfg.points, jax.random.uniform(k_res))
+    # A GPU's parallel cumsum is not exactly monotone in float32, so a draw can land on a
+    # zero-weight (masked, possibly NaN) pixel: move each draw to the next usable pixel.
+    nxt = _next_valid(mask_f)
+    idx = nxt[_systematic(cdf, cfg.points, jax.random.uniform(k_res))]
     points, normals = pts_f[idx], nrm_f[idx]
-    ref = pts_f[_systematic(cdf, cfg.ref_points, jax.random.uniform(k_ref))]
+    ref = pts_f[nxt[_systematic(cdf, cfg.ref_points, jax.random.uniform(k_ref))]]
 
     lo, hi = jnp.asarray(cfg.box_min, jnp.float32), jnp.asarray(cfg.box_max, jnp.float32)
     m_near = cfg.off_points // 2
