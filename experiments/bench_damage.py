@@ -36,7 +36,7 @@ RECOVER = {
     "full": dict(
         batch_poses=32, surface_points=4800, offsurface_points=4800, steps=1000, points=8192
     ),
-    "small": dict(batch_poses=2, surface_points=256, offsurface_points=256, steps=40, points=512),
+    "small": dict(batch_poses=2, surface_points=256, offsurface_points=256, steps=150, points=512),
 }
 
 
@@ -120,32 +120,27 @@ def main(argv=None) -> dict:
         )
         spc = base.steps_per_call
         with tempfile.TemporaryDirectory() as tmp:
-            one = D.recover(
-                params,
-                train_obs,
-                held,
-                tmp + "/a",
-                robot,
-                dataclasses.replace(base, steps=spc, eval_every=spc),
-                log=lambda *a: None,
-            )
+            # one run, its error logged after every scanned call: the first call holds the compile
             full = D.recover(
                 params,
                 train_obs,
                 held,
-                tmp + "/b",
+                tmp,
                 robot,
-                dataclasses.replace(base, steps=rsz["steps"], eval_every=rsz["steps"]),
+                dataclasses.replace(base, steps=rsz["steps"], eval_every=spc),
                 log=lambda *a: None,
             )
-        first_call = one["curve"][-1]["time_s"]
-        steady_step = (full["curve"][-1]["time_s"] - first_call) / max(rsz["steps"] - spc, 1)
+        cv = full["curve"]
+        first_call = cv[1]["time_s"]
+        steady_step = (cv[-1]["time_s"] - first_call) / max(cv[-1]["step"] - cv[1]["step"], 1)
         rec["recovery"] = {
             "observations": args.observations,
             "batch_poses": rsz["batch_poses"],
             "points_per_pose": rsz["surface_points"] + rsz["offsurface_points"],
             "steps": rsz["steps"],
-            "wall_s_incl_compile": full["curve"][-1]["time_s"],
+            "wall_s_incl_compile": cv[-1]["time_s"],
+            "error_before_m": cv[0]["error_m"],
+            "error_after_m": cv[-1]["error_m"],
             "compile_s_est": max(first_call - spc * steady_step, 0.0),
             "steady_s_per_step": steady_step,
             "steps_in_60_s": 60.0 / steady_step,

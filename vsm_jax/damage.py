@@ -798,7 +798,8 @@ def recover(
         loss_cfg=LossConfig(kind=kind),
         progress=progress,
         log=log,
-        init_from=params,
+        # a copy: train() donates its state, which on CPU can alias the caller's arrays
+        init_from=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), params),
         callback=callback,
     )
     return {
