@@ -70,6 +70,7 @@ class NoiseConfig:
     depth_noise: float = 0.002  # Gaussian depth noise std = depth_noise * z^2 metres
     ext_rot_deg: float = 0.2  # per-camera extrinsic rotation error (fixed for a dataset)
     ext_trans: float = 0.002  # per-camera extrinsic translation error std (m)
+    floor_clip: float = 0.02  # floor clip height under noise (m)
 
 
 # --------------------------------------------------------------------------- cameras as arrays
@@ -344,7 +345,11 @@ class Observer:
                 camlib.perturb_camera(c, rng, noise.ext_rot_deg, noise.ext_trans)
                 for c in self.true_cams
             )
-            cfg = dataclasses.replace(cfg, depth_noise=noise.depth_noise)
+            # Noisy, miscalibrated views lift the floor by a few mm (0.2 deg at 1.4 m ~ 5 mm):
+            # clip it higher, as one must with a real camera.
+            cfg = dataclasses.replace(
+                cfg, depth_noise=noise.depth_noise, floor_clip=max(cfg.floor_clip, noise.floor_clip)
+            )
         else:
             self.cams = self.true_cams
         self.cfg, self.seed = cfg, int(seed)
