@@ -252,7 +252,9 @@ def train(
     optimizer = make_optimizer(cfg)
     state = init_state(jax.random.PRNGKey(cfg.seed), model_cfg, optimizer, dataset.scene_box, mesh)
     if init_from is not None:
-        params0 = jax.device_put(jax.tree_util.tree_map(jnp.asarray, init_from), NamedSharding(mesh, P()))
+        # Copies: the step donates its state, which must not delete the caller's arrays.
+        params0 = jax.device_put(jax.tree_util.tree_map(lambda v: jnp.array(v, copy=True), init_from),
+                                 NamedSharding(mesh, P()))
         state = state.replace(params=params0, opt_state=jax.device_put(optimizer.init(params0["net"]), NamedSharding(mesh, P())))
     config = run_config(model_cfg, cfg, loss_cfg, dataset)
     history: list[dict] = []
