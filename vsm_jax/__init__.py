@@ -11,6 +11,20 @@ from vsm_jax.model import (
     query_sdf as query_sdf,
 )
 from vsm_jax.robot import Robot as Robot, load_robot as load_robot
+from vsm_jax.cameras import (
+    Camera as Camera,
+    backproject as backproject,
+    cameras_from_model as cameras_from_model,
+    depth_normals as depth_normals,
+)
+from vsm_jax.data import (
+    Dataset as Dataset,
+    collect as collect,
+    load_dataset as load_dataset,
+    observe_depth as observe_depth,
+    render_observation as render_observation,
+    write_dataset as write_dataset,
+)
 
 
 def load_checkpoint(path):

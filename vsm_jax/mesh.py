@@ -92,7 +92,7 @@ def gt_field(robot, a) -> Field:
     if q.ndim != 1:
         raise ValueError(f"gt_field takes one pose ({robot.num_joints},); got {q.shape}")
     # robot.py's cached jit(vmap(gt_sdf)): sharing it avoids compiling MJX kinematics twice.
-    return Field(robot_mod._batched_gt_sdf(robot), (jnp.asarray(q),))
+    return Field(robot_mod.batched_gt_sdf(robot), (jnp.asarray(q),))
 
 
 # --------------------------------------------------------------------------- grid

@@ -163,6 +163,7 @@ def forward(robot: Robot, q, data: mujoco.MjData | None = None) -> mujoco.MjData
     d = data if data is not None else mujoco.MjData(robot.model)
     d.qpos[:] = full_qpos(robot, q)
     mujoco.mj_kinematics(robot.model, d)
+    mujoco.mj_camlight(robot.model, d)  # camera poses too (cam_xpos / cam_xmat)
     return d
 
 
@@ -255,6 +256,11 @@ def _eval_padded(fn, p: np.ndarray, q) -> np.ndarray:
     buf = np.zeros((size, 3), np.float32)
     buf[:n] = p
     return np.asarray(fn(jnp.asarray(buf), q))[:n]
+
+
+def batched_gt_sdf(robot: Robot):
+    """jit(vmap(make_gt_sdf(robot))) over points (N, 3) for one pose q (J,), compiled once per robot."""
+    return _batched_gt_sdf(robot)
 
 
 def gt_sdf_numpy(robot: Robot, points, q) -> np.ndarray:
