@@ -40,8 +40,13 @@ def timed(fn, *args, repeats: int = 10, warmup: int = 1):
 
 
 def write_json(stage: str, record: dict, out_dir: str | os.PathLike = "bench") -> Path:
-    record = {"stage": stage, "machine": machine_name(), "jax": jax.__version__,
-              "devices": [str(d) for d in jax.devices()], **record}
+    record = {
+        "stage": stage,
+        "machine": machine_name(),
+        "jax": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+        **record,
+    }
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{stage}-{record['machine']}.json"

@@ -25,7 +25,9 @@ def main(argv=None):
     if jax.devices()[0].platform == "cpu" and a.points == 1 << 24:
         a.points, a.chunk = 1 << 18, 1 << 16  # keep the CPU run short
     params = init_params(jax.random.PRNGKey(0), ModelConfig())
-    x = jax.random.uniform(jax.random.PRNGKey(1), (a.points // a.chunk, a.chunk, 3), minval=-0.4, maxval=0.4)
+    x = jax.random.uniform(
+        jax.random.PRNGKey(1), (a.points // a.chunk, a.chunk, 3), minval=-0.4, maxval=0.4
+    )
     q = jnp.array([0.3, -0.2, 0.5, 0.1])
     rows = []
     for v in a.variants.split(","):
@@ -49,10 +51,20 @@ def main(argv=None):
                     first, t, _ = timed(f, params, x, q, repeats=5)
             else:
                 first, t, _ = timed(f, params, x, q, repeats=5)
-            rows.append({"variant": v, "mode": name, "points": a.points, "compile_and_first_call_s": first,
-                         "seconds": t, "points_per_s": a.points / t})
-            print(f"{v:8s} {name:9s} {a.points / t:10.3g} points/s  ({t * 1e3:.2f} ms for {a.points} points; "
-                  f"compile+first {first:.1f} s)")
+            rows.append(
+                {
+                    "variant": v,
+                    "mode": name,
+                    "points": a.points,
+                    "compile_and_first_call_s": first,
+                    "seconds": t,
+                    "points_per_s": a.points / t,
+                }
+            )
+            print(
+                f"{v:8s} {name:9s} {a.points / t:10.3g} points/s  ({t * 1e3:.2f} ms for {a.points} points; "
+                f"compile+first {first:.1f} s)"
+            )
     write_json("query", {"results": rows}, a.out)
 
 

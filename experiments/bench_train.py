@@ -27,10 +27,13 @@ def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
         qpos=rng.uniform(-1, 1, (n_poses, J)).astype(np.float32),
         points=rng.uniform(-0.3, 0.3, (n_poses, P, 3)).astype(np.float32) + np.float32([0, 0, 0.4]),
         normals=n / np.linalg.norm(n, axis=-1, keepdims=True),
-        off_points=rng.uniform(-0.4, 0.4, (n_poses, M, 3)).astype(np.float32) + np.float32([0, 0, 0.42]),
+        off_points=rng.uniform(-0.4, 0.4, (n_poses, M, 3)).astype(np.float32)
+        + np.float32([0, 0, 0.42]),
         off_sdf=rng.uniform(-0.01, 0.2, (n_poses, M)).astype(np.float32),
         scene_box=PAPER_SCENE_BOX,
-        split={"train": np.arange(n_poses)}, index=np.arange(n_poses), path="<fake>",
+        split={"train": np.arange(n_poses)},
+        index=np.arange(n_poses),
+        path="<fake>",
     )
 
 
@@ -63,14 +66,21 @@ class _null:
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench train")
     p.add_argument("--poses", type=int, default=32)
-    p.add_argument("--points", type=int, default=4800, help="surface points per pose (same off-surface)")
+    p.add_argument(
+        "--points", type=int, default=4800, help="surface points per pose (same off-surface)"
+    )
     p.add_argument("--steps-per-call", type=int, default=10)
     p.add_argument("--loss", choices=["metric", "paper"], default="metric")
     p.add_argument("--variants", default="default,highest,bf16")
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
-    cfg = T.TrainConfig(batch_poses=a.poses, surface_points=a.points, offsurface_points=a.points,
-                        steps_per_call=a.steps_per_call, steps=10**6)
+    cfg = T.TrainConfig(
+        batch_poses=a.poses,
+        surface_points=a.points,
+        offsurface_points=a.points,
+        steps_per_call=a.steps_per_call,
+        steps=10**6,
+    )
     ds = fake_dataset()
     rows = []
     for v in a.variants.split(","):
@@ -78,9 +88,19 @@ def main(argv=None):
         prec = "highest" if v == "highest" else None
         first, step_s, loss = bench_step(mcfg, cfg, LossConfig(kind=a.loss), ds, prec)
         pts = a.poses * 2 * a.points
-        rows.append({"variant": v, "compile_and_first_call_s": first, "step_ms": step_s * 1e3,
-                     "points_per_step": pts, "points_per_s": pts / step_s, "loss": loss})
-        print(f"{v:8s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)")
+        rows.append(
+            {
+                "variant": v,
+                "compile_and_first_call_s": first,
+                "step_ms": step_s * 1e3,
+                "points_per_step": pts,
+                "points_per_s": pts / step_s,
+                "loss": loss,
+            }
+        )
+        print(
+            f"{v:8s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)"
+        )
     write_json("train", {"config": dataclasses.asdict(cfg), "loss": a.loss, "results": rows}, a.out)
 
 

@@ -27,35 +27,75 @@ from vsm_jax.train import TrainConfig
 PRESETS = {
     "cpu": dict(
         model=ModelConfig(head_width=128, head_layers=2),
-        train=TrainConfig(steps=1500, batch_poses=8, surface_points=512, offsurface_points=512, lr=3e-4,
-                          steps_per_call=50, val_every=250, ckpt_every=500),
+        train=TrainConfig(
+            steps=1500,
+            batch_poses=8,
+            surface_points=512,
+            offsurface_points=512,
+            lr=3e-4,
+            steps_per_call=50,
+            val_every=250,
+            ckpt_every=500,
+        ),
         collect=dict(poses=200, width=160, height=120, points=2048, off_points=2048),
     ),
     "paper": dict(
         model=ModelConfig(),
-        train=TrainConfig(steps=200_000, batch_poses=32, surface_points=4800, offsurface_points=4800, lr=5e-5,
-                          schedule="constant", steps_per_call=100, val_every=2000, ckpt_every=10_000),
+        train=TrainConfig(
+            steps=200_000,
+            batch_poses=32,
+            surface_points=4800,
+            offsurface_points=4800,
+            lr=5e-5,
+            schedule="constant",
+            steps_per_call=100,
+            val_every=2000,
+            ckpt_every=10_000,
+        ),
         collect=dict(poses=10_000, width=640, height=480, points=8192, off_points=8192),
     ),
     "gpu": dict(
         model=ModelConfig(),
-        train=TrainConfig(steps=20_000, batch_poses=32, surface_points=4800, offsurface_points=4800, lr=1e-4,
-                          schedule="cosine", warmup_steps=200, steps_per_call=100, val_every=2000, ckpt_every=5000),
+        train=TrainConfig(
+            steps=20_000,
+            batch_poses=32,
+            surface_points=4800,
+            offsurface_points=4800,
+            lr=1e-4,
+            schedule="cosine",
+            warmup_steps=200,
+            steps_per_call=100,
+            val_every=2000,
+            ckpt_every=5000,
+        ),
         collect=dict(poses=10_000, width=640, height=480, points=8192, off_points=8192),
     ),
 }
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="configuration (default: cpu)")
-    p.add_argument("--data", help="dataset directory (default: collect one under runs/data-<preset>)")
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--preset", choices=sorted(PRESETS), default="cpu", help="configuration (default: cpu)"
+    )
+    p.add_argument(
+        "--data", help="dataset directory (default: collect one under runs/data-<preset>)"
+    )
     p.add_argument("--out", help="run directory for checkpoints (default: runs/<preset>)")
     p.add_argument("--steps", type=int, help="optimizer steps")
-    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
-    p.add_argument("--loss", choices=["metric", "paper"], default="metric",
-                   help="metric: + observed free-space distances (default); paper: SIREN's loss alone")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from the latest checkpoint in --out"
+    )
+    p.add_argument(
+        "--loss",
+        choices=["metric", "paper"],
+        default="metric",
+        help="metric: + observed free-space distances (default); paper: SIREN's loss alone",
+    )
     p.add_argument("--lr", type=float, help="peak learning rate")
     p.add_argument("--schedule", choices=["cosine", "constant"])
     p.add_argument("--batch-poses", type=int)
@@ -64,7 +104,9 @@ def parse_args(argv=None):
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
     p.add_argument("--poses", type=int, help="poses to collect when --data is not given")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-minutes", type=float, help="stop training (with a checkpoint) after this long")
+    p.add_argument(
+        "--max-minutes", type=float, help="stop training (with a checkpoint) after this long"
+    )
     p.add_argument("--eval-poses", type=int, default=8, help="test poses for the final report")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -73,10 +115,19 @@ def parse_args(argv=None):
 def build_configs(args):
     pre = PRESETS[args.preset]
     t = pre["train"]
-    over = {k: v for k, v in {
-        "steps": args.steps, "lr": args.lr, "schedule": args.schedule, "batch_poses": args.batch_poses,
-        "surface_points": args.surface_points, "offsurface_points": args.offsurface_points, "seed": args.seed,
-    }.items() if v is not None}
+    over = {
+        k: v
+        for k, v in {
+            "steps": args.steps,
+            "lr": args.lr,
+            "schedule": args.schedule,
+            "batch_poses": args.batch_poses,
+            "surface_points": args.surface_points,
+            "offsurface_points": args.offsurface_points,
+            "seed": args.seed,
+        }.items()
+        if v is not None
+    }
     t = dataclasses.replace(t, **over)
     m = pre["model"]
     if args.matmul_dtype:
@@ -93,9 +144,18 @@ def ensure_data(args) -> Path:
     if args.poses:
         c["poses"] = args.poses
     out = Path("runs") / f"data-{args.preset}"
-    print(f"no --data given: collecting {c['poses']} poses at {c['width']}x{c['height']} into {out}")
-    D.collect(out, poses=c["poses"], width=c["width"], height=c["height"], points=c["points"],
-              off_points=c["off_points"], seed=args.seed)
+    print(
+        f"no --data given: collecting {c['poses']} poses at {c['width']}x{c['height']} into {out}"
+    )
+    D.collect(
+        out,
+        poses=c["poses"],
+        width=c["width"],
+        height=c["height"],
+        points=c["points"],
+        off_points=c["off_points"],
+        seed=args.seed,
+    )
     return out
 
 
@@ -112,17 +172,35 @@ def main(argv=None) -> dict:
     dataset = D.load_dataset(data_dir)
     out = Path(args.out or Path("runs") / args.preset)
     model_cfg = dataclasses.replace(model_cfg, num_joints=dataset.qpos.shape[1])
-    print(f"training {args.preset} ({loss_cfg.kind} loss) on {data_dir}: {len(dataset.split['train'])} "
-          f"train poses, {train_cfg.steps} steps -> {out}")
+    print(
+        f"training {args.preset} ({loss_cfg.kind} loss) on {data_dir}: {len(dataset.split['train'])} "
+        f"train poses, {train_cfg.steps} steps -> {out}"
+    )
     t1 = time.perf_counter()
-    params, history = T.train(dataset, out, train_cfg, model_cfg, loss_cfg, resume=args.resume,
-                              progress=not args.no_progress,
-                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    params, history = T.train(
+        dataset,
+        out,
+        train_cfg,
+        model_cfg,
+        loss_cfg,
+        resume=args.resume,
+        progress=not args.no_progress,
+        max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+    )
     t2 = time.perf_counter()
     robot = R.load_robot(dataset.meta.get("robot") or "widowx200")
-    report = travelling_report(params, robot, dataset, split="test", max_poses=args.eval_poses, seed=args.seed)
-    report.update({"train_time_s": t2 - t1, "total_time_s": time.perf_counter() - t0, "steps": train_cfg.steps,
-                   "loss": loss_cfg.kind, "checkpoint": str(out)})
+    report = travelling_report(
+        params, robot, dataset, split="test", max_poses=args.eval_poses, seed=args.seed
+    )
+    report.update(
+        {
+            "train_time_s": t2 - t1,
+            "total_time_s": time.perf_counter() - t0,
+            "steps": train_cfg.steps,
+            "loss": loss_cfg.kind,
+            "checkpoint": str(out),
+        }
+    )
     (out / "heldout_metrics.json").write_text(json.dumps(report, indent=2))
     print_report(report)
     return report
@@ -131,10 +209,16 @@ def main(argv=None) -> dict:
 def print_report(r: dict) -> None:
     print("\nheld-out test poses, links that travel (forearm onward), millimetres:")
     print(f"  {'':32s} {'model':>8s} {'wrong pose':>11s}")
-    print(f"  {'median |SDF| at surface points':32s} {r['surface_mm']:8.2f} {r['surface_wrong_mm']:11.2f}")
-    print(f"  {'median |error| 1-10 cm away':32s} {r['offsurface_mm']:8.2f} {r['offsurface_wrong_mm']:11.2f}")
-    print(f"  ({r['poses']} poses; training {r['train_time_s']:.0f} s, total {r['total_time_s']:.0f} s; "
-          f"checkpoint {r['checkpoint']})")
+    print(
+        f"  {'median |SDF| at surface points':32s} {r['surface_mm']:8.2f} {r['surface_wrong_mm']:11.2f}"
+    )
+    print(
+        f"  {'median |error| 1-10 cm away':32s} {r['offsurface_mm']:8.2f} {r['offsurface_wrong_mm']:11.2f}"
+    )
+    print(
+        f"  ({r['poses']} poses; training {r['train_time_s']:.0f} s, total {r['total_time_s']:.0f} s; "
+        f"checkpoint {r['checkpoint']})"
+    )
 
 
 if __name__ == "__main__":

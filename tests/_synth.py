@@ -47,5 +47,13 @@ def make_synth(robot, n_poses=6, n_points=512, n_off=512, seed=0) -> SynthDatase
         offd.append(R.gt_sdf_numpy(robot, o, qi))
     n = n_poses
     split = {"train": list(range(n - 2)), "val": [n - 2], "test": [n - 1]}
-    return SynthDataset(q, np.stack(pts), np.stack(nrm).astype(np.float32), np.stack(offp),
-                        np.stack(offd).astype(np.float32), split, robot.joint_names, np.arange(n))
+    return SynthDataset(
+        q,
+        np.stack(pts),
+        np.stack(nrm).astype(np.float32),
+        np.stack(offp),
+        np.stack(offd).astype(np.float32),
+        split,
+        robot.joint_names,
+        np.arange(n),
+    )

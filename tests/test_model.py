@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 try:
     from jax import enable_x64
 except ImportError:  # older jax
@@ -49,7 +50,9 @@ def _reference_network(net, x_n, a_n):
     """The paper's network written out by hand: concat(C(x), K(a)) -> head -> linear."""
 
     def layer(h, name):
-        return np.sin(30.0 * (h @ np.asarray(net[name]["kernel"], np.float64) + np.asarray(net[name]["bias"])))
+        return np.sin(
+            30.0 * (h @ np.asarray(net[name]["kernel"], np.float64) + np.asarray(net[name]["bias"]))
+        )
 
     c = layer(x_n, "coord_0")
     k = a_n
@@ -90,7 +93,10 @@ def test_gradients_match_finite_differences(params):
 
 
 def test_jit_vmap_grad_finite_at_edge_cases(params):
-    xs = jnp.array([[0, 0, 0.42], [0.45, 0.45, 0.84], [-0.45, -0.45, 0.0], [3.0, -3.0, 5.0], [0, 0, 0]], jnp.float32)
+    xs = jnp.array(
+        [[0, 0, 0.42], [0.45, 0.45, 0.84], [-0.45, -0.45, 0.0], [3.0, -3.0, 5.0], [0, 0, 0]],
+        jnp.float32,
+    )
     a_lim = jnp.array([np.pi, 1.9722, -1.6232, 1.7453], jnp.float32)
     f = jax.jit(jax.vmap(query_sdf, in_axes=(None, 0, None)))
     g = jax.jit(jax.vmap(jax.grad(query_sdf, argnums=(1, 2)), in_axes=(None, 0, None)))
@@ -99,7 +105,11 @@ def test_jit_vmap_grad_finite_at_edge_cases(params):
     assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(ga)))
     # The kinematic branch is evaluated once per pose, not once per point.
     jaxpr = jax.make_jaxpr(jax.vmap(query_sdf, in_axes=(None, 0, None)))(params, xs, a_lim)
-    kin_dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general" and e.outvars[0].aval.shape == (128,)]
+    kin_dots = [
+        e
+        for e in jaxpr.jaxpr.eqns
+        if e.primitive.name == "dot_general" and e.outvars[0].aval.shape == (128,)
+    ]
     assert len(kin_dots) >= 3  # unbatched (128,) outputs: K(a) computed on the pose alone
 
 
@@ -119,12 +129,14 @@ def test_sphere_sdf_loss_is_near_its_minimum():
         cfg = LossConfig(kind=kind)
         w = cfg.weights()
 
-        def total(f):
+        def total(f, cfg=cfg, w=w):
             t = sdf_loss_terms(f, cfg, surf, jnp.asarray(n, jnp.float32), free, free, obs_d, scale)
             return sum(w[k] * float(v) for k, v in t.items()), t
 
         best, t = total(sphere(r))
-        assert float(t["surface"]) < 1e-6 and float(t["normal"]) < 1e-6 and float(t["eikonal"]) < 1e-5
+        assert (
+            float(t["surface"]) < 1e-6 and float(t["normal"]) < 1e-6 and float(t["eikonal"]) < 1e-5
+        )
         worse, _ = total(sphere(r + 0.01))
         assert worse > best + 10
 

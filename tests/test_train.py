@@ -19,8 +19,16 @@ from vsm_jax.losses import LossConfig
 from vsm_jax.model import ModelConfig
 
 TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
-CFG = T.TrainConfig(steps=40, batch_poses=2, surface_points=64, offsurface_points=64, lr=1e-3,
-                    steps_per_call=20, val_every=20, ckpt_every=20)
+CFG = T.TrainConfig(
+    steps=40,
+    batch_poses=2,
+    surface_points=64,
+    offsurface_points=64,
+    lr=1e-3,
+    steps_per_call=20,
+    val_every=20,
+    ckpt_every=20,
+)
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -30,8 +38,15 @@ def synth():
 
 
 def test_training_drives_loss_down(synth, tmp_path):
-    cfg = dataclasses.replace(CFG, steps=300, batch_poses=3, surface_points=128, offsurface_points=128,
-                              steps_per_call=50, ckpt_every=300)
+    cfg = dataclasses.replace(
+        CFG,
+        steps=300,
+        batch_poses=3,
+        surface_points=128,
+        offsurface_points=128,
+        steps_per_call=50,
+        ckpt_every=300,
+    )
     _, hist = T.train(synth, tmp_path, cfg, TINY, LossConfig(kind="metric"), progress=False)
     first, last = hist[0], hist[-1]
     assert last["loss"] < 0.5 * first["loss"]
@@ -44,7 +59,9 @@ def test_training_drives_loss_down(synth, tmp_path):
 def test_resume_continues_the_same_run(synth, tmp_path):
     full, _ = T.train(synth, tmp_path / "a", CFG, TINY, progress=False)
     # "Killed" after step 20: same config, stopped by the host callback.
-    T.train(synth, tmp_path / "b", CFG, TINY, progress=False, callback=lambda step, p, r: step >= 20)
+    T.train(
+        synth, tmp_path / "b", CFG, TINY, progress=False, callback=lambda step, p, r: step >= 20
+    )
     resumed, hist = T.train(synth, tmp_path / "b", CFG, TINY, resume=True, progress=False)
     assert [h["step"] for h in hist] == [20, 40]
     assert ckpt.latest_step_dir(tmp_path / "b").name == "40"
@@ -59,8 +76,11 @@ def test_checkpoint_roundtrip_identical_outputs(synth, tmp_path):
     from vsm_jax.model import query_sdf
 
     x, a = np.array([0.1, 0.0, 0.3], np.float32), synth.qpos[0]
-    for loaded in (ckpt.load_checkpoint(tmp_path), ckpt.load_checkpoint(tmp_path / "model"),
-                   ckpt.load_checkpoint(tmp_path / "20")):
+    for loaded in (
+        ckpt.load_checkpoint(tmp_path),
+        ckpt.load_checkpoint(tmp_path / "model"),
+        ckpt.load_checkpoint(tmp_path / "20"),
+    ):
         assert float(query_sdf(loaded, x, a)) == float(query_sdf(params, x, a))
 
 
@@ -88,7 +108,7 @@ def test_bad_training_input(synth, tmp_path):
         T.train(synth, ro, CFG, TINY, progress=False)
 
 
-SHARDED = textwrap.dedent('''
+SHARDED = textwrap.dedent("""
     import os, sys, json
     sys.path.insert(0, {root!r})
     import jax, numpy as np
@@ -111,11 +131,19 @@ SHARDED = textwrap.dedent('''
     for a, b in zip(out[1][1], out[2][1]):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     print("SHARDED_OK")
-''')
+""")
 
 
 def test_two_device_sharded_step_equals_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", SHARDED.format(root=str(ROOT))], env=env, cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", SHARDED.format(root=str(ROOT))],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert "SHARDED_OK" in r.stdout, r.stdout + r.stderr

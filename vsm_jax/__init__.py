@@ -1,30 +1,25 @@
 """vsm-jax: full-body visual self-models of robots in functional JAX.
 
-    params = vsm_jax.load_checkpoint("runs/default")      # or vsm_jax.load_pretrained()
-    d = vsm_jax.query_sdf(params, x, a)                     # metres, radians
+params = vsm_jax.load_checkpoint("runs/default")      # or vsm_jax.load_pretrained()
+d = vsm_jax.query_sdf(params, x, a)                     # metres, radians
 """
 
-from vsm_jax.model import (
-    ModelConfig as ModelConfig,
-    init_params as init_params,
-    kinematic_features as kinematic_features,
-    query_sdf as query_sdf,
-)
-from vsm_jax.robot import Robot as Robot, load_robot as load_robot
-from vsm_jax.cameras import (
-    Camera as Camera,
-    backproject as backproject,
-    cameras_from_model as cameras_from_model,
-    depth_normals as depth_normals,
-)
-from vsm_jax.data import (
-    Dataset as Dataset,
-    collect as collect,
-    load_dataset as load_dataset,
-    observe_depth as observe_depth,
-    render_observation as render_observation,
-    write_dataset as write_dataset,
-)
+from vsm_jax.cameras import Camera as Camera
+from vsm_jax.cameras import backproject as backproject
+from vsm_jax.cameras import cameras_from_model as cameras_from_model
+from vsm_jax.cameras import depth_normals as depth_normals
+from vsm_jax.data import Dataset as Dataset
+from vsm_jax.data import collect as collect
+from vsm_jax.data import load_dataset as load_dataset
+from vsm_jax.data import observe_depth as observe_depth
+from vsm_jax.data import render_observation as render_observation
+from vsm_jax.data import write_dataset as write_dataset
+from vsm_jax.model import ModelConfig as ModelConfig
+from vsm_jax.model import init_params as init_params
+from vsm_jax.model import kinematic_features as kinematic_features
+from vsm_jax.model import query_sdf as query_sdf
+from vsm_jax.robot import Robot as Robot
+from vsm_jax.robot import load_robot as load_robot
 
 
 def load_checkpoint(path):

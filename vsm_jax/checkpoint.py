@@ -119,7 +119,9 @@ def restore_state(step_dir: Path, target=None) -> dict:
     step_dir = Path(step_dir).absolute()
     item = step_dir / "state"
     if not item.is_dir():
-        raise FileNotFoundError(f"checkpoint step {step_dir} has no 'state' item (incomplete or not a checkpoint)")
+        raise FileNotFoundError(
+            f"checkpoint step {step_dir} has no 'state' item (incomplete or not a checkpoint)"
+        )
     try:
         ckptr = ocp.StandardCheckpointer()
         state = ckptr.restore(item, target) if target is not None else ckptr.restore(item)
@@ -146,7 +148,9 @@ def save_state(run_dir: Path, step: int, state: dict, keep: int = 3) -> Path:
     if final.exists():
         _rmtree(final)
     os.replace(tmp, final)
-    steps = sorted((p for p in run_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+    steps = sorted(
+        (p for p in run_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)
+    )
     for old in steps[:-keep]:
         _rmtree(old)
     return final
@@ -161,5 +165,7 @@ def _rmtree(p: Path) -> None:
 def load_pretrained(robot: str = "widowx200") -> dict:
     path = PRETRAINED / robot
     if not (path / "params.npz").is_file():
-        raise FileNotFoundError(f"no pretrained self-model shipped for {robot!r} (looked in {path})")
+        raise FileNotFoundError(
+            f"no pretrained self-model shipped for {robot!r} (looked in {path})"
+        )
     return load_checkpoint(path)

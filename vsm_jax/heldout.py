@@ -24,15 +24,25 @@ def travelling_probe_points(robot: R.Robot, q, n: int = 2000, seed: int = 0):
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     cand = (surf + d * rng.uniform(0.01, 0.10, (len(surf), 1))).astype(np.float32)
     exact = R.gt_sdf_numpy(robot, cand, q)
-    per_geom = np.asarray(jax.jit(jax.vmap(R.make_gt_sdf(robot, per_geom=True), in_axes=(0, None)))(
-        jnp.asarray(cand), jnp.asarray(q, jnp.float32)))
+    per_geom = np.asarray(
+        jax.jit(jax.vmap(R.make_gt_sdf(robot, per_geom=True), in_axes=(0, None)))(
+            jnp.asarray(cand), jnp.asarray(q, jnp.float32)
+        )
+    )
     near_travelling = robot.travelling[np.argmin(per_geom, axis=1)]
     keep = (exact >= 0.01) & (exact <= 0.10) & near_travelling
     return surf, cand[keep], exact[keep]
 
 
-def travelling_report(params, robot: R.Robot, dataset, split: str = "test", max_poses: int = 8,
-                      seed: int = 0, n_points: int = 2000) -> dict:
+def travelling_report(
+    params,
+    robot: R.Robot,
+    dataset,
+    split: str = "test",
+    max_poses: int = 8,
+    seed: int = 0,
+    n_points: int = 2000,
+) -> dict:
     """Medians in mm over up to `max_poses` poses of `split`."""
     from vsm_jax.train import split_rows
 
@@ -51,5 +61,11 @@ def travelling_report(params, robot: R.Robot, dataset, split: str = "test", max_
         o.append(np.abs(np.asarray(f(params, jnp.asarray(off), jnp.asarray(q))) - exact))
         ow.append(np.abs(np.asarray(f(params, jnp.asarray(off), jnp.asarray(wrong[k]))) - exact))
     mm = lambda v: float(np.median(np.concatenate(v)) * 1e3)  # noqa: E731
-    return {"poses": int(len(idx)), "split": split, "surface_mm": mm(s), "surface_wrong_mm": mm(sw),
-            "offsurface_mm": mm(o), "offsurface_wrong_mm": mm(ow)}
+    return {
+        "poses": int(len(idx)),
+        "split": split,
+        "surface_mm": mm(s),
+        "surface_wrong_mm": mm(sw),
+        "offsurface_mm": mm(o),
+        "offsurface_wrong_mm": mm(ow),
+    }

@@ -52,6 +52,7 @@ def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, sca
     surf_x, surf_n (S, 3) observed surface points (metres) and unit normals; free_x (F, 3)
     uniform points in the scene box; obs_x (O, 3), obs_d (O,) observed off-surface samples and
     their observation-derived signed distances (metres); scale: metres -> normalised units."""
+
     def f_n(x):
         v, g = jax.value_and_grad(f)(x)
         return v * scale, g
@@ -90,8 +91,14 @@ def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, o
 def batch_loss(params, cfg: LossConfig, batch: dict):
     """Weighted total over a batch of poses (vmap over the pose axis) and its terms."""
     terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
-        params, cfg, batch["qpos"], batch["surf_x"], batch["surf_n"], batch["free_x"],
-        batch["obs_x"], batch["obs_d"],
+        params,
+        cfg,
+        batch["qpos"],
+        batch["surf_x"],
+        batch["surf_n"],
+        batch["free_x"],
+        batch["obs_x"],
+        batch["obs_d"],
     )
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     w = cfg.weights()

@@ -62,7 +62,9 @@ class SineLayer(nn.Module):
         """sin(omega0 (W [h, extra] + b)). `extra` (the pose's kinematic features) is given
         apart so that its product with W is computed once per pose, not once per point."""
         fan_in = h.shape[-1] + (0 if extra is None else extra.shape[-1])
-        w = self.param("kernel", _siren_init(fan_in, self.first, self.omega0), (fan_in, self.features))
+        w = self.param(
+            "kernel", _siren_init(fan_in, self.first, self.omega0), (fan_in, self.features)
+        )
         b = self.param("bias", _bias_init(fan_in), (self.features,))
         # omega0 folded into the weights: one scale of W instead of one per activation.
         w = w * omega0
@@ -75,7 +77,9 @@ class SineLayer(nn.Module):
 
 def _dot(h, w, matmul_dtype):
     if matmul_dtype == "bfloat16":
-        return jnp.dot(h.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+        return jnp.dot(
+            h.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32
+        )
     return h @ w
 
 
@@ -84,11 +88,24 @@ class SelfModel(nn.Module):
 
     def setup(self):
         c = self.cfg
-        self.coord = [SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, name=f"coord_{i}") for i in range(c.coord_layers)]
-        self.kin = [SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, name=f"kin_{i}") for i in range(c.kin_layers)]
-        self.head = [SineLayer(c.head_width, False, c.omega0, c.matmul_dtype, name=f"head_{i}") for i in range(c.head_layers)]
-        self.out = nn.Dense(1, kernel_init=_siren_init(c.head_width, False, c.omega0),
-                            bias_init=_bias_init(c.head_width), name="out")
+        self.coord = [
+            SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, name=f"coord_{i}")
+            for i in range(c.coord_layers)
+        ]
+        self.kin = [
+            SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, name=f"kin_{i}")
+            for i in range(c.kin_layers)
+        ]
+        self.head = [
+            SineLayer(c.head_width, False, c.omega0, c.matmul_dtype, name=f"head_{i}")
+            for i in range(c.head_layers)
+        ]
+        self.out = nn.Dense(
+            1,
+            kernel_init=_siren_init(c.head_width, False, c.omega0),
+            bias_init=_bias_init(c.head_width),
+            name="out",
+        )
 
     def kinematic(self, a_n, omega0):
         h = a_n
@@ -114,7 +131,9 @@ def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
     joint angles divided by pi."""
     lo, hi = np.asarray(scene_box[0], np.float32), np.asarray(scene_box[1], np.float32)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-        raise ValueError(f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}")
+        raise ValueError(
+            f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}"
+        )
     return {
         "center": jnp.asarray((lo + hi) / 2),
         "scale": jnp.asarray(2.0 / np.max(hi - lo), jnp.float32),  # 1 / largest half-extent
@@ -124,7 +143,9 @@ def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
 
 def init_params(key, cfg: ModelConfig = ModelConfig(), scene_box=PAPER_SCENE_BOX) -> dict:
     """SIREN-initialised params from one dummy point and pose."""
-    net = SelfModel(cfg).init(key, jnp.zeros((3,)), jnp.zeros((cfg.num_joints,)), cfg.omega0)["params"]
+    net = SelfModel(cfg).init(key, jnp.zeros((3,)), jnp.zeros((cfg.num_joints,)), cfg.omega0)[
+        "params"
+    ]
     norm = make_normalization(scene_box)
     norm["omega0"] = jnp.asarray(cfg.omega0, jnp.float32)
     return {"net": net, "norm": norm}

@@ -227,7 +227,11 @@ def sample_surface(
     pts, bodies, have = [], [], 0
     while have < n:
         counts = rng.multinomial(int(1.3 * (n - have)) + 64, areas / areas.sum())
-        cand = [(_sample_mesh(m, int(c), rng)[0], m.metadata["body"]) for m, c in zip(meshes, counts) if c]
+        cand = [
+            (_sample_mesh(m, int(c), rng)[0], m.metadata["body"])
+            for m, c in zip(meshes, counts)
+            if c
+        ]
         p = np.concatenate([c for c, _ in cand])
         b = np.concatenate([np.full(len(c), body) for c, body in cand])
         keep = _eval_padded(sdf, p, qj) > -1e-4
@@ -265,7 +269,9 @@ def batched_gt_sdf(robot: Robot):
 
 def gt_sdf_numpy(robot: Robot, points, q) -> np.ndarray:
     """Exact SDF at many points (N, 3) for one pose, as a NumPy array (metres)."""
-    return _eval_padded(_batched_gt_sdf(robot), np.asarray(points, np.float32), jnp.asarray(q, jnp.float32))
+    return _eval_padded(
+        _batched_gt_sdf(robot), np.asarray(points, np.float32), jnp.asarray(q, jnp.float32)
+    )
 
 
 def _sample_mesh(mesh, count: int, rng: np.random.Generator):
@@ -359,15 +365,18 @@ def add_probe_sphere(robot: Robot, radius: float) -> tuple[mujoco.MjModel, int]:
     return m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "_probe_geom")
 
 
+_PROBES: dict = {}
+
+
 def mujoco_sphere_distance(
-    robot: Robot, q, center, radius: float, travelling_only: bool = False, _cache={}
+    robot: Robot, q, center, radius: float, travelling_only: bool = False
 ) -> float:
     """MuJoCo's own closest distance (mj_geomDistance) between the posed robot and a sphere;
     negative when they interpenetrate. The independent check of planners' answers."""
     key = (id(robot), float(radius))
-    if key not in _cache:
-        _cache[key] = add_probe_sphere(robot, radius)
-    m, probe = _cache[key]
+    if key not in _PROBES or _PROBES[key][0] is not robot:
+        _PROBES[key] = (robot, *add_probe_sphere(robot, radius))
+    _, m, probe = _PROBES[key]
     d = mujoco.MjData(m)
     d.qpos[:] = full_qpos(robot, q)
     d.mocap_pos[0] = np.asarray(center, dtype=np.float64)

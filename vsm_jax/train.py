@@ -58,7 +58,11 @@ def make_optimizer(cfg: TrainConfig):
         lr = cfg.lr
     elif cfg.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
-            0.0, cfg.lr, min(cfg.warmup_steps, max(cfg.steps - 1, 1)), max(cfg.steps, 2), end_value=cfg.lr * 0.02
+            0.0,
+            cfg.lr,
+            min(cfg.warmup_steps, max(cfg.steps - 1, 1)),
+            max(cfg.steps, 2),
+            end_value=cfg.lr * 0.02,
         )
     else:
         raise ValueError(f"schedule must be 'cosine' or 'constant'; got {cfg.schedule!r}")
@@ -73,7 +77,10 @@ def data_mesh(devices=None) -> jax.sharding.Mesh:
 def maybe_init_distributed() -> bool:
     """Multi-host: initialise jax.distributed when its environment is set (explicit
     coordinator variables, or a cluster JAX auto-detects such as SLURM)."""
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") not in ("", "1"):
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") not in (
+        "",
+        "1",
+    ):
         jax.distributed.initialize()
         return True
     return False
@@ -156,7 +163,9 @@ def make_train_step(cfg: TrainConfig, loss_cfg: LossConfig, optimizer, mesh=None
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params["net"])
         net = optax.apply_updates(state.params["net"], updates)
-        new = state.replace(params={**state.params, "net": net}, opt_state=opt_state, step=state.step + 1, rng=rng)
+        new = state.replace(
+            params={**state.params, "net": net}, opt_state=opt_state, step=state.step + 1, rng=rng
+        )
         return new, {"loss": loss, **terms}
 
     def multi_step(state, data):
@@ -175,7 +184,10 @@ def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
             total = sum(loss_cfg.weights()[n] * terms[n] for n in terms)
             return jax.tree_util.tree_map(jnp.add, acc, {"loss": total, **terms}), None
 
-        zero = {k: jnp.zeros(()) for k in ("loss", "surface", "normal", "offsurface", "eikonal", "observed")}
+        zero = {
+            k: jnp.zeros(())
+            for k in ("loss", "surface", "normal", "offsurface", "eikonal", "observed")
+        }
         acc, _ = jax.lax.scan(body, zero, jax.random.split(key, batches))
         return jax.tree_util.tree_map(lambda v: v / batches, acc)
 
@@ -185,7 +197,12 @@ def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
 def init_state(key, model_cfg: ModelConfig, optimizer, scene_box, mesh=None) -> TrainState:
     pkey, rkey = jax.random.split(key)
     params = init_params(pkey, model_cfg, scene_box)
-    state = TrainState(params=params, opt_state=optimizer.init(params["net"]), step=jnp.zeros((), jnp.int32), rng=rkey)
+    state = TrainState(
+        params=params,
+        opt_state=optimizer.init(params["net"]),
+        step=jnp.zeros((), jnp.int32),
+        rng=rkey,
+    )
     if mesh is not None:
         state = jax.device_put(state, NamedSharding(mesh, P()))
     return state
@@ -196,7 +213,10 @@ def run_config(model_cfg: ModelConfig, cfg: TrainConfig, loss_cfg: LossConfig, d
         "model": dataclasses.asdict(model_cfg),
         "train": dataclasses.asdict(cfg),
         "loss": dataclasses.asdict(loss_cfg),
-        "scene_box": [list(map(float, dataset.scene_box[0])), list(map(float, dataset.scene_box[1]))],
+        "scene_box": [
+            list(map(float, dataset.scene_box[0])),
+            list(map(float, dataset.scene_box[1])),
+        ],
         "joint_names": list(dataset.joint_names),
         "dataset": str(dataset.path),
         "robot": dataset.meta.get("robot"),
@@ -233,14 +253,18 @@ def train(
     except OSError as e:
         raise OSError(f"output directory {out} is not writable: {e}") from e
     if loss_cfg.kind == "metric" and dataset.off_points is None:
-        raise ValueError(f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper")
+        raise ValueError(
+            f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper"
+        )
     if init_from is not None:
         from vsm_jax.model import config_from_params
 
         model_cfg = config_from_params(init_from, (model_cfg or ModelConfig()).matmul_dtype)
     model_cfg = model_cfg or ModelConfig(num_joints=dataset.qpos.shape[1])
     if model_cfg.num_joints != dataset.qpos.shape[1]:
-        raise ValueError(f"model has {model_cfg.num_joints} joints, dataset {dataset.qpos.shape[1]}")
+        raise ValueError(
+            f"model has {model_cfg.num_joints} joints, dataset {dataset.qpos.shape[1]}"
+        )
     mesh = data_mesh()
     ndev = mesh.devices.size
     if cfg.batch_poses % ndev:
@@ -253,9 +277,14 @@ def train(
     state = init_state(jax.random.PRNGKey(cfg.seed), model_cfg, optimizer, dataset.scene_box, mesh)
     if init_from is not None:
         # Copies: the step donates its state, which must not delete the caller's arrays.
-        params0 = jax.device_put(jax.tree_util.tree_map(lambda v: jnp.array(v, copy=True), init_from),
-                                 NamedSharding(mesh, P()))
-        state = state.replace(params=params0, opt_state=jax.device_put(optimizer.init(params0["net"]), NamedSharding(mesh, P())))
+        params0 = jax.device_put(
+            jax.tree_util.tree_map(lambda v: jnp.array(v, copy=True), init_from),
+            NamedSharding(mesh, P()),
+        )
+        state = state.replace(
+            params=params0,
+            opt_state=jax.device_put(optimizer.init(params0["net"]), NamedSharding(mesh, P())),
+        )
     config = run_config(model_cfg, cfg, loss_cfg, dataset)
     history: list[dict] = []
     if resume:
@@ -267,7 +296,9 @@ def train(
             state = TrainState(**restored)
             hist_path = out / "history.json"
             if hist_path.is_file():
-                history = [h for h in json.loads(hist_path.read_text()) if h["step"] <= int(state.step)]
+                history = [
+                    h for h in json.loads(hist_path.read_text()) if h["step"] <= int(state.step)
+                ]
             log(f"resumed from {last} at step {int(state.step)}")
     ckpt.atomic_write_json(out / "config.json", config)
 
@@ -279,14 +310,18 @@ def train(
     pts_per_step = cfg.batch_poses * (cfg.surface_points + cfg.offsurface_points)
 
     start = int(state.step)
-    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True
+    )
     t_last, step_last, t0 = time.perf_counter(), start, time.perf_counter()
     while int(state.step) < cfg.steps:
         state, metrics = step_fn(state, data)
         step = int(state.step)
         m = {k: float(v[-1]) for k, v in jax.device_get(metrics).items()}
         if not math.isfinite(m["loss"]):
-            raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint kept in {out}")
+            raise FloatingPointError(
+                f"loss became {m['loss']} at step {step}; last checkpoint kept in {out}"
+            )
         now = time.perf_counter()
         rate = (step - step_last) * pts_per_step / max(now - t_last, 1e-9)
         t_last, step_last = now, step
@@ -297,8 +332,12 @@ def train(
         history.append(rec)
         bar.update(cfg.steps_per_call)
         bar.set_postfix(
-            loss=f"{m['loss']:.3g}", surf=f"{m['surface']:.2g}", eik=f"{m['eikonal']:.2g}",
-            obs=f"{m['observed']:.2g}", pts_s=f"{rate:.3g}", refresh=False,
+            loss=f"{m['loss']:.3g}",
+            surf=f"{m['surface']:.2g}",
+            eik=f"{m['eikonal']:.2g}",
+            obs=f"{m['observed']:.2g}",
+            pts_s=f"{rate:.3g}",
+            refresh=False,
         )
         stop = bool(callback(step, state.params, rec)) if callback is not None else False
         stop = stop or (max_seconds is not None and now - t0 > max_seconds)
@@ -314,4 +353,9 @@ def train(
 
 
 def _as_dict(state: TrainState) -> dict:
-    return {"params": state.params, "opt_state": state.opt_state, "step": state.step, "rng": state.rng}
+    return {
+        "params": state.params,
+        "opt_state": state.opt_state,
+        "step": state.step,
+        "rng": state.rng,
+    }

@@ -1,0 +1,92 @@
+"""Device-side profiling: where the time of the train step, the query and the collection goes.
+Writes top kernels by total GPU time (from a jax.profiler perfetto trace) and stage timings."""
+
+import glob
+import gzip
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+OUT = os.environ.get("OUT", "/tmp/out")
+
+
+def top_kernels(fn, label, n=14):
+    d = f"/tmp/prof_{label}"
+    jax.block_until_ready(fn())
+    jax.block_until_ready(fn())
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        for _ in range(3):
+            jax.block_until_ready(fn())
+    f = glob.glob(f"{d}/**/*perfetto_trace.json.gz", recursive=True)
+    if not f:
+        print(label, "no trace found")
+        return
+    ev = json.load(gzip.open(f[0]))
+    ev = ev["traceEvents"] if isinstance(ev, dict) else ev
+    tot = defaultdict(float)
+    for e in ev:
+        if e.get("ph") == "X" and "dur" in e and e.get("pid") is not None:
+            tot[(e.get("pid"), e["name"])] += e["dur"]
+    by_pid = defaultdict(float)
+    for (pid, _), v in tot.items():
+        by_pid[pid] += v
+    print(f"== {label}: per-process-track totals (us, 3 calls): {dict(by_pid)}")
+    rows = sorted(tot.items(), key=lambda kv: -kv[1])[:n]
+    for (pid, name), us in rows:
+        print(f"  {us / 3:10.1f} us/call  pid={pid}  {name[:110]}")
+
+
+def main():
+    from experiments.bench_train import fake_dataset
+    from vsm_jax import train as T
+    from vsm_jax.losses import LossConfig
+    from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+
+    what = sys.argv[1:] or ["train", "query", "collect"]
+    if "train" in what:
+        cfg = T.TrainConfig(batch_poses=32, surface_points=4800, offsurface_points=4800, steps_per_call=5, steps=10**6)
+        mesh = T.data_mesh()
+        opt = T.make_optimizer(cfg)
+        ds = fake_dataset()
+        for md in ("float32", "bfloat16"):
+            state = {"s": T.init_state(jax.random.PRNGKey(0), ModelConfig(matmul_dtype=md), opt, ds.scene_box, mesh)}
+            data = T.device_data(ds, mesh)
+            step = T.make_train_step(cfg, LossConfig(), opt, mesh)
+
+            def call():
+                state["s"], m = step(state["s"], data)
+                return m["loss"]
+
+            top_kernels(call, f"train_{md}")
+    if "query" in what:
+        params = init_params(jax.random.PRNGKey(0))
+        x = jax.random.uniform(jax.random.PRNGKey(1), (1 << 22, 3), minval=-0.4, maxval=0.4)
+        q = jnp.array([0.3, -0.2, 0.5, 0.1])
+        for md in ("float32", "bfloat16"):
+            f = jax.jit(lambda x, md=md: jax.vmap(lambda p: sdf_from_features(params, p, kinematic_features(params, q, md), md))(x).sum())
+            top_kernels(lambda f=f: f(x), f"query_{md}")
+    if "collect" in what:
+        from vsm_jax.data import get_observer
+
+        for (W, H, B) in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
+            obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)
+            q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
+            idx = np.arange(B)
+            t = time.perf_counter(); out = jax.block_until_ready(obs(q, idx)); first = time.perf_counter() - t
+            t = time.perf_counter()
+            for _ in range(3):
+                out = jax.block_until_ready(obs(q, idx))
+            per = (time.perf_counter() - t) / 3
+            finite = bool(np.all(np.isfinite(np.asarray(out["points"]))))
+            print(f"collect {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}")
+            top_kernels(lambda: obs(q, idx)["points"], f"collect_{W}x{H}_b{B}", n=10)
+
+
+if __name__ == "__main__":
+    main()
