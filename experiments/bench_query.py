@@ -19,7 +19,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench query")
     p.add_argument("--points", type=int, default=1 << 24)
     p.add_argument("--chunk", type=int, default=1 << 22)
-    p.add_argument("--variants", default="default,highest,bf16")
+    p.add_argument("--variants", default="default,highest,bf16,fastsin,bf16-fastsin")
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
     if jax.devices()[0].platform == "cpu" and a.points == 1 << 24:
@@ -31,16 +31,17 @@ def main(argv=None):
     q = jnp.array([0.3, -0.2, 0.5, 0.1])
     rows = []
     for v in a.variants.split(","):
-        md = "bfloat16" if v == "bf16" else "float32"
+        md = "bfloat16" if "bf16" in v else "float32"
+        sn = "fast" if "fastsin" in v else "exact"
 
-        def fwd(params, x, q, md=md):
-            k = kinematic_features(params, q, md)
-            f = jax.vmap(lambda c: jax.vmap(lambda p: sdf_from_features(params, p, k, md))(c))
+        def fwd(params, x, q, md=md, sn=sn):
+            k = kinematic_features(params, q, md, sn)
+            f = jax.vmap(lambda c: jax.vmap(lambda p: sdf_from_features(params, p, k, md, sn))(c))
             return jax.lax.map(f, x[:, None])[:, 0].sum()
 
-        def grad(params, x, q, md=md):
-            k = kinematic_features(params, q, md)
-            g = jax.vmap(jax.value_and_grad(lambda p: sdf_from_features(params, p, k, md)))
+        def grad(params, x, q, md=md, sn=sn):
+            k = kinematic_features(params, q, md, sn)
+            g = jax.vmap(jax.value_and_grad(lambda p: sdf_from_features(params, p, k, md, sn)))
             return jax.lax.map(lambda c: jnp.sum(g(c)[1]), x).sum()
 
         prec = "highest" if v == "highest" else None

@@ -44,7 +44,7 @@ def bench_step(model_cfg, cfg, loss_cfg, ds, precision=None):
     with ctx:
         state = T.init_state(jax.random.PRNGKey(0), model_cfg, opt, ds.scene_box, mesh)
         data = T.device_data(ds, mesh)
-        step = T.make_train_step(cfg, loss_cfg, opt, mesh)
+        step = T.make_train_step(cfg, loss_cfg, opt, mesh, model_cfg)
         holder = {"s": state}
 
         def call():
@@ -71,7 +71,7 @@ def main(argv=None):
     )
     p.add_argument("--steps-per-call", type=int, default=10)
     p.add_argument("--loss", choices=["metric", "paper"], default="metric")
-    p.add_argument("--variants", default="default,highest,bf16")
+    p.add_argument("--variants", default="default,highest,bf16,fastsin,bf16-fastsin")
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
     cfg = T.TrainConfig(
@@ -84,7 +84,10 @@ def main(argv=None):
     ds = fake_dataset()
     rows = []
     for v in a.variants.split(","):
-        mcfg = ModelConfig(matmul_dtype="bfloat16") if v == "bf16" else ModelConfig()
+        mcfg = ModelConfig(
+            matmul_dtype="bfloat16" if "bf16" in v else "float32",
+            sine="fast" if "fastsin" in v else "exact",
+        )
         prec = "highest" if v == "highest" else None
         first, step_s, loss = bench_step(mcfg, cfg, LossConfig(kind=a.loss), ds, prec)
         pts = a.poses * 2 * a.points

@@ -174,3 +174,24 @@ def test_missing_and_corrupt_checkpoints(tmp_path):
     ckpt.export_model(p, tmp_path / "nan")
     with pytest.raises(ValueError, match="non-finite"):
         ckpt.load_checkpoint(tmp_path / "nan")
+
+
+def test_fast_sine_matches_sine_and_model_outputs(params):
+    from vsm_jax.model import fast_sin
+
+    x = np.linspace(-300, 300, 200_001).astype(np.float32)
+    assert (
+        np.abs(
+            np.asarray(fast_sin(jnp.asarray(x)), np.float64) - np.sin(x.astype(np.float64))
+        ).max()
+        < 3e-7
+    )
+    pts = jax.random.uniform(jax.random.PRNGKey(2), (256, 3), minval=-0.4, maxval=0.4) + jnp.array(
+        [0, 0, 0.42]
+    )
+    a = jnp.array([0.5, -0.2, 0.3, 0.1])
+    f = jax.vmap(query_sdf, in_axes=(None, 0, None, None, None))
+    exact = np.asarray(f(params, pts, a, "float32", "exact"))
+    for md, tol in (("float32", 1e-5), ("bfloat16", 3e-3)):
+        got = np.asarray(f(params, pts, a, md, "fast"))
+        assert np.abs(got - exact).max() < tol * max(1.0, np.abs(exact).max() / 0.01), md

@@ -77,20 +77,23 @@ def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, sca
     return terms
 
 
-def pose_loss_terms(params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d):
-    """`sdf_loss_terms` of the self-model at joint angles a (J,) radians."""
+def pose_loss_terms(
+    params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d, compute=(None, None)
+):
+    """`sdf_loss_terms` of the self-model at joint angles a (J,) radians; `compute` =
+    (matmul_dtype, sine) of the model's arithmetic."""
     scale = params["norm"]["scale"]
-    k = kinematic_features(params, a)  # once per pose
+    k = kinematic_features(params, a, *compute)  # once per pose
 
     def f(x):
-        return sdf_from_features(params, x, k)
+        return sdf_from_features(params, x, k, *compute)
 
     return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale)
 
 
-def batch_loss(params, cfg: LossConfig, batch: dict):
+def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None)):
     """Weighted total over a batch of poses (vmap over the pose axis) and its terms."""
-    terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
+    terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
         params,
         cfg,
         batch["qpos"],
@@ -99,6 +102,7 @@ def batch_loss(params, cfg: LossConfig, batch: dict):
         batch["free_x"],
         batch["obs_x"],
         batch["obs_d"],
+        compute,
     )
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     w = cfg.weights()

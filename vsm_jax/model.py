@@ -30,6 +30,9 @@ class ModelConfig:
     head_layers: int = 3
     omega0: float = 30.0  # SIREN frequency
     matmul_dtype: str = "float32"  # "bfloat16" runs the matmuls in bf16 with f32 accumulation
+    sine: str = (
+        "exact"  # "fast": range-reduced polynomial (|error| < 2e-7), plain mul/add XLA can fuse
+    )
 
 
 def _siren_init(fan_in: int, first: bool, omega0: float):
@@ -51,11 +54,33 @@ def _bias_init(fan_in: int):
     return init
 
 
+def fast_sin(x):
+    """sin(x) from x = k pi + r, |r| <= pi/2 (three-part Cody-Waite pi), odd Taylor series to
+    r^11: |error| < 2e-7 for |x| < 300, built of plain multiply/add/round/select."""
+    k = jnp.round(x * (1.0 / math.pi))
+    r = x - k * 3.140625
+    r = r - k * 9.67502593994140625e-4
+    r = r - k * 1.509957990978376432e-7
+    r2 = r * r
+    p = -2.5052108e-08
+    p = p * r2 + 2.7557319e-06
+    p = p * r2 - 1.9841270e-04
+    p = p * r2 + 8.3333333e-03
+    p = p * r2 - 1.6666667e-01
+    s = r + r * r2 * p
+    return jnp.where((k.astype(jnp.int32) & 1) == 1, -s, s)
+
+
+def _sin(x, sine: str):
+    return fast_sin(x) if sine == "fast" else jnp.sin(x)
+
+
 class SineLayer(nn.Module):
     features: int
     first: bool
     omega0: float
     matmul_dtype: str = "float32"
+    sine: str = "exact"
 
     @nn.compact
     def __call__(self, h, omega0, extra=None):
@@ -72,7 +97,7 @@ class SineLayer(nn.Module):
         n = h.shape[-1]
         if extra is not None:
             bias = bias + _dot(extra, w[n:], self.matmul_dtype)
-        return jnp.sin(_dot(h, w[:n], self.matmul_dtype) + bias)
+        return _sin(_dot(h, w[:n], self.matmul_dtype) + bias, self.sine)
 
 
 def _dot(h, w, matmul_dtype):
@@ -89,15 +114,15 @@ class SelfModel(nn.Module):
     def setup(self):
         c = self.cfg
         self.coord = [
-            SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, name=f"coord_{i}")
+            SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, c.sine, name=f"coord_{i}")
             for i in range(c.coord_layers)
         ]
         self.kin = [
-            SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, name=f"kin_{i}")
+            SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, c.sine, name=f"kin_{i}")
             for i in range(c.kin_layers)
         ]
         self.head = [
-            SineLayer(c.head_width, False, c.omega0, c.matmul_dtype, name=f"head_{i}")
+            SineLayer(c.head_width, False, c.omega0, c.matmul_dtype, c.sine, name=f"head_{i}")
             for i in range(c.head_layers)
         ]
         self.out = nn.Dense(
@@ -151,7 +176,9 @@ def init_params(key, cfg: ModelConfig = ModelConfig(), scene_box=PAPER_SCENE_BOX
     return {"net": net, "norm": norm}
 
 
-def config_from_params(params: dict, matmul_dtype: str | None = None) -> ModelConfig:
+def config_from_params(
+    params: dict, matmul_dtype: str | None = None, sine: str | None = None
+) -> ModelConfig:
     """Reads the architecture back from the weights' shapes (static under jit)."""
     net = params["net"]
 
@@ -170,6 +197,7 @@ def config_from_params(params: dict, matmul_dtype: str | None = None) -> ModelCo
         head_width=net["head_0"]["kernel"].shape[1],
         head_layers=h,
         matmul_dtype=matmul_dtype or "float32",
+        sine=sine or "exact",
     )
 
 
@@ -177,34 +205,35 @@ def num_params(params: dict) -> int:
     return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(params["net"])))
 
 
-def _module(params, matmul_dtype=None) -> SelfModel:
-    return SelfModel(config_from_params(params, matmul_dtype))
+def _module(params, matmul_dtype=None, sine=None) -> SelfModel:
+    return SelfModel(config_from_params(params, matmul_dtype, sine))
 
 
-def kinematic_features(params: dict, a, matmul_dtype: str | None = None):
+def kinematic_features(params: dict, a, matmul_dtype: str | None = None, sine: str | None = None):
     """The kinematic branch K(a): a f32[J] radians -> f32[kin_width]. The end-effector head
     of the planners sits on these frozen features."""
     n = params["norm"]
-    return _module(params, matmul_dtype).apply(
+    return _module(params, matmul_dtype, sine).apply(
         {"params": params["net"]}, a * n["angle_scale"], n["omega0"], method=SelfModel.kinematic
     )
 
 
-def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None):
+def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine: str | None = None):
     """F(C(x), k) in metres for precomputed kinematic features k (one pose, any points)."""
     n = params["norm"]
     x_n = (x - n["center"]) * n["scale"]
-    f_n = _module(params, matmul_dtype).apply(
+    f_n = _module(params, matmul_dtype, sine).apply(
         {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
     )
     return f_n / n["scale"]
 
 
-def query_sdf(params: dict, x, a, matmul_dtype: str | None = None):
+def query_sdf(params: dict, x, a, matmul_dtype: str | None = None, sine: str | None = None):
     """Signed distance (metres, negative inside) of the robot body at x f32[3] (metres, robot
     base frame) for joint angles a f32[J] (radians). Pure; jit/vmap/grad in x and a.
     `jax.vmap(query_sdf, in_axes=(None, 0, None))` evaluates the kinematic branch once."""
-    return sdf_from_features(params, x, kinematic_features(params, a, matmul_dtype), matmul_dtype)
+    k = kinematic_features(params, a, matmul_dtype, sine)
+    return sdf_from_features(params, x, k, matmul_dtype, sine)
 
 
 def check_query(params: dict, x, a) -> None:

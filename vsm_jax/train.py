@@ -144,14 +144,21 @@ def draw_batch(key, data: dict, cfg: TrainConfig, need_observed: bool) -> dict:
     return batch
 
 
-def make_train_step(cfg: TrainConfig, loss_cfg: LossConfig, optimizer, mesh=None):
+def make_train_step(
+    cfg: TrainConfig,
+    loss_cfg: LossConfig,
+    optimizer,
+    mesh=None,
+    model_cfg: ModelConfig | None = None,
+):
     """Returns jitted `multi_step(state, data) -> (state, metrics)` running
     `cfg.steps_per_call` optimizer steps in lax.scan; metrics are per-step arrays."""
     need_obs = loss_cfg.kind == "metric"
+    compute = (model_cfg.matmul_dtype, model_cfg.sine) if model_cfg is not None else (None, None)
     shard = NamedSharding(mesh, P("data")) if mesh is not None else None
 
     def loss_fn(net, norm, batch):
-        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch)
+        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute)
 
     def one_step(state: TrainState, data):
         rng, key = jax.random.split(state.rng)
@@ -305,7 +312,7 @@ def train(
     data = device_data(dataset, mesh, "train")
     has_val = "val" in dataset.split and len(dataset.split["val"]) > 0
     val_data = device_data(dataset, mesh, "val") if has_val else None
-    step_fn = make_train_step(cfg, loss_cfg, optimizer, mesh)
+    step_fn = make_train_step(cfg, loss_cfg, optimizer, mesh, model_cfg)
     eval_fn = make_eval_loss(cfg, loss_cfg)
     pts_per_step = cfg.batch_poses * (cfg.surface_points + cfg.offsurface_points)
 
