@@ -37,7 +37,7 @@ PRESETS = {
             val_every=250,
             ckpt_every=500,
         ),
-        collect=dict(poses=200, width=160, height=120, points=2048, off_points=2048),
+        collect=dict(poses=1000, width=160, height=120, points=2048, off_points=2048),
     ),
     "paper": dict(
         model=ModelConfig(),
