@@ -1,9 +1,14 @@
-"""Planning benchmark: `python -m experiments.bench plan [--inits 2048] [--iters 500] ...`.
+"""Planning benchmark: `python -m experiments.bench plan [--checkpoint DIR] [--inits 2048] ...`.
 
 Times all targets of Task 1 and Task 2 as one vmapped jitted call (compile apart), and
-Task 3 per plan (RRT* with the self-model checker, straight edges excluded from the
-RRT*-only figure). Runs on the pretrained model when there is one, else on the exact SDF
-(`--sdf-source gt`); writes bench/plan-<machine>.json.
+Task 3 per plan (goal choice + straight edge / RRT* with the self-model checker, each path
+replayed in MuJoCo; the blocked-edge plans also apart). Runs on the learned model given by
+--checkpoint (or the pretrained one with --sdf-source model), else on the exact SDF; writes
+bench/plan-<machine>.json through experiments._benchutil.write_json. Unattended on a GPU:
+
+    python -m experiments.bench_plan --checkpoint runs/default
+CPU (smaller Task 1/2 batches):
+    python -m experiments.bench_plan --inits 128 --iters 300 --rrt-inits 128
 """
 
 from __future__ import annotations
@@ -28,8 +33,13 @@ def main(argv=None) -> None:
     p.add_argument("--inits", type=int, default=2048)
     p.add_argument("--iters", type=int, default=500)
     p.add_argument("--target-chunk", type=int, default=0, help="targets per vmapped call (0: all)")
-    p.add_argument("--num-plans", type=int, default=10)
-    p.add_argument("--time-limit", type=float, default=1.0)
+    p.add_argument("--num-plans", type=int, default=100)
+    p.add_argument("--time-limit", type=float, default=1.0, help="Task 3 seconds per plan")
+    p.add_argument("--rrt-inits", type=int, default=512, help="Task 3's Task 2 candidates B")
+    p.add_argument("--rrt-iters", type=int, default=300)
+    p.add_argument("--goals", type=int, default=1, help="Task 3 goal states (1: Task 2's)")
+    p.add_argument("--tune-poses", type=int, default=1000, help="held-out poses to tune tau")
+    p.add_argument("--skip-touch", action="store_true", help="Task 3 only")
     p.add_argument("--out", default="bench")
     args = p.parse_args(argv)
     robot = load_robot("widowx200")
@@ -48,7 +58,7 @@ def main(argv=None) -> None:
         "task1_touch_any": (pl.metric_objective(sdf_fn), pl.body_gap(sdf_fn)),
         "task2_touch_ee": (pl.ee_objective(sdf_fn, ee_fn), pl.ee_gap(ee_fn)),
     }
-    for name, (obj, gap) in objectives.items():
+    for name, (obj, gap) in ({} if args.skip_touch else objectives).items():
         solve = pl.make_touch_solver(
             obj, robot.lower, robot.upper, args.inits, args.iters, gap_fn=gap, init_qpos=home
         )
@@ -86,7 +96,11 @@ def main(argv=None) -> None:
 
 
 def _load(args, robot):
-    if args.sdf_source in ("auto", "model"):
+    """(sdf_fn, ee_fn, source): the learned model from --checkpoint (or the pretrained one with
+    --sdf-source model), with an end-effector head trained here on its frozen kinematic
+    features; otherwise the exact SDF and forward kinematics."""
+    want_model = args.sdf_source == "model" or (args.sdf_source == "auto" and args.checkpoint)
+    if want_model:
         try:
             import vsm_jax
             from vsm_jax.model import kinematic_features, query_sdf
@@ -98,68 +112,100 @@ def _load(args, robot):
             )
             feats = functools.partial(kinematic_features, params)
             q, ee = pl.ee_dataset(robot, 9000, seed=7)
+            t0 = time.perf_counter()
             head, _ = pl.train_head(feats, q, ee)
+            print(f"end-effector head trained in {time.perf_counter() - t0:.1f} s")
             return (
                 functools.partial(query_sdf, params),
                 pl.head_ee_fn(head, feats),
                 args.checkpoint or "pretrained",
             )
-        except Exception as e:  # no model yet: fall back to the exact SDF unless asked for it
+        except Exception as e:  # unattended runs: fall back to the exact SDF unless asked for it
             if args.sdf_source == "model":
                 raise
-            print(f"no self-model ({e}); benchmarking on the exact SDF")
+            print(f"no self-model ({e!r}); benchmarking on the exact SDF")
     return pl.make_fast_gt_sdf(robot), pl.make_exact_ee_fn(robot), "exact ground-truth SDF"
 
 
 def _bench_rrt(args, robot, sdf_fn, ee_fn, home) -> dict:
+    """Task 3 as experiments.plan runs it: all targets' Task 2 candidates in one vmapped call,
+    then per target the goal choice, the straight edge / RRT* (RRTConnect fallback) and the
+    MuJoCo replay. Per-plan times exclude the Task 2 solve (reported apart)."""
     cube = pl.Cube()
-    chk = pl.SdfCollisionChecker(sdf_fn, pl.cube_surface_points(cube), tau=0.0)
-    t0 = time.perf_counter()
-    chk.compile(robot.num_joints)
-    compile_s = time.perf_counter() - t0
-    tau, _ = pl.tune_tau(robot, cube, chk.clearance, n=500)
-    chk.tau = tau + pl.motion_margin(chk.resolution)
-    centres, _ = pl.sample_targets(robot, args.num_plans, seed=1, cube=cube)
-    solve = jax.jit(
-        pl.make_touch_solver(
-            pl.ee_objective(sdf_fn, ee_fn),
-            robot.lower,
-            robot.upper,
-            min(args.inits, 512),
-            300,
-            gap_fn=pl.ee_gap(ee_fn),
-        )
+    chk, rep = pl.build_checker(robot, sdf_fn, cube, n_tune=args.tune_poses)
+    centres, _ = pl.sample_targets(robot, args.num_plans, seed=0, cube=cube)
+    solve = pl.make_touch_solver(
+        pl.ee_objective(sdf_fn, ee_fn),
+        robot.lower,
+        robot.upper,
+        args.rrt_inits,
+        args.rrt_iters,
+        gap_fn=pl.ee_gap(ee_fn),
+        init_qpos=home,
     )
-    times, rrt_times, solved = [], [], 0
-    edge = pl.interpolate_edge(home, home + 1.0, chk.resolution)
-    t0 = time.perf_counter()
-    chk.motion_valid(edge[0], edge[-1])
-    edge_s = time.perf_counter() - t0
-    for i, c in enumerate(centres):
-        s = solve(jax.random.PRNGKey(i), (c, pl.SPHERE_RADIUS))
-        clear = chk.clearance(np.asarray(s.candidates))
-        goal = np.asarray(s.candidates)[
-            int(np.argmin(np.where(clear >= chk.tau, np.asarray(s.objectives), np.inf)))
-        ]
-        plan = pl.plan_rrt(chk, robot.lower, robot.upper, home, goal, args.time_limit, seed=i)
-        times.append(plan["time_s"])
-        if not plan["direct"]:
-            rrt_times.append(plan["time_s"])
-        solved += plan["solved"]
+    many = jax.jit(jax.vmap(lambda k, c: solve(k, (c, pl.SPHERE_RADIUS))[3:]))
+    keys = jax.random.split(jax.random.PRNGKey(1), len(centres))
+    ik_compile_s, ik_s, (cands, objs) = timed(many, keys, centres, repeats=1, warmup=1)
+    cands, objs = np.asarray(cands), np.asarray(objs)
+    edge = (home, np.clip(home + 1.0, robot.lower, robot.upper))
+    _, edge_s, _ = timed(lambda: chk.motion_valid(*edge), repeats=20)
+    plans, free, ee_gaps = [], [], []
+    edges0, states0 = chk.edges_checked, chk.states_checked
+    for i, (c, q, o) in enumerate(zip(centres, cands, objs)):
+        t0 = time.perf_counter()
+        goals = pl.select_goals(
+            q, o, chk.clearance(q), chk.state_threshold, max_goals=args.goals, order="objective"
+        )
+        t_goal = time.perf_counter() - t0
+        if len(goals) == 0:
+            plans.append({"solved": False, "direct": False, "planner": None, "time_s": t_goal})
+            continue
+        plan = pl.plan_rrt(chk, robot.lower, robot.upper, home, goals, args.time_limit, seed=i)
+        plan["time_s"] += t_goal
+        plans.append(plan)
+        if plan["solved"]:
+            free.append(pl.verify_trajectory(robot, plan["path"], cube)["collision_free"])
+            ee_gaps.append(pl.true_ee_distance(robot, plan["path"][-1], c))
+    times = np.array([p["time_s"] for p in plans])
+    blocked = [p for p in plans if not p["direct"]]
+    plan_s = float(times.sum())
     out = {
-        "checker_compile_s": compile_s,
-        "edge_1rad_s": edge_s,
-        "per_plan_s_mean": float(np.mean(times)),
-        "per_plan_s_max": float(np.max(times)),
-        "rrt_only_per_plan_s_mean": float(np.mean(rrt_times)) if rrt_times else None,
-        "num_plans": len(centres),
-        "solved": int(solved),
+        **{k: rep[k] for k in ("tau_m", "state_threshold_m", "num_surface_points", "setup_s")},
+        "num_plans": len(plans),
         "time_limit_s": args.time_limit,
-        "tau_m": chk.tau,
+        "task2_inits": args.rrt_inits,
+        "task2_iters": args.rrt_iters,
+        "task2_all_targets_s": ik_s,
+        "task2_compile_plus_first_s": ik_compile_s,
+        "max_goals": args.goals,
+        "plans_found": int(sum(p["solved"] for p in plans)),
+        "collision_free": int(sum(free)),
+        "collision_free_rate": float(np.mean(free)) if free else None,
+        "median_true_ee_distance_m": float(np.median(ee_gaps)) if ee_gaps else None,
+        "straight_edge_free": int(sum(p["direct"] for p in plans)),
+        "rrt_plans_found": int(sum(p["solved"] for p in blocked)),
+        "per_plan_s_mean": float(times.mean()),
+        "per_plan_s_p95": float(np.percentile(times, 95)),
+        "per_plan_s_max": float(times.max()),
+        "per_plan_incl_task2_s_mean": float(times.mean() + ik_s / len(plans)),
+        "rrt_only_per_plan_s_mean": (
+            float(np.mean([p["time_s"] for p in blocked])) if blocked else None
+        ),
+        "planners": {
+            k: int(sum(p["planner"] == k for p in plans))
+            for k in ("straight edge", "RRTstar", "RRTConnect")
+        },
+        "edge_1rad_s": edge_s,
+        "edges_per_s_while_planning": (chk.edges_checked - edges0) / max(plan_s, 1e-9),
+        "states_per_edge": (chk.states_checked - states0) / max(chk.edges_checked - edges0, 1),
     }
     print(
-        f"task3_avoid: {solved}/{len(centres)} plans, {out['per_plan_s_mean']:.3f} s per plan "
-        f"(one 1-rad edge check {edge_s * 1000:.1f} ms)"
+        f"task3_avoid: {out['plans_found']}/{len(plans)} plans "
+        f"({out['collision_free']} collision-free in MuJoCo), {out['per_plan_s_mean']:.3f} s "
+        f"per plan (max {out['per_plan_s_max']:.3f}), straight edge free "
+        f"{out['straight_edge_free']}, RRT {out['rrt_plans_found']}/{len(blocked)} "
+        f"({out['rrt_only_per_plan_s_mean'] or 0:.3f} s); Task 2 for all targets {ik_s:.2f} s; "
+        f"one 1-rad edge check {edge_s * 1000:.2f} ms"
     )
     return out
 

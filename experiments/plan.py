@@ -55,6 +55,12 @@ def parse_args(argv=None):
     p.add_argument("--ee-head", help="directory of a trained head (default: train one into OUT)")
     p.add_argument("--time-limit", type=float, default=1.0, help="avoid: RRT* seconds per plan")
     p.add_argument("--tau", type=float, help="avoid: collision threshold (default: tuned)")
+    p.add_argument(
+        "--goals",
+        type=int,
+        default=1,
+        help="avoid: goal states (1: the Task 2 solution; G > 1 adds other clear candidates)",
+    )
     p.add_argument("--num-pngs", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
@@ -306,6 +312,20 @@ def main(argv=None) -> dict:
         summary["collision_free"] = int(sum(t["collision_free"] for t in found))
         summary["collision_free_rate"] = summary["collision_free"] / max(len(found), 1)
         summary["direct_edges"] = int(sum(t["direct"] for t in tasks))
+        summary["straight_to_task2_blocked"] = int(
+            sum(t["straight_to_task2_blocked"] for t in tasks)
+        )
+        summary["plan_time_s_mean"] = float(np.mean([t["plan_time_s"] for t in tasks]))
+        summary["plan_time_s_max"] = float(np.max([t["plan_time_s"] for t in tasks]))
+        blocked = [t for t in tasks if not t["direct"]]
+        summary["rrt_plans_found"] = int(sum(t["plan_found"] for t in blocked))
+        summary["rrt_plan_time_s_mean"] = (
+            float(np.mean([t["plan_time_s"] for t in blocked])) if blocked else None
+        )
+        summary["planners"] = {
+            k: int(sum(t["planner"] == k for t in tasks))
+            for k in ("straight edge", "RRTstar", "RRTConnect")
+        }
     result["summary"] = summary
     (out / "results.json").write_text(json.dumps(result, indent=1))
     print_table(result)
@@ -325,26 +345,15 @@ def main(argv=None) -> dict:
 
 
 def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
-    """Task 3: goal = the best Task 2 candidate the self-model deems clear of the cube; RRT*
-    from home to it with the self-model checker; every path played back in MuJoCo."""
-    checker = pl.SdfCollisionChecker(sdf_fn, pl.cube_surface_points(cube), tau=0.0)
-    checker.compile(robot.num_joints)
+    """Task 3: goal = the Task 2 solution (the best candidate the self-model deems clear of the
+    cube; with --goals G > 1, also up to G - 1 other clear touching candidates); RRT* from
+    home to it with the self-model checker; every path played back in MuJoCo."""
+    checker, rep = pl.build_checker(robot, sdf_fn, cube, args.tau, seed=args.seed + 1000)
+    rep["max_goals"] = args.goals
     gap = jax.jit(pl.ee_gap(ee_fn))
-    if args.tau is None:
-        tau, stats = pl.tune_tau(robot, cube, checker.clearance, n=1000, seed=args.seed + 1000)
-    else:
-        tau, stats = args.tau, {"tau_m": args.tau}
-    checker.tau = tau + pl.motion_margin(checker.resolution)
-    rep = {
-        **stats,
-        "tau_states_m": tau,
-        "tau_m": checker.tau,
-        "resolution_rad": checker.resolution,
-        "num_surface_points": int(len(pl.cube_surface_points(cube))),
-    }
     print(
-        f"collision threshold tau = {checker.tau * 1000:.1f} mm (tuned on held-out poses: "
-        f"{tau * 1000:.1f} mm + motion margin)"
+        f"collision threshold tau = {checker.tau * 1000:.1f} mm along edges (tuned on held-out "
+        f"poses), states need {checker.state_threshold * 1000:.1f} mm"
     )
     if not checker.state_valid(home):
         raise SystemExit("the home pose collides with the obstacle according to the self-model")
@@ -352,13 +361,33 @@ def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
     for i, (c, (s, t_ik)) in enumerate(zip(centres, sols)):
         t0 = time.perf_counter()
         clear = checker.clearance(np.asarray(s.candidates))
-        obj = np.where(clear >= checker.tau, np.asarray(s.objectives), np.inf)
-        goal = np.asarray(s.candidates)[int(np.argmin(obj))]
-        t_goal = time.perf_counter() - t0
-        plan = pl.plan_rrt(
-            checker, robot.lower, robot.upper, home, goal, args.time_limit, seed=args.seed + i
+        goals = pl.select_goals(
+            s.candidates,
+            s.objectives,
+            clear,
+            checker.state_threshold,
+            max_goals=args.goals,
+            order="objective",
         )
-        found = plan["solved"] and np.isfinite(obj).any()
+        t_goal = time.perf_counter() - t0
+        if len(goals) == 0:
+            plan = {
+                "path": None,
+                "solved": False,
+                "direct": False,
+                "time_s": 0.0,
+                "edges_checked": 0,
+                "planner": None,
+                "goal_index": None,
+            }
+            goal = np.asarray(s.qpos)
+        else:
+            plan = pl.plan_rrt(
+                checker, robot.lower, robot.upper, home, goals, args.time_limit, seed=args.seed + i
+            )
+            goal = goals[plan["goal_index"] or 0]
+        primary_blocked = bool(len(goals)) and not (plan["direct"] and plan["goal_index"] == 0)
+        found = plan["solved"]
         traj = plan["path"] if plan["path"] is not None else np.stack([home])
         ver = (
             pl.verify_trajectory(robot, traj, cube)
@@ -375,6 +404,9 @@ def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
                 "plan_time_s": plan["time_s"],
                 "plan_found": bool(found),
                 "direct": bool(plan["direct"]),
+                "straight_to_task2_blocked": primary_blocked,
+                "planner": plan["planner"],
+                "num_goals": int(len(goals)),
                 "collision_free": bool(ver["collision_free"]),
                 "min_true_clearance": ver["min_clearance"],
                 "edges_checked": plan["edges_checked"],
@@ -404,6 +436,11 @@ def print_table(result: dict) -> None:
             f"plans found {s['plans_found']}/{s['num_tasks']}, collision-free when executed "
             f"{s['collision_free']} ({100 * s['collision_free_rate']:.1f}%), "
             f"straight edge free {s['direct_edges']}"
+        )
+        print(
+            f"plan time {s['plan_time_s_mean']:.3f} s mean, {s['plan_time_s_max']:.3f} s max; "
+            f"blocked straight edges: {s['rrt_plans_found']}/{s['num_tasks'] - s['direct_edges']} "
+            f"planned ({s['rrt_plan_time_s_mean'] or 0:.3f} s mean); planners {s['planners']}"
         )
 
 

@@ -131,21 +131,69 @@ def test_task2_touches_with_end_effector(robot, sdf):
 
 
 @pytest.fixture(scope="module")
-def checker(sdf):
+def checker(robot, sdf):
     cube = pl.Cube()
-    return cube, pl.SdfCollisionChecker(
-        sdf, pl.cube_surface_points(cube), tau=0.015, resolution=0.02
+    chk = pl.SdfCollisionChecker(
+        sdf,
+        pl.cube_surface_points(cube),
+        tau=0.012,
+        lever=pl.lever_arms(robot, n=512),
+        coarse_points=pl.cube_surface_points(cube, 3),
     )
+    return cube, chk
 
 
 def test_collision_checker_agrees_with_mujoco_on_clear_cases(robot, checker):
     cube, chk = checker
     q = sample_qpos(robot, 192, seed=3)
     true = np.array([pl.mujoco_box_distance(robot, qi, cube) for qi in q])
-    free = chk.clearance(q) >= chk.tau
+    free = chk.clearance(q) >= chk.state_threshold
     clear_free, clear_hit = true > 0.03, true < -0.01
     assert clear_free.sum() > 20 and clear_hit.sum() > 5
     assert np.all(free[clear_free]) and not np.any(free[clear_hit])
+    # The single-state check (two-level bound first) decides as the full point set does.
+    assert [chk.state_valid(qi) for qi in q[:48]] == list(free[:48])
+
+
+def test_lever_arms_bound_body_speed(robot):
+    """No geom centre moves faster than sum_j r_j |dq_j| (finite differences in MuJoCo)."""
+    lever = pl.lever_arms(robot, n=512)
+    q = sample_qpos(robot, 64, seed=4).astype(np.float64)
+    dq = np.random.default_rng(4).normal(0, 1e-3, q.shape)
+    for a, d in zip(q, dq):
+        moved = (
+            forward(robot, a + d).geom_xpos[robot.geom_ids]
+            - forward(robot, a).geom_xpos[robot.geom_ids]
+        )
+        assert np.linalg.norm(moved, axis=-1).max() <= np.sum(lever * np.abs(d)) + 1e-9
+
+
+def test_edge_check_is_conservative(robot, checker):
+    """Edges the conservative-advancement check accepts are collision-free in a fine MuJoCo
+    replay; a straight edge through the cube is rejected."""
+    cube, chk = checker
+    rng = np.random.default_rng(5)
+    q = sample_qpos(robot, 256, rng)
+    q = q[chk.clearance(q) >= chk.state_threshold][:40]
+    ends = np.clip(q + rng.normal(0, 0.7, q.shape), robot.lower, robot.upper).astype(np.float32)
+    ok = [chk.motion_valid(a, b) for a, b in zip(q, ends)]
+    assert 5 < sum(ok) < len(ok)
+    for a, b, v in zip(q, ends, ok):
+        if v:
+            assert pl.verify_trajectory(robot, [a, b], cube, max_step=0.02)["collision_free"]
+    home = pl.home_qpos(robot)
+    assert not chk.motion_valid(home, np.array([0.518, -1.482, -0.071, -0.629], np.float32))
+
+
+def test_select_goals_prefers_clear_touching_candidates():
+    cand = np.array([[0, 0], [1, 1], [1.05, 1], [2, 2], [3, 3]], np.float32)
+    obj = np.array([0.0, 1e-7, 1e-7, 1.0, 2e-7])
+    clear = np.array([0.0, 0.05, 0.06, 0.2, 0.03])  # the best objective collides
+    goals = pl.select_goals(cand, obj, clear, threshold=0.01, min_sep=0.1)
+    np.testing.assert_array_equal(goals, cand[[2, 4]])  # by clearance, near-duplicate dropped
+    by_obj = pl.select_goals(cand, obj, clear, threshold=0.01, max_goals=1, order="objective")
+    np.testing.assert_array_equal(by_obj, cand[[1]])
+    assert len(pl.select_goals(cand, obj, clear, threshold=1.0)) == 0
 
 
 def test_rrt_finds_collision_free_path_around_cube(robot, checker):
@@ -153,12 +201,16 @@ def test_rrt_finds_collision_free_path_around_cube(robot, checker):
     home = pl.home_qpos(robot)
     goal = np.array([0.518, -1.482, -0.071, -0.629], np.float32)  # the straight edge hits the cube
     assert not pl.verify_trajectory(robot, [home, goal], cube)["collision_free"]
-    plan = pl.plan_rrt(chk, robot.lower, robot.upper, home, goal, time_limit=10.0, seed=0)
-    assert plan["solved"] and not plan["direct"]
+    plan = pl.plan_rrt(chk, robot.lower, robot.upper, home, goal, time_limit=4.0, seed=0)
+    assert plan["solved"] and not plan["direct"] and plan["planner"] in ("RRTstar", "RRTConnect")
     path = plan["path"]
     np.testing.assert_allclose(path[0], home, atol=1e-6)
-    np.testing.assert_allclose(path[-1], goal, atol=1e-3)
+    np.testing.assert_allclose(path[-1], goal, atol=1e-6)
     assert pl.verify_trajectory(robot, path, cube)["collision_free"]
+    # A free straight edge is taken as is.
+    near = home + np.array([0.2, 0.1, 0.0, 0.0], np.float32)
+    direct = pl.plan_rrt(chk, robot.lower, robot.upper, home, near, time_limit=1.0)
+    assert direct["direct"] and direct["planner"] == "straight edge" and len(direct["path"]) == 2
 
 
 def test_ee_head_trains_and_round_trips(robot, tmp_path):

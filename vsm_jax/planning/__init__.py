@@ -3,7 +3,7 @@
     solve = jax.jit(make_touch_solver(metric_objective(sdf_fn), robot.lower, robot.upper))
     sol = solve(jax.random.PRNGKey(0), (centre, radius))        # Task 1 (any body part)
     ee_objective(sdf_fn, ee_fn)                                  # Task 2 (end effector)
-    plan_rrt(SdfCollisionChecker(sdf_fn, cube_surface_points(cube), tau), ...)   # Task 3
+    plan_rrt(SdfCollisionChecker(sdf_fn, cube_surface_points(cube), tau, lever_arms(robot)), ...)
 
 `sdf_fn(x, q)` is any SDF in metres: `functools.partial(query_sdf, params)` or the exact
 `make_fast_gt_sdf(robot)`. Answers are verified in MuJoCo by the functions of `targets`.
@@ -30,10 +30,14 @@ from vsm_jax.planning.oracle import make_chain_fk as make_chain_fk
 from vsm_jax.planning.oracle import make_exact_ee_fn as make_exact_ee_fn
 from vsm_jax.planning.oracle import make_fast_gt_sdf as make_fast_gt_sdf
 from vsm_jax.planning.rrt import SdfCollisionChecker as SdfCollisionChecker
+from vsm_jax.planning.rrt import build_checker as build_checker
+from vsm_jax.planning.rrt import covering_radius as covering_radius
 from vsm_jax.planning.rrt import interpolate_edge as interpolate_edge
+from vsm_jax.planning.rrt import lever_arms as lever_arms
 from vsm_jax.planning.rrt import make_clearance_fn as make_clearance_fn
-from vsm_jax.planning.rrt import motion_margin as motion_margin
+from vsm_jax.planning.rrt import make_edge_check as make_edge_check
 from vsm_jax.planning.rrt import plan_rrt as plan_rrt
+from vsm_jax.planning.rrt import select_goals as select_goals
 from vsm_jax.planning.rrt import tune_tau as tune_tau
 from vsm_jax.planning.targets import SPHERE_RADIUS as SPHERE_RADIUS
 from vsm_jax.planning.targets import Cube as Cube
