@@ -406,6 +406,19 @@ def evaluate_gt(dataset, robot, **kw) -> dict:
     return evaluate_field(lambda q: mesh_mod.gt_field(robot, q), dataset, robot, **kw)
 
 
+def poses_only_dataset(robot, num_poses: int, seed: int):
+    """The joint angles and split of a collected dataset, rebuilt from its seed alone (pose i
+    depends only on (seed, i)): exact-geometry evaluation of a model whose data is not on disk."""
+    from types import SimpleNamespace
+
+    from vsm_jax.data import make_split, pose_qpos
+
+    split = make_split(num_poses, seed)
+    q = pose_qpos(robot, seed, np.arange(num_poses))
+    return SimpleNamespace(qpos=q, points=None, meta={"split": split}, split=split,
+                           index=np.arange(num_poses))
+
+
 def synthetic_dataset(robot, n_train: int = 9000, n_test: int = 50, seed: int = 0):
     """Poses only (no fused clouds), split train/test: for evaluating against the exact
     geometry when no dataset is on disk."""

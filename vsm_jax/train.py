@@ -226,6 +226,8 @@ def run_config(model_cfg: ModelConfig, cfg: TrainConfig, loss_cfg: LossConfig, d
         ],
         "joint_names": list(dataset.joint_names),
         "dataset": str(dataset.path),
+        "dataset_meta": {k: dataset.meta.get(k) for k in ("num_poses", "seed", "width", "height", "backend",
+                                                           "points_per_pose", "off_points_per_pose", "noise")},
         "robot": dataset.meta.get("robot"),
     }
 
