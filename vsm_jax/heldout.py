@@ -12,14 +12,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsm_jax import robot as R
-from vsm_jax.model import query_sdf
+from vsm_jax.model import PAPER_SCENE_BOX, query_sdf
 
 
-def travelling_probe_points(robot: R.Robot, q, n: int = 2000, seed: int = 0):
+def travelling_probe_points(robot: R.Robot, q, n: int = 2000, seed: int = 0, box=PAPER_SCENE_BOX):
     """(surface points, off-surface points 1-10 cm away, their exact SDF) near the travelling
     links for pose q (metres)."""
     rng = np.random.default_rng(seed)
     surf, _ = R.sample_surface(robot, q, n, seed=seed, travelling_only=True)
+    surf = surf[_in_box(surf, box)]
     d = rng.normal(size=surf.shape)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     cand = (surf + d * rng.uniform(0.01, 0.10, (len(surf), 1))).astype(np.float32)
@@ -30,8 +31,18 @@ def travelling_probe_points(robot: R.Robot, q, n: int = 2000, seed: int = 0):
         )
     )
     near_travelling = robot.travelling[np.argmin(per_geom, axis=1)]
-    keep = (exact >= 0.01) & (exact <= 0.10) & near_travelling
+    keep = (exact >= 0.01) & (exact <= 0.10) & near_travelling & _in_box(cand, box)
     return surf, cand[keep], exact[keep]
+
+
+def _in_box(p, box, floor: float = 1e-3):
+    """Inside the scene box, above the floor: the model's domain (links a random pose puts
+    under the floor are never observed)."""
+    lo, hi = (
+        np.asarray(box[0], np.float32) + np.float32([0, 0, floor]),
+        np.asarray(box[1], np.float32),
+    )
+    return np.all((p >= lo) & (p <= hi), axis=1)
 
 
 def travelling_report(
@@ -55,7 +66,9 @@ def travelling_report(
     s, sw, o, ow = [], [], [], []
     for k, i in enumerate(idx):
         q = dataset.qpos[i]
-        surf, off, exact = travelling_probe_points(robot, q, n_points, seed + k)
+        surf, off, exact = travelling_probe_points(robot, q, n_points, seed + k, dataset.scene_box)
+        if len(surf) == 0:  # the travelling links are entirely under the floor
+            continue
         s.append(np.abs(np.asarray(f(params, jnp.asarray(surf), jnp.asarray(q)))))
         sw.append(np.abs(np.asarray(f(params, jnp.asarray(surf), jnp.asarray(wrong[k])))))
         o.append(np.abs(np.asarray(f(params, jnp.asarray(off), jnp.asarray(q))) - exact))

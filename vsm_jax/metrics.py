@@ -160,14 +160,27 @@ def off_surface_points(
 
 
 def per_link_sdf(
-    field_fn, robot, q, q_wrong, n_surface: int = 20_000, n_off: int = 20_000, seed: int = 0
+    field_fn,
+    robot,
+    q,
+    q_wrong,
+    n_surface: int = 20_000,
+    n_off: int = 20_000,
+    seed: int = 0,
+    scene_box=None,
 ) -> dict:
     """Per link: median |SDF| at true surface points and median |error| against the exact SDF
     at points 1–10 cm away, for the model at the true pose and (control) at a wrong pose.
     `field_fn(q) -> mesh.Field`. A field that ignores the pose or is flat near zero scores
-    the same on both; a good model is several times better at the true pose."""
+    the same on both; a good model is several times better at the true pose.
+    Only points inside `scene_box` count (default: the paper's box): that is the model's
+    domain, and a random pose can put links under the floor, where no camera sees them."""
     surf, sb = sample_gt_surface(robot, q, n_surface, seed=seed, floor_z=None)
     off, off_d, ob = off_surface_points(robot, q, surf, sb, n_off, seed=seed + 1)
+    lo, hi = (np.asarray(b, np.float32) for b in (scene_box or mesh_mod.PAPER_SCENE_BOX))
+    lo = lo + np.float32([0, 0, FLOOR_Z or 0.0])
+    ins, ino = (np.all((p >= lo) & (p <= hi), axis=1) for p in (surf, off))
+    surf, sb, off, off_d, ob = surf[ins], sb[ins], off[ino], off_d[ino], ob[ino]
     chunk = _CHUNK
     right, wrong = field_fn(q), field_fn(q_wrong)
     s_r, s_w = (np.abs(mesh_mod._eval_points(f, surf, chunk)) for f in (right, wrong))
@@ -351,7 +364,9 @@ def evaluate_field(
                 row[name]["cloud"] = _result(acc, _tree(other).query(cloud, workers=-1)[0].mean())
         if k < n_sdf:
             wrong = qpos[test[(k + 1) % len(test)]] if len(test) > 1 else qpos[rng.choice(train)]
-            link_rows.append(per_link_sdf(field_fn, robot, q, wrong, seed=seed + int(i)))
+            link_rows.append(
+                per_link_sdf(field_fn, robot, q, wrong, seed=seed + int(i), scene_box=scene_box)
+            )
         rows.append(row)
         if log:
             o = row["ours"]["exact"]
@@ -415,8 +430,9 @@ def poses_only_dataset(robot, num_poses: int, seed: int):
 
     split = make_split(num_poses, seed)
     q = pose_qpos(robot, seed, np.arange(num_poses))
-    return SimpleNamespace(qpos=q, points=None, meta={"split": split}, split=split,
-                           index=np.arange(num_poses))
+    return SimpleNamespace(
+        qpos=q, points=None, meta={"split": split}, split=split, index=np.arange(num_poses)
+    )
 
 
 def synthetic_dataset(robot, n_train: int = 9000, n_test: int = 50, seed: int = 0):
