@@ -74,6 +74,9 @@ def main(argv=None):
     p.add_argument("--variants", default="default,highest,bf16,fastsin,bf16-fastsin")
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
+    if jax.devices()[0].platform == "cpu" and (a.poses, a.points) == (32, 4800):
+        # The paper batch takes seconds a step on a laptop CPU: measure a small one there.
+        a.poses, a.points, a.steps_per_call = 2, 512, 2
     cfg = T.TrainConfig(
         batch_poses=a.poses,
         surface_points=a.points,
