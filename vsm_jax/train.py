@@ -226,8 +226,19 @@ def run_config(model_cfg: ModelConfig, cfg: TrainConfig, loss_cfg: LossConfig, d
         ],
         "joint_names": list(dataset.joint_names),
         "dataset": str(dataset.path),
-        "dataset_meta": {k: dataset.meta.get(k) for k in ("num_poses", "seed", "width", "height", "backend",
-                                                           "points_per_pose", "off_points_per_pose", "noise")},
+        "dataset_meta": {
+            k: dataset.meta.get(k)
+            for k in (
+                "num_poses",
+                "seed",
+                "width",
+                "height",
+                "backend",
+                "points_per_pose",
+                "off_points_per_pose",
+                "noise",
+            )
+        },
         "robot": dataset.meta.get("robot"),
     }
 
@@ -358,7 +369,50 @@ def train(
     bar.close()
     params = jax.device_get(state.params)
     ckpt.export_model(params, out / "model", config)
+    if history:
+        plot_history(
+            history, out / "learning_curve.png", float(1.0 / np.asarray(params["norm"]["scale"]))
+        )
     return params, history
+
+
+def plot_history(history: list[dict], path, scale_m: float = 0.45) -> None:
+    """Learning curve PNG: training loss and the validation split's mean on-surface |SDF| and
+    observed off-surface error (mm) against wall-clock seconds. `scale_m` converts the
+    normalised loss units to metres (the scene box's largest half-extent)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = [h["time_s"] for h in history]
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(10, 3.6))
+    a0.semilogy(t, [h["loss"] for h in history], lw=1)
+    a0.set(xlabel="wall-clock (s)", ylabel="training loss", title="loss")
+    val = [h for h in history if "val_surface" in h]
+    if val:
+        tv = [h["time_s"] for h in val]
+        a1.plot(
+            tv,
+            [h["val_surface"] * scale_m * 1e3 for h in val],
+            "o-",
+            label="mean |SDF| at surface points",
+        )
+        if any(h.get("val_observed", 0) for h in val):
+            a1.plot(
+                tv,
+                [h["val_observed"] * scale_m * 1e3 for h in val],
+                "s-",
+                label="mean |f - d_obs| off surface",
+            )
+        a1.set_yscale("log")
+        a1.legend()
+    a1.set(xlabel="wall-clock (s)", ylabel="mm (validation split)", title="validation")
+    for a in (a0, a1):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _as_dict(state: TrainState) -> dict:
