@@ -32,6 +32,23 @@ SIZES = {
         recover=D.RecoverConfig(),
         points=4096,
     ),
+    # A shared 2-core CPU with the learned model (~15 s per observation, ~0.5 s per step).
+    "cpu": dict(
+        identify=D.IdentifyConfig(
+            elites=8, samples=64, coarse_steps=8, rounds=16, points=128, chunk=512, shrink=0.7
+        ),
+        recover=D.RecoverConfig(
+            steps=400,
+            batch_poses=8,
+            surface_points=384,
+            offsurface_points=384,
+            lr=5e-5,
+            schedule="cosine",
+            warmup_steps=50,
+            eval_every=50,
+        ),
+        points=1024,
+    ),
     # Small enough for a 2-core CPU (tens of seconds per observation with the exact SDF).
     "small": dict(
         identify=D.IdentifyConfig(
@@ -89,6 +106,8 @@ def main(argv=None) -> dict:
         "--heldout-poses", type=int, default=4, help="changed poses the recovery curve uses"
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-recover", action="store_true", help="detect and identify only")
+    ap.add_argument("--width", type=int, default=160, help="camera image width (height: 3/4)")
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -100,6 +119,8 @@ def main(argv=None) -> dict:
     npts = size["points"]
     dcfg = D.DetectConfig(points=min(2048, npts))
     obs_kw = dict(n_points=npts, n_off=npts, method=args.method)
+    if args.method != "exact":
+        obs_kw.update(width=args.width, height=args.width * 3 // 4)
     seeds = np.random.SeedSequence(args.seed).generate_state(5)
     t_all = time.perf_counter()
 
@@ -124,7 +145,16 @@ def main(argv=None) -> dict:
     ids = [D.identify_pose(model, cur.points[i], robot, icfg, seed=i) for i in range(k)]
     t_id = (time.perf_counter() - t0) / k
     inferred = np.stack([r["angles"] for r in ids])
-    diag = D.diagnose(robot, cur.commands[:k], inferred, det["detected"])
+    t0 = time.perf_counter()
+    hyp = D.fit_stuck_joint(model, cur, robot, calib, detect_cfg=dcfg) if det["detected"] else None
+    t_hyp = time.perf_counter() - t0
+    diag = D.diagnose(robot, cur.commands[:k], inferred, det["detected"], hypothesis=hyp)
+    if hyp is not None:
+        print(
+            f"stuck-joint fit over {len(cur)} observations: {hyp['joint']} at {hyp['angle_deg']:.1f} deg, "
+            f"score {hyp['score_m'] * 1e3:.2f} mm -> {'explained' if hyp['explained'] else 'not explained'} "
+            f"({t_hyp:.1f} s)"
+        )
     print(
         f"identify: {diag['identified']} joint={diag['joint']} angle={diag['angle_deg']} "
         f"({t_id:.2f} s per observation incl. the first compile)"
@@ -152,7 +182,9 @@ def main(argv=None) -> dict:
             "candidates_per_observation": icfg.candidates,
             "seconds_per_observation": t_id,
             **{k2: diag[k2] for k2 in ("max_deviation_deg", "inferred_spread_deg")},
+            "free_search_joint": diag.get("free_search_joint"),
         },
+        "stuck_joint_fit": None if hyp is None else {**hyp, "seconds": t_hyp},
     }
     if isinstance(scen, D.BrokenMotor) and diag["angle_deg"] is not None:
         results["identify"]["angle_error_deg"] = abs(
@@ -164,7 +196,7 @@ def main(argv=None) -> dict:
     held = D.observe(
         scen, R.sample_qpos(robot, args.heldout_poses, int(seeds[2])), seed=3, **obs_kw
     )
-    if isinstance(model, dict) and diag["identified"] != "none":
+    if isinstance(model, dict) and diag["identified"] != "none" and not args.no_recover:
         intact_err = D.summary_error(D.observation_errors(model, intact, dcfg))
         new = D.observe(
             scen, R.sample_qpos(robot, args.recover_poses, int(seeds[3])), seed=4, **obs_kw

@@ -58,6 +58,17 @@ def test_stuck_joint_is_identified(robot, gt):
     diag = D.diagnose(robot, cmd, inferred, det["detected"])
     assert diag["identified"] == "broken-motor" and diag["joint"] == "elbow", diag
     assert abs(diag["angle_deg"] - 30.0) < 5.0
+    # The pooled stuck-joint fit names the joint and angle and explains the damage.
+    hyp = D.fit_stuck_joint(
+        gt, cur, robot, calib, D.HypothesisConfig(points=64, off_points=64, coarse_deg=4.0), dcfg
+    )
+    assert hyp["joint"] == "elbow" and hyp["explained"], hyp
+    assert abs(hyp["angle_deg"] - 30.0) < 2.0
+    d2 = D.diagnose(robot, cmd, inferred, True, hypothesis=hyp)
+    assert d2["identified"] == "broken-motor" and d2["joint"] == "elbow"
+    assert D.diagnose(robot, cmd, cmd, True, hypothesis={**hyp, "explained": False})[
+        "identified"
+    ] == "topology-change"
     # All joints follow their commands -> a topology change; nothing detected -> none.
     assert D.diagnose(robot, cmd, cmd, True)["identified"] == "topology-change"
     assert D.diagnose(robot, cmd, inferred, False)["identified"] == "none"

@@ -617,7 +617,12 @@ class DiagnoseConfig:
 
 
 def diagnose(
-    robot: R.Robot, commands, inferred, detected: bool, cfg: DiagnoseConfig = DiagnoseConfig()
+    robot: R.Robot,
+    commands,
+    inferred,
+    detected: bool,
+    cfg: DiagnoseConfig = DiagnoseConfig(),
+    hypothesis: dict | None = None,
 ) -> dict:
     """Which damage explains the inferred angles of several observations (n, J)?
     Not detected -> "none". A joint that does not follow its commands and whose inferred angle
@@ -643,6 +648,23 @@ def diagnose(
     }
     if not detected:
         return out
+    if hypothesis is not None:  # the pooled stuck-joint fit (`fit_stuck_joint`) decides
+        stuck_free = np.nonzero(~follows & fixed)[0]
+        out["free_search_joint"] = (
+            robot.joint_names[int(stuck_free[np.argmax(np.max(dev, axis=0)[stuck_free])])]
+            if len(stuck_free)
+            else None
+        )
+        if hypothesis["explained"]:
+            out.update(
+                identified="broken-motor",
+                joint=hypothesis["joint"],
+                angle_rad=float(hypothesis["angle_rad"]),
+                angle_deg=float(hypothesis["angle_deg"]),
+            )
+        else:
+            out["identified"] = "topology-change"
+        return out
     stuck = np.nonzero(~follows & fixed)[0]
     if len(stuck):
         j = int(stuck[np.argmax(np.max(dev, axis=0)[stuck])])  # the one that disobeys most
@@ -665,6 +687,112 @@ def _circ_median(robot, x, j):
     return float(
         (c + np.median((x - c + np.pi) % (2 * np.pi) - np.pi) + np.pi) % (2 * np.pi) - np.pi
     )
+
+
+# --------------------------------------------------------------------------- stuck-joint hypotheses
+
+
+@dataclasses.dataclass(frozen=True)
+class HypothesisConfig:
+    coarse_deg: float = 3.0  # grid step of the shared stuck angle over each joint's range
+    fine_deg: float = 0.5  # then this step within +-coarse_deg of each joint's best
+    points: int = 512  # cloud points per observation
+    off_points: int = 256  # observed free-space samples per observation (0: surface only)
+    clip: float = 0.05  # metres, as in the search
+    chunk: int = 128  # candidates per vmapped block
+
+
+def _hyp_cost_core(encode, decode, clip, p, pts, offx, offd, A):
+    """Clipped surface |SDF| + clipped free-space |f - d| of one observation at candidates A."""
+
+    def one(a):
+        k = encode(p, a)
+        f = jax.vmap(decode, in_axes=(None, 0, None))
+        c = jnp.mean(jnp.minimum(jnp.abs(f(p, pts, k)), clip))
+        if offx.shape[0]:
+            c = c + jnp.mean(jnp.minimum(jnp.abs(f(p, offx, k) - offd), clip))
+        return c
+
+    return jax.lax.map(one, A, batch_size=min(128, A.shape[0]))
+
+
+def fit_stuck_joint(
+    model,
+    obs: Observation,
+    robot: R.Robot,
+    calib: Calibration | None = None,
+    cfg: HypothesisConfig = HypothesisConfig(),
+    detect_cfg: DetectConfig = DetectConfig(),
+    seed: int = 0,
+) -> dict:
+    """The broken-motor hypothesis, fitted jointly over several observations: for each joint j,
+    the ONE angle theta that, with every other joint at its command, best explains all the
+    clouds (a 1-D grid search then a finer one around the best; the cost is the search's
+    clipped |SDF| plus the free-space |f - d|, so a part hidden from the cameras cannot be put
+    where they saw empty space). The best hypothesis is then re-scored with the detection
+    statistic: if it brings the set back under the calibrated threshold, a stuck joint
+    explains the damage; if no joint does, the body itself changed.
+    Returns {"joint", "angle_rad", "angle_deg", "score_m", "explained", "per_joint": {...}}."""
+    encode, decode, p, key = _stages(model)
+    n, J = obs.commands.shape
+    fn = _jitted(
+        ("hyp", key, cfg.clip),
+        lambda: jax.jit(functools.partial(_hyp_cost_core, encode, decode, cfg.clip)),
+    )
+    rng = np.random.default_rng(seed)
+    clouds = [subsample(c, cfg.points, seed + i) for i, c in enumerate(obs.points)]
+    if obs.off_points is not None and cfg.off_points:
+        oi = [rng.integers(0, obs.off_points.shape[1], cfg.off_points) for _ in range(n)]
+        offs = [(obs.off_points[i][oi[i]], obs.off_sdf[i][oi[i]]) for i in range(n)]
+    else:
+        offs = [(np.zeros((0, 3), np.float32), np.zeros((0,), np.float32))] * n
+
+    def pooled(j, thetas):
+        th = np.asarray(thetas, np.float32)
+        tot = np.zeros(len(th))
+        for i in range(n):
+            A = np.repeat(obs.commands[i][None], len(th), 0).astype(np.float32)
+            A[:, j] = th
+            tot += np.asarray(fn(p, clouds[i], offs[i][0], offs[i][1], jnp.asarray(A)))
+        return tot / n
+
+    per = {}
+    for j, name in enumerate(robot.joint_names):
+        lo, hi = float(robot.lower[j]), float(robot.upper[j])
+        g = np.arange(lo, hi + 1e-9, math.radians(cfg.coarse_deg))
+        c = pooled(j, g)
+        b = g[int(np.argmin(c))]
+        f = np.clip(
+            b + np.arange(-cfg.coarse_deg, cfg.coarse_deg + 1e-9, cfg.fine_deg) * math.pi / 180,
+            lo,
+            hi,
+        )
+        cf = pooled(j, f)
+        per[name] = {"angle_rad": float(f[int(np.argmin(cf))]), "cost_m": float(np.min(cf))}
+    base = float(
+        np.mean([np.asarray(fn(p, clouds[i], *offs[i], jnp.asarray(obs.commands[i][None])))[0]
+                 for i in range(n)])
+    )
+    name = min(per, key=lambda k: per[k]["cost_m"])
+    j = robot.joint_names.index(name)
+    A = obs.commands.copy()
+    A[:, j] = per[name]["angle_rad"]
+    e = pose_errors(model, obs.points, A, detect_cfg)
+    stat = calib.stat if calib is not None else detect_cfg.stat
+    score = float(np.mean(e[stat]))
+    for v in per.values():
+        v["angle_deg"] = math.degrees(v["angle_rad"])
+    return {
+        "joint": name,
+        "angle_rad": per[name]["angle_rad"],
+        "angle_deg": per[name]["angle_deg"],
+        "cost_m": per[name]["cost_m"],
+        "commanded_cost_m": base,
+        "score_m": score,
+        "stat": stat,
+        "explained": None if calib is None else bool(score <= calib.threshold),
+        "per_joint": per,
+    }
 
 
 # --------------------------------------------------------------------------- recover
@@ -718,6 +846,7 @@ class RecoverConfig:
     offsurface_points: int = 1024
     lr: float = 1e-4
     schedule: str = "constant"
+    warmup_steps: int = 0  # linear lr warm-up: fresh Adam moments on a SIREN can jolt the field
     steps_per_call: int = 50
     eval_every: int = 100  # steps between held-out changed-pose errors (the recovery curve)
     patience: int = 4  # stop after this many evaluations without `min_rel_gain` improvement
@@ -758,6 +887,7 @@ def recover(
         offsurface_points=cfg.offsurface_points,
         lr=cfg.lr,
         schedule=cfg.schedule,
+        warmup_steps=cfg.warmup_steps,
         steps_per_call=spc,
         val_every=10**9,
         ckpt_every=10**9,
