@@ -32,10 +32,16 @@ def _check_cloud(p, name: str) -> np.ndarray:
     return p
 
 
-def above_floor(points, floor_z: float | None = FLOOR_Z) -> np.ndarray:
-    """Boolean mask of points kept for Chamfer (z >= floor_z; all when floor_z is None)."""
+def above_floor(points, floor_z: float | None = FLOOR_Z, box=None) -> np.ndarray:
+    """Boolean mask of points kept for Chamfer: z >= floor_z (all when None) and, with `box`,
+    inside the scene box — the model's domain, the only space the cameras' clouds cover (a
+    random pose can reach past the box's sides)."""
     points = np.asarray(points)
-    return np.ones(len(points), bool) if floor_z is None else points[:, 2] >= floor_z
+    keep = np.ones(len(points), bool) if floor_z is None else points[:, 2] >= floor_z
+    if box is not None:
+        lo, hi = (np.asarray(b, np.float32) for b in box)
+        keep &= np.all((points >= lo) & (points <= hi), axis=1)
+    return keep
 
 
 def _tree(p) -> cKDTree:
@@ -95,28 +101,37 @@ def travelling_chamfer(
     return whole, _result(d_pg[p_sel].mean(), comp)
 
 
-def sample_gt_surface(robot, q, n: int = N_SAMPLES, seed: int = 0, floor_z: float | None = FLOOR_Z):
-    """n points on the exact posed robot surface above the floor, and their body ids."""
+def sample_gt_surface(
+    robot,
+    q,
+    n: int = N_SAMPLES,
+    seed: int = 0,
+    floor_z: float | None = FLOOR_Z,
+    box=None,
+    _depth: int = 0,
+):
+    """n points on the exact posed robot surface above the floor (and inside `box`), and
+    their body ids (fewer if almost none of the body is inside)."""
     from vsm_jax.robot import sample_surface
 
     pts, body = sample_surface(robot, q, int(n * 1.15) + 16, seed=seed)
-    keep = above_floor(pts, floor_z)
+    keep = above_floor(pts, floor_z, box)
     pts, body = pts[keep], body[keep]
-    if len(pts) < n:  # the floor face is small, so this rarely loops
-        more, mb = sample_gt_surface(robot, q, n - len(pts), seed + 7919, floor_z)
+    if len(pts) < n and _depth < 4 and keep.mean() > 0.02:
+        more, mb = sample_gt_surface(robot, q, n - len(pts), seed + 7919, floor_z, box, _depth + 1)
         pts, body = np.concatenate([pts, more]), np.concatenate([body, mb])
     return pts[:n], body[:n]
 
 
 def mesh_samples(
-    mesh, n: int = N_SAMPLES, seed: int = 0, floor_z: float | None = FLOOR_Z
+    mesh, n: int = N_SAMPLES, seed: int = 0, floor_z: float | None = FLOOR_Z, box=None
 ) -> np.ndarray:
     """n points on a mesh above the floor (uniform by area)."""
     rng = np.random.default_rng(seed)
     out, have = [], 0
     for _ in range(20):
         p = mesh_mod.sample_mesh(mesh, int((n - have) * 1.1) + 16, rng)
-        p = p[above_floor(p, floor_z)]
+        p = p[above_floor(p, floor_z, box)]
         out.append(p)
         have += len(p)
         if have >= n:
@@ -338,7 +353,9 @@ def evaluate_field(
             "mesh_faces": int(len(m.faces)),
             "mesh_seconds": tm["total"],
         }
-        gt, gb = sample_gt_surface(robot, q, n_samples, seed=seed + int(i), floor_z=floor_z)
+        gt, gb = sample_gt_surface(
+            robot, q, n_samples, seed=seed + int(i), floor_z=floor_z, box=scene_box
+        )
         gt_tree = _tree(gt)
         cloud = _cloud(dataset, i)
         if cloud is not None:
@@ -350,10 +367,17 @@ def evaluate_field(
                 if len(m.faces) == 0:
                     row[name] = {"exact": None, "travelling": None}
                     continue
-                pred = mesh_samples(m, n_samples, seed=seed + int(i), floor_z=floor_z)
+                pred = mesh_samples(
+                    m, n_samples, seed=seed + int(i), floor_z=floor_z, box=scene_box
+                )
             else:
                 pred = sample_gt_surface(
-                    robot, qpos[j], n_samples, seed=seed + int(j) + 1, floor_z=floor_z
+                    robot,
+                    qpos[j],
+                    n_samples,
+                    seed=seed + int(j) + 1,
+                    floor_z=floor_z,
+                    box=scene_box,
                 )[0]
             whole, travel = travelling_chamfer(pred, gt, gb, trav, gt_tree)
             row[name] = {"exact": whole, "travelling": travel}
