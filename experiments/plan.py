@@ -53,6 +53,10 @@ def parse_args(argv=None):
     p.add_argument("--sphere-points", type=int, default=32, help="P for the paper's objective")
     p.add_argument("--radius", type=float, default=pl.SPHERE_RADIUS)
     p.add_argument("--ee-head", help="directory of a trained head (default: train one into OUT)")
+    p.add_argument("--ee-poses", type=int, default=50000, help="random poses the heads train on")
+    p.add_argument("--ee-steps", type=int, default=20000, help="Adam steps per head")
+    p.add_argument("--ee-batch", type=int, default=2048)
+    p.add_argument("--ee-lr", type=float, default=3e-3)
     p.add_argument("--time-limit", type=float, default=1.0, help="avoid: RRT* seconds per plan")
     p.add_argument("--tau", type=float, help="avoid: collision threshold (default: tuned)")
     p.add_argument(
@@ -101,10 +105,12 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
                 pl.load_head(Path(args.ee_head) / "scratch")[0], pl.raw_features
             )
         return pl.head_ee_fn(head, features_fn), scratch, {"ee_source": str(args.ee_head), **meta}
-    q, ee = pl.ee_dataset(robot, 9500, seed=args.seed + 7)
-    (qt, et), (q, ee) = (q[9000:], ee[9000:]), (q[:9000], ee[:9000])
-    head, info = pl.train_head(features_fn, q, ee, seed=args.seed)
-    scratch, info_s = pl.train_head(pl.raw_features, q, ee, seed=args.seed)
+    n = args.ee_poses
+    q, ee = pl.ee_dataset(robot, n + 500, seed=args.seed + 7)  # 500 held-out test poses
+    (qt, et), (q, ee) = (q[n:], ee[n:]), (q[:n], ee[:n])
+    kw = dict(steps=args.ee_steps, batch_size=args.ee_batch, lr=args.ee_lr, seed=args.seed)
+    head, info = pl.train_head(features_fn, q, ee, **kw)
+    scratch, info_s = pl.train_head(pl.raw_features, q, ee, **kw)
     err, err_s = (
         pl.head_errors(head, features_fn, qt, et),
         pl.head_errors(scratch, pl.raw_features, qt, et),
@@ -113,6 +119,11 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
         "ee_source": "head on frozen kinematic features",
         "test_error_cm": float(err.mean() * 100),
         "scratch_test_error_cm": float(err_s.mean() * 100),
+        "test_error_median_cm": float(np.median(err) * 100),
+        "scratch_test_error_median_cm": float(np.median(err_s) * 100),
+        "scratch_train_rmse_m": info_s["train_rmse_m"],
+        "lr": args.ee_lr,
+        "batch_size": args.ee_batch,
         **info,
     }
     pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})

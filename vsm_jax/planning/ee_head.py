@@ -143,9 +143,11 @@ def load_head(directory) -> tuple[dict, dict]:
     return head, meta
 
 
-def nearest_train_distance(q_train, q_test, chunk: int = 1024) -> np.ndarray:
+def nearest_train_distance(q_train, q_test, chunk: int | None = None) -> np.ndarray:
     """Joint-space L2 distance (radians) from each test pose to its nearest training pose."""
     q_train, q_test = np.asarray(q_train), np.asarray(q_test)
+    if chunk is None:  # keep the (chunk, N, J) difference array to about 10^7 entries
+        chunk = max(1, int(1e7) // max(1, q_train.size))
     out = []
     for i in range(0, len(q_test), chunk):
         d = np.linalg.norm(q_test[i : i + chunk, None] - q_train[None], axis=-1)
