@@ -802,7 +802,7 @@ def fit_stuck_joint(
 class ObservationDataset:
     """Observations of the changed body as a training dataset (the `train()` interface).
     qpos are the COMMANDS: the self-model keeps mapping what the robot commands to the body it
-    then has, which is what planning with commands needs (see docs/damage.md)."""
+    then has, which is what planning with commands needs (see the README, "Resilience")."""
 
     qpos: np.ndarray
     points: np.ndarray

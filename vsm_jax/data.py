@@ -6,7 +6,7 @@ image -> fusion, floor and scene-box clipping -> resampling to P points of even 
 density -> off-surface samples with signed distances derived from the observations alone
 (space carving for the sign, distance to the observed cloud for the magnitude).
 
-On disk: `DIR/meta.json` + `DIR/shard-00000.npz` ... (see docs/data.md).
+On disk: `DIR/meta.json` + `DIR/shard-00000.npz` ... (see the README, "Dataset format").
 """
 
 from __future__ import annotations
