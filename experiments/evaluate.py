@@ -109,7 +109,12 @@ def main(argv=None) -> None:
     config = _load_config(args.checkpoint) if args.checkpoint else {}
     robot = load_robot(args.robot)
     data_dir = args.data or (Path(config["dataset"]) if config.get("dataset") else None)
-    if data_dir is not None and not Path(data_dir).exists() and config.get("dataset_meta") and not args.data:
+    if (
+        data_dir is not None
+        and not Path(data_dir).exists()
+        and config.get("dataset_meta")
+        and not args.data
+    ):
         data_dir = None  # the run's dataset is gone (e.g. trained on another machine)
     if data_dir is not None:
         if not Path(data_dir).exists():
@@ -120,8 +125,10 @@ def main(argv=None) -> None:
         _log(f"dataset {data_dir}: {len(dataset.qpos)} poses")
     elif config.get("dataset_meta"):
         dm = config["dataset_meta"]
-        _log(f"dataset not on disk: its {dm['num_poses']} poses and split rebuilt from seed {dm['seed']}; "
-             "exact-mesh metrics only")
+        _log(
+            f"dataset not on disk: its {dm['num_poses']} poses and split rebuilt from seed {dm['seed']}; "
+            "exact-mesh metrics only"
+        )
         dataset = metrics.poses_only_dataset(robot, int(dm["num_poses"]), int(dm["seed"]))
     else:
         _log("no dataset: synthetic poses (9000 train / 100 test), exact-mesh metrics only")

@@ -66,9 +66,10 @@ def test_stuck_joint_is_identified(robot, gt):
     assert abs(hyp["angle_deg"] - 30.0) < 2.0
     d2 = D.diagnose(robot, cmd, inferred, True, hypothesis=hyp)
     assert d2["identified"] == "broken-motor" and d2["joint"] == "elbow"
-    assert D.diagnose(robot, cmd, cmd, True, hypothesis={**hyp, "explained": False})[
-        "identified"
-    ] == "topology-change"
+    assert (
+        D.diagnose(robot, cmd, cmd, True, hypothesis={**hyp, "explained": False})["identified"]
+        == "topology-change"
+    )
     # All joints follow their commands -> a topology change; nothing detected -> none.
     assert D.diagnose(robot, cmd, cmd, True)["identified"] == "topology-change"
     assert D.diagnose(robot, cmd, inferred, False)["identified"] == "none"

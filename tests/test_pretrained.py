@@ -33,8 +33,16 @@ def test_pretrained_beats_nearest_neighbour_on_test_poses(params):
     cfg = json.loads((PRETRAINED / "widowx200" / "config.json").read_text())
     dm = cfg["dataset_meta"]
     ds = metrics.poses_only_dataset(robot, dm["num_poses"], dm["seed"])
-    res = metrics.evaluate_checkpoint(params, ds, robot, resolution=96, n_poses=3, n_samples=20_000,
-                                      n_sdf_poses=2, min_component=0.01)
+    res = metrics.evaluate_checkpoint(
+        params,
+        ds,
+        robot,
+        resolution=96,
+        n_poses=3,
+        n_samples=20_000,
+        n_sdf_poses=2,
+        min_component=0.01,
+    )
     s = res["summary"]
     ours = s["ours"]["exact"]["mean"]
     nn = s["nearest"]["exact"]["mean"]
@@ -46,7 +54,9 @@ def test_pretrained_beats_nearest_neighbour_on_test_poses(params):
 def test_pretrained_gradients_are_finite_and_near_unit(params):
     robot = load_robot("widowx200")
     q = jnp.array([0.4, -0.3, 0.5, 0.2])
-    x = jax.random.uniform(jax.random.PRNGKey(0), (64, 3), minval=-0.3, maxval=0.3) + jnp.array([0, 0, 0.3])
+    x = jax.random.uniform(jax.random.PRNGKey(0), (64, 3), minval=-0.3, maxval=0.3) + jnp.array(
+        [0, 0, 0.3]
+    )
     g = jax.vmap(jax.grad(vsm_jax.query_sdf, argnums=1), in_axes=(None, 0, None))(params, x, q)
     n = np.linalg.norm(np.asarray(g), axis=1)
     assert np.all(np.isfinite(n)) and 0.7 < np.median(n) < 1.3  # a metric field: Eikonal holds

@@ -770,8 +770,12 @@ def fit_stuck_joint(
         cf = pooled(j, f)
         per[name] = {"angle_rad": float(f[int(np.argmin(cf))]), "cost_m": float(np.min(cf))}
     base = float(
-        np.mean([np.asarray(fn(p, clouds[i], *offs[i], jnp.asarray(obs.commands[i][None])))[0]
-                 for i in range(n)])
+        np.mean(
+            [
+                np.asarray(fn(p, clouds[i], *offs[i], jnp.asarray(obs.commands[i][None])))[0]
+                for i in range(n)
+            ]
+        )
     )
     name = min(per, key=lambda k: per[k]["cost_m"])
     j = robot.joint_names.index(name)
