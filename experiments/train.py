@@ -3,7 +3,7 @@
     python -m experiments.train                      # small CPU default: collect, train, report
     python -m experiments.train --preset paper --data DIR --out runs/paper   # the paper's config (GPU)
 
-With no --data it first collects a small dataset (MJX ray casting) under runs/data-<preset>.
+With no --data it first collects a small dataset (MJX ray casting) under runs/data-<preset>-<poses>.
 It ends by printing held-out metrics in mm on the links that travel (forearm onward), beside
 the same model queried with a wrong pose as a control.
 """
@@ -83,7 +83,7 @@ def parse_args(argv=None):
         "--preset", choices=sorted(PRESETS), default="cpu", help="configuration (default: cpu)"
     )
     p.add_argument(
-        "--data", help="dataset directory (default: collect one under runs/data-<preset>)"
+        "--data", help="dataset directory (default: collect one under runs/data-<preset>-<poses>)"
     )
     p.add_argument("--out", help="run directory for checkpoints (default: runs/<preset>)")
     p.add_argument("--steps", type=int, help="optimizer steps")
@@ -143,7 +143,7 @@ def ensure_data(args) -> Path:
     c = dict(PRESETS[args.preset]["collect"])
     if args.poses:
         c["poses"] = args.poses
-    out = Path("runs") / f"data-{args.preset}"
+    out = Path("runs") / f"data-{args.preset}-{c['poses']}"  # one directory per dataset size
     print(
         f"no --data given: collecting {c['poses']} poses at {c['width']}x{c['height']} into {out}"
     )
