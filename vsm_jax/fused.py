@@ -1,0 +1,222 @@
+"""A fused GPU kernel (Pallas, Triton backend) for the self-model's forward pass.
+
+XLA runs the SIREN head as separate GEMM and sine kernels, so every 256-wide activation goes
+to HBM and back between layers (~12 KB a point): the forward pass is memory bound near 3e8
+points/s on an H100. Here one program takes a tile of points of one pose through all the
+layers on chip: it reads 16 bytes a point and writes 4, and the GEMMs and sines overlap.
+
+`fused_sdf(params, x, a)` gives the same field as `model.query_sdf` (bf16 matmuls with f32
+accumulation, hardware sine after range reduction). On a machine without a GPU it runs the
+same kernel through Pallas' interpreter (slow; used by the tests).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from . import model as M
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _on_gpu() -> bool:
+    return jax.default_backend() == "gpu"
+
+
+def _sin(z, approx: bool):
+    """sin(z). approx: reduce to [-pi, pi] and use the GPU's sin.approx.f32 (MUFU; absolute
+    error < 1e-6 there), instead of libdevice's sinf, a long polynomial on the FMA pipes."""
+    if not approx:
+        return jnp.sin(z)
+    from jax.experimental.pallas import triton as plgpu
+
+    r = z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
+    (s,) = plgpu.elementwise_inline_asm(
+        "sin.approx.f32 $0, $1;",
+        args=[r],
+        constraints="=f,f",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(r.shape, jnp.float32)],
+    )
+    return s
+
+
+def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
+    """The kernel's weights for poses a f32[P, J] (radians), in normalised units, with omega0
+    and the normalisation of x folded in; the kinematic branch and its product with the first
+    head layer are computed here, once per pose (plain XLA: P x ~50 kFLOP)."""
+    cfg = M.config_from_params(params)
+    if cfg.coord_layers != 1:
+        raise NotImplementedError("the fused kernel supports one coordinate layer (the paper's)")
+    net, n = params["net"], params["norm"]
+    w_om = n["omega0"]
+    k = jax.vmap(lambda q: M.kinematic_features(params, q))(a)  # [P, kin]
+    wc, bc = net["coord_0"]["kernel"] * w_om, net["coord_0"]["bias"] * w_om
+    # x_n = (x - c) s: fold into the coordinate layer so the kernel reads metres.
+    s = n["scale"]
+    w0 = wc * s  # [3, C]
+    b0 = bc - (n["center"] * s) @ wc
+    C = wc.shape[1]
+    h0 = net["head_0"]
+    w1 = h0["kernel"] * w_om
+    b1 = h0["bias"] * w_om + k @ w1[C:]  # [P, H]: the pose's share of the first head layer
+    dt = jnp.bfloat16 if matmul_dtype == "bfloat16" else jnp.float32
+    hidden = [
+        ((net[f"head_{i}"]["kernel"] * w_om).astype(dt), net[f"head_{i}"]["bias"] * w_om)
+        for i in range(1, cfg.head_layers)
+    ]
+    return {
+        "w0": jnp.pad(w0, ((0, 1), (0, 0))),  # 4 rows: Triton blocks are powers of two
+        "b0": b0,
+        "w1": w1[:C].astype(dt),
+        "b1": b1,
+        "hidden": hidden,
+        # the output layer, in metres (the field is scaled by 1/s)
+        "w_out": net["out"]["kernel"][:, 0] / s,
+        "b_out": jnp.reshape(net["out"]["bias"] / s, (1,)),
+    }
+
+
+def _layer(h, w_ref, b_ref, split: int, approx: bool, dt, b_row=None):
+    """sin(h W + b) with h given as `split_in` column chunks (bf16) and the result as `split`
+    chunks: block-matrix products keep one f32 accumulator chunk live at a time and load W in
+    (K/split_in x N/split) tiles, which bounds registers and shared memory."""
+    k_in = w_ref.shape[0] // len(h)
+    n_out = w_ref.shape[1] // split
+    out = []
+    for j in range(split):
+        acc = None
+        for i, hi in enumerate(h):
+            w = w_ref[pl.ds(i * k_in, k_in), pl.ds(j * n_out, n_out)]
+            d = jnp.dot(hi, w, preferred_element_type=jnp.float32)
+            acc = d if acc is None else acc + d
+        b = (b_ref[pl.ds(j * n_out, n_out)] if b_row is None else b_row[j])[None, :]
+        out.append(_sin(acc + b, approx))
+    return out
+
+
+def _kernel(*refs, n_hidden: int, approx: bool, dt, split: int):
+    x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref = refs[:7]
+    hid = refs[7 : 7 + 2 * n_hidden]
+    wo_ref, bo_ref, o_ref = refs[7 + 2 * n_hidden :]
+    x0, x1, x2 = x0_ref[...], x1_ref[...], x2_ref[...]
+    # 3 -> C on the FMA pipes in f32 (a K=3 GEMM would waste a tensor-core tile, and bf16
+    # inputs would cost ~1e-2 rad of phase at omega0 = 30).
+    C = w0_ref.shape[1]
+    c = C // split
+    h = []
+    for j in range(split):
+        cols = pl.ds(j * c, c)
+        z = (
+            x0[:, None] * w0_ref[0, cols][None, :]
+            + x1[:, None] * w0_ref[1, cols][None, :]
+            + x2[:, None] * w0_ref[2, cols][None, :]
+            + b0_ref[cols][None, :]
+        )
+        h.append(_sin(z, approx).astype(dt))
+    H = w1_ref.shape[1]
+    nb = H // split
+    b1 = [b1_ref[pl.ds(j * nb, nb)] for j in range(split)]
+    h = [t.astype(dt) for t in _layer(h, w1_ref, None, split, approx, dt, b_row=b1)]
+    for i in range(n_hidden):
+        h = _layer(h, hid[2 * i], hid[2 * i + 1], split, approx, dt)
+        if i < n_hidden - 1:
+            h = [t.astype(dt) for t in h]
+    out = None
+    for j, hj in enumerate(h):
+        t = jnp.sum(hj * wo_ref[pl.ds(j * nb, nb)][None, :], axis=1)
+        out = t if out is None else out + t
+    o_ref[...] = out + bo_ref[0]
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("block", "num_warps", "num_stages", "interpret", "approx_sine", "split"),
+)
+def fused_forward(
+    folded: dict,
+    x,
+    *,
+    block: int = 128,
+    num_warps: int = 8,
+    num_stages: int = 1,
+    interpret: bool = False,
+    approx_sine: bool = True,
+    split: int = 1,
+):
+    """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses."""
+    P, N, _ = x.shape
+    n_pad = -N % block
+    xp = jnp.pad(x, ((0, 0), (0, n_pad), (0, 0)))
+    cols = [xp[..., i] for i in range(3)]
+    Np = N + n_pad
+    C = folded["w0"].shape[1]
+    H = folded["b1"].shape[1]
+    hidden = folded["hidden"]
+    dt = folded["w1"].dtype
+
+    full = lambda shape: pl.BlockSpec(shape, lambda p, i: (0,) * len(shape))  # noqa: E731
+    row = pl.BlockSpec((None, block), lambda p, i: (p, i))
+    in_specs = [row, row, row, full((4, C)), full((C,)), full((C, H))]
+    in_specs += [pl.BlockSpec((None, H), lambda p, i: (p, 0))]
+    args = [*cols, folded["w0"], folded["b0"], folded["w1"], folded["b1"]]
+    for w, b in hidden:
+        in_specs += [full(w.shape), full(b.shape)]
+        args += [w, b]
+    in_specs += [full((H,)), full((1,))]
+    args += [folded["w_out"], folded["b_out"]]
+
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+    out = pl.pallas_call(
+        functools.partial(
+            _kernel,
+            n_hidden=len(hidden),
+            approx=approx_sine and not interpret,
+            dt=dt,
+            split=split,
+        ),
+        out_shape=jax.ShapeDtypeStruct((P, Np), jnp.float32),
+        grid=(P, Np // block),
+        in_specs=in_specs,
+        out_specs=row,
+        interpret=interpret,
+        **kwargs,
+    )(*args)
+    return out[:, :N]
+
+
+def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, **kw):
+    """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
+    poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
+    (use `model.query_sdf` for gradients)."""
+    x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
+    single = x.ndim == 2
+    if single:
+        x, a = x[None], a[None]
+    if x.ndim != 3 or x.shape[-1] != 3 or a.ndim != 2 or a.shape[0] != x.shape[0]:
+        raise ValueError(
+            f"fused_sdf takes x (N, 3) with a (J,), or x (P, N, 3) with a (P, J); got "
+            f"{x.shape} and {a.shape}"
+        )
+    if interpret is None:
+        interpret = not _on_gpu()
+    out = fused_forward(fold(params, a, matmul_dtype), x, interpret=interpret, **kw)
+    return out[0] if single else out
+
+
+def flops_per_point(params: dict) -> int:
+    cfg = M.config_from_params(params)
+    C, H = cfg.coord_width, cfg.head_width
+    return int(2 * (3 * C + C * H + (cfg.head_layers - 1) * H * H + H))
+
+
+__all__ = ["fold", "fused_forward", "fused_sdf", "flops_per_point"]
