@@ -1,68 +1,66 @@
-"""Device probe: the fused Pallas forward kernel on a GPU -- accuracy against the XLA model
-(f32), then a sweep of tile configurations with the XLA baselines measured in the same run.
-    python3 tools/gpu_fused_probe.py OUT_DIR
+"""Device probe for the fused Pallas forward kernel: one configuration per process (so a
+hung compile cannot take the rest down), compile timed apart from the steady state, the
+error against the XLA model in f32, one JSON line appended to OUT/fused_probe.jsonl.
+    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|BLOCK:SPLIT:WARPS:STAGES[:exact]}
 """
-import itertools, json, sys, time, traceback
+import json, sys, time
 import jax, jax.numpy as jnp, numpy as np
+
+out_dir, what = sys.argv[1], sys.argv[2]
+row = {"what": what, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+log = lambda: open(f"{out_dir}/fused_probe.jsonl", "a").write(json.dumps(row) + "\n")  # noqa
+print("start", what, flush=True)
+if what == "trivial":
+    from jax.experimental import pallas as pl
+    def k(x_ref, o_ref):
+        o_ref[...] = x_ref[...] + 1.0
+    f = pl.pallas_call(k, out_shape=jax.ShapeDtypeStruct((1024,), jnp.float32),
+                       grid=(8,), in_specs=[pl.BlockSpec((128,), lambda i: (i,))],
+                       out_specs=pl.BlockSpec((128,), lambda i: (i,)))
+    t = time.perf_counter(); y = jax.block_until_ready(f(jnp.zeros(1024)))
+    row.update(ok=bool(jnp.all(y == 1)), s=time.perf_counter() - t); print(row); log(); sys.exit()
+
 import vsm_jax as V
 from vsm_jax import fused as F, model as M
-
-out_dir = sys.argv[1]
 params = V.load_pretrained()
 rng = np.random.default_rng(0)
-N = 1 << 24
+N = int(float(sys.argv[3])) if len(sys.argv) > 3 else 1 << 24
 x = jnp.asarray(rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (1, N, 3)).astype(np.float32))
 a = jnp.asarray([[0.3, -0.2, 0.5, 0.1]], jnp.float32)
-rec = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "points": N, "rows": []}
 
-def bench(fn, *args, reps=5):
-    t = time.perf_counter(); jax.block_until_ready(fn(*args)); first = time.perf_counter() - t
-    t = time.perf_counter()
-    for _ in range(reps): out = fn(*args)
-    jax.block_until_ready(out)
-    return first, (time.perf_counter() - t) / reps
-
-# XLA reference in f32 (accuracy oracle) and the XLA baselines
 def xla(md, sn):
     @jax.jit
     def f(params, x, a):
         k = M.kinematic_features(params, a[0], md, sn)
         g = jax.vmap(lambda p: M.sdf_from_features(params, p, k, md, sn))
-        return jax.lax.map(g, x[0].reshape(-1, 1 << 20, 3)).reshape(1, -1)
+        n = min(1 << 20, x.shape[1])
+        return jax.lax.map(g, x[0].reshape(-1, n, 3)).reshape(1, -1)
     return f
-ref = xla("float32", "exact")(params, x[:, : 1 << 20], a)
-for md, sn in (("float32", "exact"), ("bfloat16", "fast")):
-    first, t = bench(xla(md, sn), params, x, a)
-    rec["rows"].append({"impl": f"xla-{md}-{sn}", "s": t, "points_per_s": N / t, "first_s": first})
-    print(rec["rows"][-1], flush=True)
 
+def steady(fn, *args, reps=10):
+    jax.block_until_ready(fn(*args))
+    t = time.perf_counter()
+    for _ in range(reps): out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / reps
+
+if what == "xla":
+    for md, sn in (("float32", "exact"), ("bfloat16", "fast")):
+        t = steady(xla(md, sn), params, x, a, reps=5)
+        row[f"{md}-{sn}_points_per_s"] = N / t
+    print(row); log(); sys.exit()
+
+b, s, w, st, *rest = what.split(":")
+cfg = dict(block=int(b), split=int(s), num_warps=int(w), num_stages=int(st),
+           approx_sine=not rest)
 fo = F.fold(params, a)
-best = None
-for block, warps, stages, split in itertools.product((64, 128, 256), (4, 8), (1, 2), (1, 2)):
-    cfg = dict(block=block, num_warps=warps, num_stages=stages, split=split)
-    try:
-        fn = jax.jit(lambda fo, x, cfg=cfg: F.fused_forward(fo, x, **cfg))
-        got = fn(fo, x[:, : 1 << 20])
-        err = np.abs(np.asarray(got) - np.asarray(ref))
-        first, t = bench(fn, fo, x)
-        row = {"impl": "fused", **cfg, "s": t, "points_per_s": N / t, "first_s": first,
-               "max_err_mm": float(err.max() * 1e3), "median_err_mm": float(np.median(err) * 1e3)}
-    except Exception as e:
-        row = {"impl": "fused", **cfg, "error": f"{type(e).__name__}: {str(e)[:300]}"}
-    rec["rows"].append(row); print(row, flush=True)
-    if "s" in row and (best is None or row["s"] < best["s"]):
-        best = row
-rec["best"] = best
-# multi-pose, the paper's batch shape (32 poses x 9600 points; padded to the tile)
-if best:
-    cfg = {k: best[k] for k in ("block", "num_warps", "num_stages", "split")}
-    xs = jnp.asarray(rng.uniform(-0.4, 0.4, (32, 9600, 3)).astype(np.float32))
-    As = jnp.asarray(rng.uniform(-1, 1, (32, 4)).astype(np.float32))
-    fn = jax.jit(lambda p, x, a: F.fused_sdf(p, x, a, **cfg))
-    got = fn(params, xs, As)
-    refm = jax.vmap(lambda xx, aa: jax.vmap(lambda p: M.query_sdf(params, p, aa))(xx))(xs, As)
-    first, t = bench(fn, params, xs, As)
-    rec["multi_pose"] = {"s": t, "points_per_s": 32 * 9600 / t,
-                         "max_err_mm": float(jnp.max(jnp.abs(got - refm)) * 1e3)}
-    print(rec["multi_pose"])
-json.dump(rec, open(f"{out_dir}/fused_probe.json", "w"), indent=1)
+fn = jax.jit(lambda fo, x: F.fused_forward(fo, x, **cfg))
+t = time.perf_counter(); c = fn.lower(fo, x).compile(); row["compile_s"] = time.perf_counter() - t
+print("compiled", row, flush=True)
+t = time.perf_counter(); got = jax.block_until_ready(c(fo, x)); row["first_run_s"] = time.perf_counter() - t
+ref = xla("float32", "exact")(params, x[:, : 1 << 20], a)
+err = np.abs(np.asarray(got[:, : 1 << 20]) - np.asarray(ref))
+row.update(max_err_mm=float(err.max() * 1e3), median_err_mm=float(np.median(err) * 1e3))
+t = steady(c, fo, x)
+row.update(s=t, points_per_s=N / t)
+print(row, flush=True); log()

@@ -160,10 +160,12 @@ def fused_forward(
     hidden = folded["hidden"]
     dt = folded["w1"].dtype
 
-    full = lambda shape: pl.BlockSpec(shape, lambda p, i: (0,) * len(shape))  # noqa: E731
-    row = pl.BlockSpec((None, block), lambda p, i: (p, i))
+    # A 1-D grid over (pose, tile): CUDA caps the grid's y and z sizes at 65,535.
+    T = Np // block
+    full = lambda shape: pl.BlockSpec(shape, lambda g: (0,) * len(shape))  # noqa: E731
+    row = pl.BlockSpec((None, block), lambda g: (g // T, g % T))
     in_specs = [row, row, row, full((4, C)), full((C,)), full((C, H))]
-    in_specs += [pl.BlockSpec((None, H), lambda p, i: (p, 0))]
+    in_specs += [pl.BlockSpec((None, H), lambda g: (g // T, 0))]
     args = [*cols, folded["w0"], folded["b0"], folded["w1"], folded["b1"]]
     for w, b in hidden:
         in_specs += [full(w.shape), full(b.shape)]
@@ -185,7 +187,7 @@ def fused_forward(
             split=split,
         ),
         out_shape=jax.ShapeDtypeStruct((P, Np), jnp.float32),
-        grid=(P, Np // block),
+        grid=(P * T,),
         in_specs=in_specs,
         out_specs=row,
         interpret=interpret,
