@@ -31,6 +31,7 @@ def main(argv=None) -> None:
     ap.add_argument("--grids", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--fused", action="store_true", help="the fused Pallas kernel (GPU)")
     ap.add_argument("--sdf-source", choices=("model", "gt"), default="model")
     ap.add_argument(
         "--dense", action="store_true", help="evaluate every grid point (no narrow band)"
@@ -69,7 +70,7 @@ def main(argv=None) -> None:
         J = params["net"]["kin_0"]["kernel"].shape[0]
         # WidowX-like joint ranges; the field's cost does not depend on the pose.
         poses = rng.uniform(-1.5, 1.5, (args.repeats + 1, J)).astype(np.float32)
-        dtype = "bfloat16" if args.bf16 else "float32"
+        dtype = "fused" if args.fused else "bfloat16" if args.bf16 else "float32"
         field_fn = lambda q: M.model_field(params, q, dtype)  # noqa: E731
 
     rows = []

@@ -147,9 +147,11 @@ def fused_forward(
     num_stages: int = 1,
     interpret: bool = False,
     approx_sine: bool = True,
-    split: int = 1,
+    split: int = 2,
 ):
-    """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses."""
+    """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses. The defaults
+    are the fastest tile measured on an H100 (`tools/gpu_fused.sh`): 128 points, 8 warps,
+    GEMMs in 2 x 2 blocks (bounds registers: no spills)."""
     P, N, _ = x.shape
     n_pad = -N % block
     xp = jnp.pad(x, ((0, 0), (0, n_pad), (0, 0)))
