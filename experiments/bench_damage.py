@@ -32,12 +32,28 @@ IDENTIFY = {
         elites=8, samples=64, coarse_steps=4, rounds=8, points=128, chunk=512
     ),
 }
-RECOVER = {
-    "full": dict(
-        batch_poses=32, surface_points=4800, offsurface_points=4800, steps=1000, points=8192
-    ),
-    "small": dict(batch_poses=2, surface_points=256, offsurface_points=256, steps=150, points=512),
-}
+
+
+def _recover_sizes() -> dict:
+    """The recovery configuration experiments.damage uses ("full": its GPU size), run for a
+    fixed number of steps (no early stop) so the per-step time is measured."""
+    from experiments.damage import SIZES
+
+    gpu = dataclasses.replace(SIZES["gpu"]["recover"], max_seconds=None, patience=10**6)
+    small = dataclasses.replace(
+        SIZES["cpu"]["recover"],
+        batch_poses=2,
+        surface_points=256,
+        offsurface_points=256,
+        distill_poses=2,
+        distill_points=256,
+        max_seconds=None,
+        patience=10**6,
+    )
+    return {
+        "full": dict(cfg=dataclasses.replace(gpu, steps=1000), points=4096),
+        "small": dict(cfg=dataclasses.replace(small, steps=150), points=512),
+    }
 
 
 def _model(kind: str):
@@ -69,7 +85,7 @@ def main(argv=None) -> dict:
     robot = D.scene_robot("widowx200")
     params, model_name = _model(args.model)
     icfg = dataclasses.replace(IDENTIFY[args.size], matmul_dtype=args.matmul_dtype)
-    rsz = RECOVER[args.size]
+    rsz = _recover_sizes()[args.size]
     scen = D.BrokenMotor("elbow", 0.5)
     obs = D.observe(
         scen,
@@ -112,12 +128,7 @@ def main(argv=None) -> dict:
             obs.take(np.arange(args.observations)),
             obs.take(np.array([args.observations])),
         )
-        base = D.RecoverConfig(
-            batch_poses=rsz["batch_poses"],
-            surface_points=rsz["surface_points"],
-            offsurface_points=rsz["offsurface_points"],
-            patience=10**6,
-        )
+        base = rsz["cfg"]
         spc = base.steps_per_call
         with tempfile.TemporaryDirectory() as tmp:
             # one run, its error logged after every scanned call: the first call holds the compile
@@ -127,28 +138,36 @@ def main(argv=None) -> dict:
                 held,
                 tmp,
                 robot,
-                dataclasses.replace(base, steps=rsz["steps"], eval_every=spc),
+                dataclasses.replace(base, eval_every=spc),
                 log=lambda *a: None,
             )
         cv = full["curve"]
-        first_call = cv[1]["time_s"]
-        steady_step = (cv[-1]["time_s"] - first_call) / max(cv[-1]["step"] - cv[1]["step"], 1)
+        first_call = full["first_call_s"]
+        # steady: the fine-tuning calls after the first, less the host-side error logging
+        steady_step = (
+            cv[-1]["time_s"]
+            - cv[1]["time_s"]
+            - full["eval_s"] * (len(cv) - 2) / max(len(cv) - 1, 1)
+        ) / max(cv[-1]["step"] - cv[1]["step"], 1)
         rec["recovery"] = {
             "observations": args.observations,
-            "batch_poses": rsz["batch_poses"],
-            "points_per_pose": rsz["surface_points"] + rsz["offsurface_points"],
-            "steps": rsz["steps"],
-            "wall_s_incl_compile": cv[-1]["time_s"],
+            "config": dataclasses.asdict(base),
+            "points_per_pose": base.surface_points + base.offsurface_points,
+            "steps": cv[-1]["step"],
+            "wall_s_incl_compile": full["time_s"],
+            "eval_s": full["eval_s"],
             "error_before_m": cv[0]["error_m"],
             "error_after_m": cv[-1]["error_m"],
+            "first_call_s_incl_compile": first_call,
             "compile_s_est": max(first_call - spc * steady_step, 0.0),
             "steady_s_per_step": steady_step,
             "steps_in_60_s": 60.0 / steady_step,
             "target_s_h100": 60.0,
         }
         print(
-            f"recover: {steady_step * 1e3:.1f} ms / step ({rsz['batch_poses']} poses x "
-            f"{rsz['surface_points'] + rsz['offsurface_points']} points); {60 / steady_step:.0f} steps in 60 s"
+            f"recover: {steady_step * 1e3:.1f} ms / step ({base.batch_poses} poses x "
+            f"{base.surface_points + base.offsurface_points} points + distillation "
+            f"{base.distill_poses} x {base.distill_points}); {60 / steady_step:.0f} steps in 60 s"
         )
     rec["machine_name"] = machine_name()
     write_json("damage", rec, args.out)

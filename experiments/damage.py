@@ -25,11 +25,39 @@ import numpy as np
 from vsm_jax import damage as D
 from vsm_jax import robot as R
 
+# Recovery (README, "Resilience"): fine-tune from the pretrained model (a topology change) or
+# from its clamp_params repair (a broken motor), at a SIREN-sized lr with warm-up, pulled
+# towards the starting model by the truncated distillation term, selecting and stopping on a
+# validation split of the new observations (never the held-out changed poses).
+RECOVER_LR = 3e-6
+RECOVER_COMMON = dict(
+    distill_weight=1e3,
+    distill_clip=0.01,
+    val_poses=8,
+    residual_tau=0.015,
+    loss_weights=(("w_normal", 0.0), ("w_eikonal", 0.0)),
+)
 SIZES = {
-    # The full search (~262k candidates): the GPU configuration.
-    "full": dict(
+    # One H100: the full search (~262k candidates per observation) and a recovery batch near
+    # the paper's, stopped at 60 s (the target) if the validation error has not converged.
+    "gpu": dict(
         identify=D.IdentifyConfig(grad_steps=30),
-        recover=D.RecoverConfig(),
+        recover=D.RecoverConfig(
+            steps=4000,
+            batch_poses=16,
+            surface_points=2048,
+            offsurface_points=2048,
+            lr=RECOVER_LR,
+            schedule="cosine",
+            warmup_steps=200,
+            steps_per_call=100,
+            eval_every=200,
+            patience=5,
+            max_seconds=55.0,
+            **RECOVER_COMMON,
+            distill_poses=16,
+            distill_points=2048,
+        ),
         points=4096,
     ),
     # A shared 2-core CPU with the learned model (~15 s per observation, ~0.5 s per step).
@@ -38,14 +66,18 @@ SIZES = {
             elites=8, samples=64, coarse_steps=8, rounds=16, points=128, chunk=512, shrink=0.7
         ),
         recover=D.RecoverConfig(
-            steps=400,
-            batch_poses=8,
-            surface_points=384,
-            offsurface_points=384,
-            lr=1e-5,
-            schedule="cosine",
+            steps=300,
+            batch_poses=4,
+            surface_points=512,
+            offsurface_points=512,
+            lr=RECOVER_LR,
+            schedule="constant",
             warmup_steps=50,
             eval_every=50,
+            patience=4,
+            **RECOVER_COMMON,
+            distill_poses=4,
+            distill_points=512,
         ),
         points=1024,
     ),
@@ -60,6 +92,7 @@ SIZES = {
         points=1024,
     ),
 }
+SIZES["full"] = SIZES["gpu"]  # the name earlier runs used
 
 
 def load_model(args):
@@ -107,6 +140,9 @@ def main(argv=None) -> dict:
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-recover", action="store_true", help="detect and identify only")
+    ap.add_argument(
+        "--save-model", action="store_true", help="export the recovered model to DIR/recovery/model"
+    )
     ap.add_argument("--width", type=int, default=160, help="camera image width (height: 3/4)")
     args = ap.parse_args(argv)
 
@@ -198,32 +234,57 @@ def main(argv=None) -> dict:
     )
     if isinstance(model, dict) and diag["identified"] != "none" and not args.no_recover:
         intact_err = D.summary_error(D.observation_errors(model, intact, dcfg))
+        before_err = D.summary_error(D.observation_errors(model, held, dcfg))
         new = D.observe(
             scen, R.sample_qpos(robot, args.recover_poses, int(seeds[3])), seed=4, **obs_kw
         )
         rcfg = dataclasses.replace(size["recover"], target_m=None)
-        rec = D.recover(model, new, held, out / "recovery", robot, rcfg, dcfg, progress=False)
+        start, frozen, clamp_err = model, (), None
+        if diag["identified"] == "broken-motor":
+            # The identified stuck angle folded into the weights (the zero-training repair,
+            # exact) is where fine-tuning starts; the stuck joint's command stays unread.
+            j = robot.joint_names.index(diag["joint"])
+            start, frozen = D.clamp_params(model, j, diag["angle_rad"]), (j,)
+            clamp_err = D.summary_error(
+                D.observation_errors(D.clamp_joint(model, j, diag["angle_rad"]), held, dcfg)
+            )
+        rec = D.recover(
+            start,
+            new,
+            held,
+            out / "recovery" if args.save_model else None,
+            robot,
+            rcfg,
+            dcfg,
+            frozen_joints=frozen,
+        )
         results["recovery"] = {
             "observations": len(new),
+            "config": dataclasses.asdict(rcfg),
+            "start": "clamp_params (identified stuck angle)" if frozen else "pretrained",
             "curve": rec["curve"],
             "time_s": rec["time_s"],
+            "eval_s": rec["eval_s"],
             "steps": rec["steps"],
             "loss": rec["loss_kind"],
             "intact_error_m": intact_err,
-            "before_error_m": rec["curve"][0]["error_m"],
-            "after_error_m": rec["final_error_m"],
-            "ratio_to_intact": rec["final_error_m"] / intact_err,
+            "before_error_m": before_err,
+            "start_error_m": rec["curve"][0]["error_m"],
+            "selected_by": rec["selected_by"],
+            "selected_step": rec["selected_step"],
+            "val_poses": rec["val_poses"],
+            "after_error_m": rec["selected_error_m"],
+            "final_error_m": rec["final_error_m"],
+            "ratio_to_intact": rec["selected_error_m"] / intact_err,
             "target_ratio": 1.5,
         }
-        if diag["identified"] == "broken-motor":  # the zero-training repair, for comparison
-            j = robot.joint_names.index(diag["joint"])
-            clamp = D.clamp_joint(model, j, diag["angle_rad"])
-            results["recovery"]["clamp_error_m"] = D.summary_error(
-                D.observation_errors(clamp, held, dcfg)
-            )
+        if clamp_err is not None:
+            results["recovery"]["clamp_error_m"] = clamp_err
         print(
-            f"recover: {rec['curve'][0]['error_m'] * 1e3:.2f} -> {rec['final_error_m'] * 1e3:.2f} mm "
-            f"(intact {intact_err * 1e3:.2f} mm) in {rec['time_s']:.1f} s"
+            f"recover: {before_err * 1e3:.2f} -> {rec['selected_error_m'] * 1e3:.2f} mm "
+            f"(x{rec['selected_error_m'] / intact_err:.2f} of intact {intact_err * 1e3:.2f} mm; "
+            f"step {rec['selected_step']} chosen on {len(rec['val_poses'])} validation observations) "
+            f"in {rec['time_s']:.1f} s"
         )
     else:
         results["recovery"] = None

@@ -4,6 +4,7 @@ Small CPU sizes; the exact ground-truth SDF stands in for a perfect self-model a
 exact-geometry samples stand in for the cameras, so any error is the search's own.
 """
 
+import dataclasses
 import math
 
 import jax
@@ -124,3 +125,85 @@ def test_bad_input_is_a_clear_error(robot, gt):
         D.make_scenario("melted")
     with pytest.raises(ValueError, match=r"\(P, 3\)"):
         D.identify_pose(gt, np.zeros((10, 2), np.float32), robot, SMALL)
+
+
+def _tiny_params():
+    return init_params(
+        jax.random.PRNGKey(0),
+        ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=64, head_layers=2),
+    )
+
+
+def test_clamp_params_is_the_clamp_repair():
+    """The stuck angle folded into the weights answers as the model fed that angle."""
+    from vsm_jax.model import query_sdf
+
+    params = _tiny_params()
+    j, theta = 3, 1.2
+    clamped = D.clamp_params(params, j, theta)
+    rep = D.clamp_joint(params, j, theta)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.4, 0.4, (64, 3)).astype(np.float32)
+    for a in rng.uniform(-1.5, 1.5, (3, 4)).astype(np.float32):
+        a_true = a.copy()
+        a_true[j] = theta
+        want = jax.vmap(query_sdf, in_axes=(None, 0, None))(params, x, a_true)
+        got = jax.vmap(query_sdf, in_axes=(None, 0, None))(clamped, x, a)
+        got2 = jax.vmap(rep, in_axes=(0, None))(x, a)
+        np.testing.assert_allclose(got, want, atol=1e-5)
+        np.testing.assert_allclose(got2, want, atol=1e-5)
+
+
+def test_recovery_freezes_selects_on_validation_and_never_reads_the_heldout(robot):
+    """Frozen layers and a clamped joint's input row do not move; the returned params are the
+    validation-best ones, and the held-out poses (only logged) cannot change them."""
+    j = 1
+    params = D.clamp_params(_tiny_params(), j, 0.0)
+    scen = D.BrokenMotor("shoulder", 0.0)
+    obs = D.observe(
+        scen, R.sample_qpos(robot, 8, 4), n_points=128, n_off=128, method="exact", seed=4
+    )
+    train_obs = obs.take(np.arange(6))
+    cfg = D.RecoverConfig(
+        steps=40,
+        batch_poses=2,
+        surface_points=64,
+        offsurface_points=64,
+        lr=1e-3,
+        warmup_steps=5,
+        steps_per_call=10,
+        eval_every=10,
+        patience=10,
+        trainable=("kin", "head", "out"),
+        distill_weight=1e2,
+        distill_poses=2,
+        distill_points=64,
+        val_poses=2,
+    )
+    dcfg = D.DetectConfig(points=128)
+    quiet = lambda *a: None  # noqa: E731
+    kw = dict(log=quiet, frozen_joints=(j,))
+    r1 = D.recover(params, train_obs, obs.take(np.array([6])), None, robot, cfg, dcfg, **kw)
+    r2 = D.recover(params, train_obs, obs.take(np.array([7])), None, robot, cfg, dcfg, **kw)
+    net0, net1 = params["net"], r1["params"]["net"]
+    np.testing.assert_array_equal(net1["coord_0"]["kernel"], net0["coord_0"]["kernel"])
+    np.testing.assert_array_equal(net1["kin_0"]["kernel"][j], 0.0)
+    assert r1["selected_step"] > 0  # lr 1e-3 on an untrained net: some step beats the start
+    assert not np.allclose(net1["kin_0"]["kernel"], net0["kin_0"]["kernel"])
+    val = [c["val_error_m"] for c in r1["curve"]]
+    assert r1["selected_step"] == r1["curve"][int(np.argmin(val))]["step"]
+    assert len(r1["val_poses"]) == 2 and r1["val_poses"] == r2["val_poses"]
+    for a, b in zip(
+        jax.tree_util.tree_leaves(net1), jax.tree_util.tree_leaves(r2["params"]["net"])
+    ):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="val_poses"):
+        D.recover(
+            params,
+            train_obs,
+            obs.take(np.array([6])),
+            None,
+            robot,
+            dataclasses.replace(cfg, val_poses=6),
+            dcfg,
+        )
