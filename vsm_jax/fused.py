@@ -151,7 +151,7 @@ def fused_forward(
 ):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses. The defaults
     are the fastest tile measured on an H100 (`tools/gpu_fused.sh`): 128 points, 8 warps,
-    GEMMs in 2 x 2 blocks (bounds registers: no spills)."""
+    GEMMs in 2 x 2 blocks (bounds the live registers)."""
     P, N, _ = x.shape
     n_pad = -N % block
     xp = jnp.pad(x, ((0, 0), (0, n_pad), (0, 0)))
