@@ -1,66 +1,103 @@
 """Device probe for the fused Pallas forward kernel: one configuration per process (so a
 hung compile cannot take the rest down), compile timed apart from the steady state, the
 error against the XLA model in f32, one JSON line appended to OUT/fused_probe.jsonl.
-    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|BLOCK:SPLIT:WARPS:STAGES[:exact]}
-"""
-import json, sys, time
-import jax, jax.numpy as jnp, numpy as np
 
-out_dir, what = sys.argv[1], sys.argv[2]
-row = {"what": what, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
-log = lambda: open(f"{out_dir}/fused_probe.jsonl", "a").write(json.dumps(row) + "\n")  # noqa
-print("start", what, flush=True)
-if what == "trivial":
+    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw]} [POINTS]
+"""
+
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def steady(fn, *args, reps=10):
+    jax.block_until_ready(fn(*args))
+    t = time.perf_counter()
+    for _ in range(reps):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / reps
+
+
+def trivial(row):
     from jax.experimental import pallas as pl
+
     def k(x_ref, o_ref):
         o_ref[...] = x_ref[...] + 1.0
-    f = pl.pallas_call(k, out_shape=jax.ShapeDtypeStruct((1024,), jnp.float32),
-                       grid=(8,), in_specs=[pl.BlockSpec((128,), lambda i: (i,))],
-                       out_specs=pl.BlockSpec((128,), lambda i: (i,)))
-    t = time.perf_counter(); y = jax.block_until_ready(f(jnp.zeros(1024)))
-    row.update(ok=bool(jnp.all(y == 1)), s=time.perf_counter() - t); print(row); log(); sys.exit()
 
-import vsm_jax as V
-from vsm_jax import fused as F, model as M
-params = V.load_pretrained()
-rng = np.random.default_rng(0)
-N = int(float(sys.argv[3])) if len(sys.argv) > 3 else 1 << 24
-x = jnp.asarray(rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (1, N, 3)).astype(np.float32))
-a = jnp.asarray([[0.3, -0.2, 0.5, 0.1]], jnp.float32)
+    spec = pl.BlockSpec((128,), lambda i: (i,))
+    f = pl.pallas_call(
+        k,
+        out_shape=jax.ShapeDtypeStruct((1024,), jnp.float32),
+        grid=(8,),
+        in_specs=[spec],
+        out_specs=spec,
+    )
+    t = time.perf_counter()
+    y = jax.block_until_ready(f(jnp.zeros(1024)))
+    row.update(ok=bool(jnp.all(y == 1)), s=time.perf_counter() - t)
+
 
 def xla(md, sn):
+    from vsm_jax import model as M
+
     @jax.jit
     def f(params, x, a):
         k = M.kinematic_features(params, a[0], md, sn)
         g = jax.vmap(lambda p: M.sdf_from_features(params, p, k, md, sn))
         n = min(1 << 20, x.shape[1])
         return jax.lax.map(g, x[0].reshape(-1, n, 3)).reshape(1, -1)
+
     return f
 
-def steady(fn, *args, reps=10):
-    jax.block_until_ready(fn(*args))
-    t = time.perf_counter()
-    for _ in range(reps): out = fn(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t) / reps
 
-if what == "xla":
-    for md, sn in (("float32", "exact"), ("bfloat16", "fast")):
-        t = steady(xla(md, sn), params, x, a, reps=5)
-        row[f"{md}-{sn}_points_per_s"] = N / t
-    print(row); log(); sys.exit()
+def main():
+    out_dir, what = sys.argv[1], sys.argv[2]
+    row = {"what": what, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+    print("start", what, flush=True)
+    if what == "trivial":
+        trivial(row)
+    else:
+        import vsm_jax as V
+        from vsm_jax import fused as F
 
-b, s, w, st, *rest = what.split(":")
-cfg = dict(block=int(b), split=int(s), num_warps=int(w), num_stages=int(st),
-           approx_sine=not rest)
-fo = F.fold(params, a)
-fn = jax.jit(lambda fo, x: F.fused_forward(fo, x, **cfg))
-t = time.perf_counter(); c = fn.lower(fo, x).compile(); row["compile_s"] = time.perf_counter() - t
-print("compiled", row, flush=True)
-t = time.perf_counter(); got = jax.block_until_ready(c(fo, x)); row["first_run_s"] = time.perf_counter() - t
-ref = xla("float32", "exact")(params, x[:, : 1 << 20], a)
-err = np.abs(np.asarray(got[:, : 1 << 20]) - np.asarray(ref))
-row.update(max_err_mm=float(err.max() * 1e3), median_err_mm=float(np.median(err) * 1e3))
-t = steady(c, fo, x)
-row.update(s=t, points_per_s=N / t)
-print(row, flush=True); log()
+        params = V.load_pretrained()
+        rng = np.random.default_rng(0)
+        N = int(float(sys.argv[3])) if len(sys.argv) > 3 else 1 << 24
+        lo, hi = [-0.45, -0.45, 0], [0.45, 0.45, 0.84]
+        x = jnp.asarray(rng.uniform(lo, hi, (1, N, 3)).astype(np.float32))
+        a = jnp.asarray([[0.3, -0.2, 0.5, 0.1]], jnp.float32)
+        if what == "xla":
+            for md, sn in (("float32", "exact"), ("bfloat16", "fast")):
+                row[f"{md}-{sn}_points_per_s"] = N / steady(xla(md, sn), params, x, a, reps=5)
+        else:
+            b, s, w, st, *rest = what.split(":")
+            sine = {(): True, ("exact",): False, ("raw",): "raw"}[tuple(rest)]
+            cfg = dict(
+                block=int(b), split=int(s), num_warps=int(w), num_stages=int(st), approx_sine=sine
+            )
+            fo = F.fold(params, a)
+            fn = jax.jit(lambda fo, x: F.fused_forward(fo, x, **cfg))
+            t = time.perf_counter()
+            c = fn.lower(fo, x).compile()
+            row["compile_s"] = time.perf_counter() - t
+            print("compiled", row, flush=True)
+            t = time.perf_counter()
+            got = jax.block_until_ready(c(fo, x))
+            row["first_run_s"] = time.perf_counter() - t
+            ref = xla("float32", "exact")(params, x[:, : 1 << 20], a)
+            err = np.abs(np.asarray(got[:, : 1 << 20]) - np.asarray(ref))
+            row.update(max_err_mm=float(err.max() * 1e3), median_err_mm=float(np.median(err) * 1e3))
+            t = steady(c, fo, x)
+            row.update(s=t, points_per_s=N / t)
+    print(row, flush=True)
+    with open(f"{out_dir}/fused_probe.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -28,14 +28,15 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def _sin(z, approx: bool):
+def _sin(z, approx):
     """sin(z). approx: reduce to [-pi, pi] and use the GPU's sin.approx.f32 (MUFU; absolute
-    error < 1e-6 there), instead of libdevice's sinf, a long polynomial on the FMA pipes."""
+    error < 1e-6 there), instead of libdevice's sinf, a long polynomial on the FMA pipes.
+    approx == "raw": no reduction (the MUFU's own error grows ~1e-6 per 2 pi of |z|)."""
     if not approx:
         return jnp.sin(z)
     from jax.experimental.pallas import triton as plgpu
 
-    r = z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
+    r = z if approx == "raw" else z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
     (s,) = plgpu.elementwise_inline_asm(
         "sin.approx.f32 $0, $1;",
         args=[r],
@@ -100,7 +101,7 @@ def _layer(h, w_ref, b_ref, split: int, approx: bool, dt, b_row=None):
     return out
 
 
-def _kernel(*refs, n_hidden: int, approx: bool, dt, split: int):
+def _kernel(*refs, n_hidden: int, approx, dt, split: int):
     x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref = refs[:7]
     hid = refs[7 : 7 + 2 * n_hidden]
     wo_ref, bo_ref, o_ref = refs[7 + 2 * n_hidden :]
@@ -146,7 +147,7 @@ def fused_forward(
     num_warps: int = 8,
     num_stages: int = 1,
     interpret: bool = False,
-    approx_sine: bool = True,
+    approx_sine: bool | str = True,
     split: int = 2,
 ):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses. The defaults
@@ -184,7 +185,7 @@ def fused_forward(
         functools.partial(
             _kernel,
             n_hidden=len(hidden),
-            approx=approx_sine and not interpret,
+            approx=False if interpret else approx_sine,
             dt=dt,
             split=split,
         ),
