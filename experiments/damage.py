@@ -141,6 +141,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-recover", action="store_true", help="detect and identify only")
     ap.add_argument(
+        "--single-observer",
+        action="store_true",
+        help="one camera-pipeline compile per scene (one seed, distinct pose ids): GPU runs",
+    )
+    ap.add_argument(
         "--save-model", action="store_true", help="export the recovered model to DIR/recovery/model"
     )
     ap.add_argument("--width", type=int, default=160, help="camera image width (height: 3/4)")
@@ -158,16 +163,23 @@ def main(argv=None) -> dict:
     if args.method != "exact":
         obs_kw.update(width=args.width, height=args.width * 3 // 4)
     seeds = np.random.SeedSequence(args.seed).generate_state(5)
+
+    def observe(scenario, commands, seed):
+        """Each set's own sampling seed; or (--single-observer) one seed and distinct pose ids,
+        so the camera pipeline compiles once per scene (an observer per seed compiles anew)."""
+        if args.single_observer and args.method != "exact":
+            idx = 10_000 * seed + np.arange(len(commands))
+            return D.observe(scenario, commands, seed=0, index=idx, **obs_kw)
+        return D.observe(scenario, commands, seed=seed, **obs_kw)
+
     t_all = time.perf_counter()
 
     # 1. Calibrate on intact held-out poses, then detect on a fresh commanded set.
-    intact = D.observe(
-        D.Intact(), R.sample_qpos(robot, args.calib_poses, int(seeds[0])), seed=1, **obs_kw
-    )
+    intact = observe(D.Intact(), R.sample_qpos(robot, args.calib_poses, int(seeds[0])), 1)
     calib = D.calibrate(model, intact, dcfg)
     cmd = R.sample_qpos(robot, args.detect_poses, int(seeds[1]))
-    cur = D.observe(scen, cmd, seed=2, **obs_kw)
-    orig = D.observe(D.Intact(), cmd, seed=2, **obs_kw)
+    cur = observe(scen, cmd, 2)
+    orig = observe(D.Intact(), cmd, 2)
     det = D.detect(model, cur, calib, orig, dcfg)
     print(
         f"detect: score {det['score_m'] * 1e3:.2f} mm vs threshold {calib.threshold * 1e3:.2f} mm "
@@ -178,8 +190,12 @@ def main(argv=None) -> dict:
     k = min(args.identify_poses, len(cur))
     icfg = size["identify"]
     t0 = time.perf_counter()
-    ids = [D.identify_pose(model, cur.points[i], robot, icfg, seed=i) for i in range(k)]
+    ids, t_each = [], []
+    for i in range(k):
+        ids.append(D.identify_pose(model, cur.points[i], robot, icfg, seed=i))
+        t_each.append(time.perf_counter() - t0 - sum(t_each))
     t_id = (time.perf_counter() - t0) / k
+    t_steady = float(np.mean(t_each[1:])) if k > 1 else None  # the first one compiles
     inferred = np.stack([r["angles"] for r in ids])
     t0 = time.perf_counter()
     hyp = D.fit_stuck_joint(model, cur, robot, calib, detect_cfg=dcfg) if det["detected"] else None
@@ -193,7 +209,8 @@ def main(argv=None) -> dict:
         )
     print(
         f"identify: {diag['identified']} joint={diag['joint']} angle={diag['angle_deg']} "
-        f"({t_id:.2f} s per observation incl. the first compile)"
+        f"({t_id:.2f} s per observation incl. the first compile; "
+        f"{t_steady if t_steady is None else round(t_steady, 3)} s after it)"
     )
 
     results = {
@@ -217,6 +234,8 @@ def main(argv=None) -> dict:
             "cost_m": [r["cost_m"] for r in ids],
             "candidates_per_observation": icfg.candidates,
             "seconds_per_observation": t_id,
+            "seconds_per_observation_after_first": t_steady,
+            "seconds_each": t_each,
             **{k2: diag[k2] for k2 in ("max_deviation_deg", "inferred_spread_deg")},
             "free_search_joint": diag.get("free_search_joint"),
         },
@@ -229,15 +248,11 @@ def main(argv=None) -> dict:
 
     # 3. Recover: fine-tune on new observations of the changed body (self-model params only).
     rec = None
-    held = D.observe(
-        scen, R.sample_qpos(robot, args.heldout_poses, int(seeds[2])), seed=3, **obs_kw
-    )
+    held = observe(scen, R.sample_qpos(robot, args.heldout_poses, int(seeds[2])), 3)
     if isinstance(model, dict) and diag["identified"] != "none" and not args.no_recover:
         intact_err = D.summary_error(D.observation_errors(model, intact, dcfg))
         before_err = D.summary_error(D.observation_errors(model, held, dcfg))
-        new = D.observe(
-            scen, R.sample_qpos(robot, args.recover_poses, int(seeds[3])), seed=4, **obs_kw
-        )
+        new = observe(scen, R.sample_qpos(robot, args.recover_poses, int(seeds[3])), 4)
         rcfg = dataclasses.replace(size["recover"], target_m=None)
         start, frozen, clamp_err = model, (), None
         if diag["identified"] == "broken-motor":
