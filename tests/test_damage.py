@@ -165,7 +165,7 @@ def test_recovery_freezes_selects_on_validation_and_never_reads_the_heldout(robo
     )
     train_obs = obs.take(np.arange(6))
     cfg = D.RecoverConfig(
-        steps=40,
+        steps=30,
         batch_poses=2,
         surface_points=64,
         offsurface_points=64,

@@ -914,6 +914,10 @@ def _update_mask(net: dict, trainable, frozen_joints) -> dict:
     return {name: layer_mask(name, leaves) for name, leaves in net.items()}
 
 
+def _global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
+
+
 def _lr_schedule(cfg: RecoverConfig):
     import optax
 
@@ -1020,7 +1024,7 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
             key, k = jax.random.split(key)
             (loss, terms), g = jax.value_and_grad(loss_fn, has_aux=True)(net, teacher, norm, k, d)
             g = jax.tree_util.tree_map(jnp.multiply, g, mask)
-            terms = {**terms, "grad_norm": optax.global_norm(g)}
+            terms = {**terms, "grad_norm": _global_norm(g)}
             upd, opt_state = optimizer.update(g, opt_state, net)
             return (optax.apply_updates(net, upd), opt_state, key), {"loss": loss, **terms}
 
