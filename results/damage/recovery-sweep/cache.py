@@ -1,6 +1,10 @@
-import pickle, sys, time
+import pickle
+import time
+
 import numpy as np
-from vsm_jax import damage as D, robot as R
+
+from vsm_jax import damage as D
+from vsm_jax import robot as R
 
 robot = D.scene_robot("widowx200")
 seeds = np.random.SeedSequence(0).generate_state(5)

@@ -1,4 +1,8 @@
-import pickle, numpy as np, vsm_jax
+import pickle
+
+import numpy as np
+
+import vsm_jax
 from vsm_jax import damage as D
 
 obs = pickle.load(open("/tmp/dmg/obs.pkl", "rb"))

@@ -1,5 +1,7 @@
-import pickle, numpy as np
-from vsm_jax import damage as D, robot as R
+import pickle
+
+from vsm_jax import damage as D
+from vsm_jax import robot as R
 
 obs = pickle.load(open("/tmp/dmg/obs.pkl", "rb"))
 dcfg = D.DetectConfig(points=1024)

@@ -1,6 +1,10 @@
-import pickle, sys, json, time, dataclasses, math
+import math
+import pickle
+import sys
+import time
+
 import numpy as np
-import jax
+
 import vsm_jax
 from vsm_jax import damage as D
 
