@@ -10,7 +10,11 @@ the self-model.
   refinement boxes for the angles that best explain it (`identify_pose`); over a few
   observations, `diagnose` tells a stuck joint (inferred angle fixed while commanded angles
   move) from a topology change (inferred angles follow the commands, error stays high).
-- Recover: fine-tune the self-model on new observations of the changed body (`recover`).
+- Recover: fine-tune the self-model on new observations of the changed body (`recover`):
+  from the pretrained model, or for a broken motor from its repair `clamp_params`; targets
+  focused on where the observations disagree with the starting model, a truncated
+  distillation towards it at random poses, optional frozen layers, and a validation split
+  of the new observations that selects and stops (the held-out changed poses are only logged).
 
 A "model" is either self-model params (a dict from `load_checkpoint`) or any pure SDF
 `sdf(x f32[3], a f32[J]) -> f32[]` (e.g. `robot.make_gt_sdf`, the oracle of the tests).
