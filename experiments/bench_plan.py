@@ -40,6 +40,11 @@ def main(argv=None) -> None:
     p.add_argument("--goals", type=int, default=1, help="Task 3 goal states (1: Task 2's)")
     p.add_argument("--tune-poses", type=int, default=1000, help="held-out poses to tune tau")
     p.add_argument("--skip-touch", action="store_true", help="Task 3 only")
+    p.add_argument(
+        "--ee-head",
+        help="directory with ee_head.npz (default: the head shipped with the pretrained model; "
+        "with --checkpoint, one trained here)",
+    )
     p.add_argument("--out", default="bench")
     args = p.parse_args(argv)
     robot = load_robot("widowx200")
@@ -111,10 +116,7 @@ def _load(args, robot):
                 else vsm_jax.load_pretrained()
             )
             feats = functools.partial(kinematic_features, params)
-            q, ee = pl.ee_dataset(robot, 9000, seed=7)
-            t0 = time.perf_counter()
-            head, _ = pl.train_head(feats, q, ee)
-            print(f"end-effector head trained in {time.perf_counter() - t0:.1f} s")
+            head = _ee_head(args, robot, feats)
             return (
                 functools.partial(query_sdf, params),
                 pl.head_ee_fn(head, feats),
@@ -125,6 +127,23 @@ def _load(args, robot):
                 raise
             print(f"no self-model ({e!r}); benchmarking on the exact SDF")
     return pl.make_fast_gt_sdf(robot), pl.make_exact_ee_fn(robot), "exact ground-truth SDF"
+
+
+def _ee_head(args, robot, feats) -> dict:
+    """The end-effector head on the frozen features: --ee-head, else the shipped one for the
+    pretrained model, else trained here (20,000 seeded poses, 800 L-BFGS steps)."""
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[1] / "assets" / "pretrained" / "widowx200"
+    src = args.ee_head or (None if args.checkpoint else shipped)
+    if src is not None and (Path(src) / pl.ee_head.HEAD_FILES[0]).is_file():
+        print(f"end-effector head loaded from {src}")
+        return pl.load_head(src)[0]
+    q, ee = pl.ee_dataset(robot, 20000, seed=7)
+    t0 = time.perf_counter()
+    head, _ = pl.train_head(feats, q, ee, steps=800)
+    print(f"end-effector head trained in {time.perf_counter() - t0:.1f} s")
+    return head
 
 
 def _bench_rrt(args, robot, sdf_fn, ee_fn, home) -> dict:

@@ -52,11 +52,19 @@ def parse_args(argv=None):
     )
     p.add_argument("--sphere-points", type=int, default=32, help="P for the paper's objective")
     p.add_argument("--radius", type=float, default=pl.SPHERE_RADIUS)
-    p.add_argument("--ee-head", help="directory of a trained head (default: train one into OUT)")
+    p.add_argument(
+        "--ee-head",
+        help="directory holding ee_head.npz (+ ee_head_scratch.npz, the baseline); default: the "
+        "head shipped with the pretrained model, else one trained into OUT",
+    )
+    p.add_argument("--train-ee-head", action="store_true", help="train the heads even if shipped")
     p.add_argument("--ee-poses", type=int, default=50000, help="random poses the heads train on")
-    p.add_argument("--ee-steps", type=int, default=20000, help="Adam steps per head")
-    p.add_argument("--ee-batch", type=int, default=2048)
-    p.add_argument("--ee-lr", type=float, default=3e-3)
+    p.add_argument("--ee-test-poses", type=int, default=2000, help="held-out poses for the error")
+    p.add_argument("--ee-steps", type=int, default=1000, help="full-batch L-BFGS steps per head")
+    p.add_argument("--ee-activation", choices=("sin", "tanh"), default="sin")
+    p.add_argument("--ee-omega", type=float, default=0.5, help="hidden layer sin(omega * ...)")
+    p.add_argument("--scratch-activation", choices=("sin", "tanh"), default="sin")
+    p.add_argument("--scratch-omega", type=float, default=0.5)
     p.add_argument("--time-limit", type=float, default=1.0, help="avoid: RRT* seconds per plan")
     p.add_argument("--tau", type=float, help="avoid: collision threshold (default: tuned)")
     p.add_argument(
@@ -91,54 +99,95 @@ def load_sdf(args, robot):
     return functools.partial(query_sdf, params), functools.partial(kinematic_features, params), src
 
 
+SHIPPED_HEAD = Path(__file__).resolve().parents[1] / "assets" / "pretrained" / "widowx200"
+
+
+def ee_head_poses(robot, n: int, n_test: int, seed: int):
+    """(train q, train ee, test q, test ee): seeded random poses, MuJoCo end effector."""
+    q, ee = pl.ee_dataset(robot, n + n_test, seed=seed)
+    return q[:n], ee[:n], q[n:], ee[n:]
+
+
+def train_ee_heads(robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000):
+    """Both heads on the same poses with the same L-BFGS budget: (head, scratch, report)."""
+    q, ee, qt, et = ee_head_poses(robot, n, n_test, seed)
+    t0 = time.perf_counter()
+    head, info = pl.train_head(features_fn, q, ee, steps=steps, seed=seed, **kw_k)
+    t_k = time.perf_counter() - t0
+    scratch, info_s = pl.train_head(pl.raw_features, q, ee, steps=steps, seed=seed, **kw_s)
+    t_s = time.perf_counter() - t0 - t_k
+    rep = {
+        "ee_train_poses": {"sampler": "vsm_jax.robot.sample_qpos", "seed": seed, "n": n},
+        "ee_test_poses": {"seed": seed, "n": n_test, "rows": f"{n}..{n + n_test - 1}"},
+        "train_s": t_k,
+        "scratch_train_s": t_s,
+        **info,
+        "scratch": info_s,
+    }
+    return head, scratch, rep
+
+
 def ee_heads(args, robot, features_fn, out: Path) -> tuple:
     """(ee_fn, scratch ee_fn or None, head report). Exact FK on the gt source; otherwise the
-    head on the frozen kinematic features, trained here (with its from-scratch baseline) unless
-    --ee-head is given."""
+    head on the frozen kinematic features: loaded from --ee-head, else the one shipped with the
+    pretrained model, else trained here with its from-scratch baseline (same poses, same
+    budget). Both are evaluated on held-out poses and drawn against the distance to the
+    nearest training pose (Fig. 6C)."""
     if features_fn is None:
         return pl.make_exact_ee_fn(robot), None, {"ee_source": "exact forward kinematics"}
-    if args.ee_head:
-        head, meta = pl.load_head(args.ee_head)
+    src = Path(args.ee_head) if args.ee_head else None
+    if src is None and not args.checkpoint and not args.train_ee_head:
+        src = SHIPPED_HEAD if (SHIPPED_HEAD / pl.ee_head.HEAD_FILES[0]).is_file() else None
+    if src is not None:
+        head, meta = pl.load_head(src)
         scratch = None
-        if (Path(args.ee_head) / "scratch").is_dir():
-            scratch = pl.head_ee_fn(
-                pl.load_head(Path(args.ee_head) / "scratch")[0], pl.raw_features
-            )
-        return pl.head_ee_fn(head, features_fn), scratch, {"ee_source": str(args.ee_head), **meta}
-    n = args.ee_poses
-    q, ee = pl.ee_dataset(robot, n + 500, seed=args.seed + 7)  # 500 held-out test poses
-    (qt, et), (q, ee) = (q[n:], ee[n:]), (q[:n], ee[:n])
-    kw = dict(steps=args.ee_steps, batch_size=args.ee_batch, lr=args.ee_lr, seed=args.seed)
-    head, info = pl.train_head(features_fn, q, ee, **kw)
-    scratch, info_s = pl.train_head(pl.raw_features, q, ee, **kw)
-    err, err_s = (
-        pl.head_errors(head, features_fn, qt, et),
-        pl.head_errors(scratch, pl.raw_features, qt, et),
+        if (src / "ee_head_scratch.npz").is_file():
+            scratch = pl.load_head(src, "ee_head_scratch")[0]
+        elif (src / "scratch").is_dir():  # the older layout
+            scratch = pl.load_head(src / "scratch")[0]
+        rep = {"ee_source": str(src), **meta}
+        tp = meta.get("ee_train_poses", {})
+        n, seed = int(tp.get("n", args.ee_poses)), int(tp.get("seed", args.seed + 7))
+    else:
+        n, seed = args.ee_poses, args.seed + 7
+        head, scratch, rep = train_ee_heads(
+            robot,
+            features_fn,
+            n,
+            args.ee_steps,
+            seed,
+            dict(activation=args.ee_activation, omega=args.ee_omega),
+            dict(activation=args.scratch_activation, omega=args.scratch_omega),
+            args.ee_test_poses,
+        )
+        rep = {"ee_source": "head on frozen kinematic features, trained here", **rep}
+        pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})
+        pl.save_head(
+            out / "ee_head", scratch, {"features": "raw", **rep["scratch"]}, "ee_head_scratch"
+        )
+    q, _, qt, et = ee_head_poses(robot, n, args.ee_test_poses, seed)
+    err = pl.head_errors(head, features_fn, qt, et)
+    rep.update(
+        test_error_cm=float(err.mean() * 100),
+        test_error_median_cm=float(np.median(err) * 100),
+        test_error_p95_cm=float(np.percentile(err, 95) * 100),
+        num_test=len(qt),
     )
-    rep = {
-        "ee_source": "head on frozen kinematic features",
-        "test_error_cm": float(err.mean() * 100),
-        "scratch_test_error_cm": float(err_s.mean() * 100),
-        "test_error_median_cm": float(np.median(err) * 100),
-        "scratch_test_error_median_cm": float(np.median(err_s) * 100),
-        "scratch_train_rmse_m": info_s["train_rmse_m"],
-        "lr": args.ee_lr,
-        "batch_size": args.ee_batch,
-        **info,
-    }
-    pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})
-    pl.save_head(out / "ee_head" / "scratch", scratch, {"features": "raw", **info_s})
-    pl.plot_generalisation(
-        out / "ee_head_generalisation.png",
-        q,
-        qt,
-        {"self-model features": err, "from scratch": err_s},
-    )
-    print(
-        f"end-effector head: test error {rep['test_error_cm']:.2f} cm "
-        f"(from scratch {rep['scratch_test_error_cm']:.2f} cm)"
-    )
-    return pl.head_ee_fn(head, features_fn), pl.head_ee_fn(scratch, pl.raw_features), rep
+    errors = {"self-model features K(a)": err}
+    msg = f"end-effector head ({rep['ee_source']}): test error {rep['test_error_cm']:.2f} cm"
+    if scratch is not None:
+        err_s = pl.head_errors(scratch, pl.raw_features, qt, et)
+        errors["from scratch (raw angles)"] = err_s
+        rep.update(
+            scratch_test_error_cm=float(err_s.mean() * 100),
+            scratch_test_error_median_cm=float(np.median(err_s) * 100),
+            scratch_test_error_p95_cm=float(np.percentile(err_s, 95) * 100),
+        )
+        msg += f" (from scratch {rep['scratch_test_error_cm']:.2f} cm)"
+    pl.plot_generalisation(out / "ee_head_generalisation.png", q, qt, errors)
+    print(msg + f" on {len(qt)} held-out poses")
+    scratch_fn = pl.head_ee_fn(scratch, pl.raw_features) if scratch is not None else None
+    return pl.head_ee_fn(head, features_fn), scratch_fn, rep
 
 
 def load_targets(args, robot, cube):

@@ -217,22 +217,75 @@ def test_ee_head_trains_and_round_trips(robot, tmp_path):
     fk = pl.make_chain_fk(robot)
     # A stand-in for the frozen kinematic features: the link poses (informative, smooth).
     feats = jax.jit(lambda q: jnp.concatenate([fk(q)[0].ravel(), fk(q)[1].ravel()]))
-    q, ee = pl.ee_dataset(robot, 2200, seed=0)
-    head, info = pl.train_head(feats, q[:2000], ee[:2000], steps=1000)
-    err = pl.head_errors(head, feats, q[2000:], ee[2000:]).mean()
-    scratch, _ = pl.train_head(pl.raw_features, q[:2000], ee[:2000], steps=1000)
-    err_s = pl.head_errors(scratch, pl.raw_features, q[2000:], ee[2000:]).mean()
-    assert err < 0.01 and err < err_s, (err, err_s)
+    q, ee = pl.ee_dataset(robot, 1200, seed=0)  # the oracle: MuJoCo's end effector
+    head, info = pl.train_head(feats, q[:1000], ee[:1000], steps=100)
+    err = pl.head_errors(head, feats, q[1000:], ee[1000:]).mean()
+    tanh, _ = pl.train_head(pl.raw_features, q[:1000], ee[:1000], steps=100, activation="tanh")
+    err_t = pl.head_errors(tanh, pl.raw_features, q[1000:], ee[1000:]).mean()
+    assert err < 0.01 and err < err_t, (err, err_t)
+    assert info["train_error_m"] < 0.01 and head["activation"] == "sin"
+    # The end effector of a serial arm is a trigonometric polynomial of the joint angles: a
+    # sine hidden layer on the raw angles fits it to well under a millimetre.
+    scratch, _ = pl.train_head(pl.raw_features, q[:1000], ee[:1000], steps=100)
+    assert pl.head_errors(scratch, pl.raw_features, q[1000:], ee[1000:]).mean() < 0.002
     pl.save_head(tmp_path, head, {"features": "test"})
+    pl.save_head(tmp_path, scratch, {"features": "raw"}, name="ee_head_scratch")
     back, meta = pl.load_head(tmp_path)
     assert meta["features"] == "test" and meta["in_dim"] == head["w1"].shape[0]
+    assert (
+        back["activation"] == "sin" and pl.load_head(tmp_path, "ee_head_scratch")[1]["in_dim"] == 4
+    )
     x = jnp.asarray(q[:4])
     np.testing.assert_allclose(
         jax.vmap(pl.head_ee_fn(back, feats))(x), jax.vmap(pl.head_ee_fn(head, feats))(x), atol=1e-6
     )
     assert pl.plot_generalisation(
-        tmp_path / "g.png", q[:2000], q[2000:], {"test": np.full(200, err)}
+        tmp_path / "g.png", q[:1000], q[1000:], {"test": np.full(200, err)}
     ).is_file()
+
+
+@pytest.mark.parametrize("activation", ["sin", "tanh"])
+def test_ee_head_gradient_matches_finite_differences(robot, activation):
+    """The planners descend through the head: its Jacobian in q against central differences
+    (float64), for both hidden activations."""
+    with enable_x64():
+        head = pl.ee_head.init_head(jax.random.PRNGKey(3), 4, 64, activation, omega=2.0)
+        head = {
+            k: (jnp.asarray(v, jnp.float64) if k != "activation" else v) for k, v in head.items()
+        }
+        f = pl.head_ee_fn(head, pl.raw_features)
+        q = jnp.asarray(sample_qpos(robot, 1, seed=4)[0], jnp.float64)
+        jac = np.asarray(jax.jacrev(f)(q))
+        h = 1e-6
+        fd = np.stack([(f(q + h * e) - f(q - h * e)) / (2 * h) for e in jnp.eye(4)], axis=1)
+        np.testing.assert_allclose(jac, fd, rtol=TOL_FD, atol=1e-9)
+
+
+def test_old_tanh_head_files_still_load(tmp_path):
+    """Heads saved before `activation`/`omega` existed (tanh, omega 1) load and evaluate as the
+    formula they were trained with."""
+    rng = np.random.default_rng(0)
+    w = {
+        k: rng.normal(size=s).astype(np.float32)
+        for k, s in [
+            ("w1", (4, 8)),
+            ("b1", (8,)),
+            ("w2", (8, 3)),
+            ("b2", (3,)),
+            ("x_mean", (4,)),
+            ("x_std", (4,)),
+            ("y_mean", (3,)),
+            ("y_std", (3,)),
+        ]
+    }
+    w["x_std"], w["y_std"] = np.abs(w["x_std"]) + 0.5, np.abs(w["y_std"]) + 0.5
+    np.savez(tmp_path / "ee_head.npz", **w)
+    head, _ = pl.load_head(tmp_path)
+    k = rng.normal(size=4).astype(np.float32)
+    want = np.tanh(((k - w["x_mean"]) / w["x_std"]) @ w["w1"] + w["b1"]) @ w["w2"] + w["b2"]
+    np.testing.assert_allclose(
+        pl.apply_head(head, jnp.asarray(k)), want * w["y_std"] + w["y_mean"], rtol=1e-5
+    )
 
 
 @pytest.mark.parametrize(

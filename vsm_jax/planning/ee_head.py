@@ -3,8 +3,15 @@ position (metres) from frozen features of the joint angles.
 
 On the self-model the features are its kinematic branch K(a) (`partial(kinematic_features,
 params)`, 128 wide); the paper's baseline is the same head trained from scratch on the raw
-joint angles (`raw_features`). The head is trained with optax on (qpos, MuJoCo end-effector)
-pairs and saved as a small npz of weights plus a json of its config.
+joint angles (`raw_features`). Inputs and outputs are standardised with the training set's
+mean and std (stored in the head); the hidden layer is act(omega * (x_std @ w1 + b1)), act
+sin (default, SIREN-style) or tanh, and the output layer is linear.
+
+Training (`train_head`) is full batch on features computed once (the feature net is frozen):
+variable projection — the output layer is the exact ridge least-squares solution for the
+current hidden layer, so only (w1, b1) are optimised, by L-BFGS (optax.lbfgs, zoom line
+search) — optionally followed by Adam fine-tuning of all four weights. Heads are saved as a
+small npz of weights plus a json of their config.
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ import optax
 from vsm_jax.robot import Robot, ee_position, sample_qpos
 
 HEAD_FILES = ("ee_head.npz", "ee_head.json")
+ACTIVATIONS = {"sin": jnp.sin, "tanh": jnp.tanh}
+WEIGHTS = ("w1", "b1", "w2", "b2")
 
 
 def raw_features(q):
@@ -27,25 +36,37 @@ def raw_features(q):
     return q / jnp.pi
 
 
-def init_head(key, in_dim: int, hidden: int = 64) -> dict:
-    k1, k2 = jax.random.split(key)
+def init_head(key, in_dim: int, hidden: int = 64, activation: str = "sin", omega: float = 1.0):
+    """Standard-normal-input init: w1 ~ N(0, 1/in_dim); for sin the biases are spread over a
+    period (b1 ~ U(+-pi/omega)) so the units start with diverse phases."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    k1, k2, k3 = jax.random.split(key, 3)
+    b_range = np.pi / omega if activation == "sin" else 0.5
     return {
         "w1": jax.random.normal(k1, (in_dim, hidden)) * np.sqrt(1.0 / in_dim),
-        "b1": jnp.zeros(hidden),
-        "w2": jax.random.normal(k2, (hidden, 3)) * np.sqrt(1.0 / hidden),
+        "b1": jax.random.uniform(k2, (hidden,), minval=-b_range, maxval=b_range),
+        "w2": jax.random.normal(k3, (hidden, 3)) * np.sqrt(1.0 / hidden),
         "b2": jnp.zeros(3),
         # Standardisation of inputs and outputs; set from the training data, frozen.
         "x_mean": jnp.zeros(in_dim),
         "x_std": jnp.ones(in_dim),
         "y_mean": jnp.zeros(3),
         "y_std": jnp.ones(3),
+        "omega": jnp.float32(omega),
+        "activation": activation,  # a string: heads are closed over, not traced arguments
     }
 
 
+def _hidden(head: dict, x_std):
+    act = ACTIVATIONS[head.get("activation", "tanh")]
+    return act(head.get("omega", 1.0) * (x_std @ head["w1"] + head["b1"]))
+
+
 def apply_head(head: dict, k):
-    """Features f32[F] -> end-effector position f32[3] metres. tanh keeps it smooth for the
-    planners' gradients."""
-    h = jnp.tanh(((k - head["x_mean"]) / head["x_std"]) @ head["w1"] + head["b1"])
+    """Features f32[F] -> end-effector position f32[3] metres (smooth: the planners take its
+    gradient). Heads saved before `activation`/`omega` existed are tanh with omega 1."""
+    h = _hidden(head, (k - head["x_mean"]) / head["x_std"])
     return (h @ head["w2"] + head["b2"]) * head["y_std"] + head["y_mean"]
 
 
@@ -61,53 +82,99 @@ def ee_dataset(robot: Robot, n: int, seed: int = 0, qpos=None) -> tuple[np.ndarr
     return q, ee_position(robot, q)
 
 
+def _features(features_fn, q, chunk: int = 4096):
+    f = jax.jit(jax.vmap(features_fn))
+    return jnp.concatenate([f(q[i : i + chunk]) for i in range(0, q.shape[0], chunk)])
+
+
 def train_head(
     features_fn,
     q_train,
     ee_train,
-    steps: int = 6000,
-    batch_size: int = 512,
-    lr: float = 3e-3,
+    steps: int = 1500,
+    activation: str = "sin",
+    omega: float = 0.5,
     hidden: int = 64,
+    ridge: float = 1e-6,
+    adam_steps: int = 0,
+    lr: float = 1e-4,
     seed: int = 0,
 ) -> tuple[dict, dict]:
-    """Fits the head on frozen features of the training poses (computed once). Returns (head,
-    info with the final training RMSE in metres)."""
+    """Fits the head on frozen features of the training poses (computed once): `steps` L-BFGS
+    iterations on (w1, b1) with the output layer solved exactly (ridge `ridge` x N on the
+    normal equations), then `adam_steps` full-batch Adam steps (cosine from `lr`) on all
+    weights. Returns (head, info with the training RMSE and mean error in metres)."""
     q_train = jnp.asarray(q_train, jnp.float32)
     y = jnp.asarray(ee_train, jnp.float32)
     if q_train.ndim != 2 or y.shape != (q_train.shape[0], 3):
         raise ValueError(f"need qpos (N, J) and ee (N, 3); got {q_train.shape}, {y.shape}")
-    feats = jax.jit(jax.vmap(features_fn))(q_train)  # the features are frozen: compute them once
-    head = init_head(jax.random.PRNGKey(seed), feats.shape[-1], hidden)
-    head.update(
-        x_mean=feats.mean(0), x_std=feats.std(0) + 1e-6, y_mean=y.mean(0), y_std=y.std(0) + 1e-6
-    )
-    frozen = {k: head[k] for k in ("x_mean", "x_std", "y_mean", "y_std")}
-    weights = {k: head[k] for k in ("w1", "b1", "w2", "b2")}
-    opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
+    feats = _features(features_fn, q_train)  # the features are frozen: compute them once
+    head = init_head(jax.random.PRNGKey(seed), feats.shape[-1], hidden, activation, omega)
+    x_mean, x_std = feats.mean(0), feats.std(0) + 1e-6
+    y_mean, y_std = y.mean(0), y.std(0) + 1e-6
+    head.update(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
+    xs, ys = (feats - x_mean) / x_std, (y - y_mean) / y_std
+    static = {k: v for k, v in head.items() if k not in WEIGHTS}
 
-    def loss(w, idx):
-        pred = jax.vmap(apply_head, in_axes=(None, 0))({**w, **frozen}, feats[idx])
-        return jnp.mean(jnp.sum(jnp.square(pred - y[idx]), -1))
+    def hidden1(w):  # (N, H + 1): hidden units and a constant column for b2
+        h = _hidden({**static, **w}, xs)
+        return jnp.concatenate([h, jnp.ones((h.shape[0], 1), h.dtype)], axis=1)
+
+    def readout(w):  # the output layer's exact (ridge) least-squares solution
+        h = hidden1(w)
+        gram = h.T @ h + ridge * h.shape[0] * jnp.eye(h.shape[1], dtype=h.dtype)
+        return jnp.linalg.solve(gram, h.T @ ys)
+
+    def vp_loss(w):
+        r = hidden1(w) @ readout(w) - ys
+        return jnp.mean(jnp.sum(r * r, -1))
+
+    def full_loss(w):
+        r = _hidden({**static, **w}, xs) @ w["w2"] + w["b2"] - ys
+        return jnp.mean(jnp.sum(r * r, -1))
 
     @jax.jit
-    def run(w, key):
-        def step(carry, k):
-            w, s = carry
-            idx = jax.random.randint(k, (batch_size,), 0, feats.shape[0])
-            val, g = jax.value_and_grad(loss)(w, idx)
-            u, s = opt.update(g, s, w)
-            return (optax.apply_updates(w, u), s), val
+    def fit(w):
+        opt = optax.lbfgs(memory_size=20)
+        vg = optax.value_and_grad_from_state(vp_loss)
 
-        (w, _), losses = jax.lax.scan(step, (w, opt.init(w)), jax.random.split(key, steps))
+        def step(carry, _):
+            w, s = carry
+            v, g = vg(w, state=s)
+            u, s = opt.update(g, s, w, value=v, grad=g, value_fn=vp_loss)
+            return (optax.apply_updates(w, u), s), v
+
+        (w, _), losses = jax.lax.scan(step, (w, opt.init(w)), None, length=steps)
+        out = readout(w)
+        return {**w, "w2": out[:-1], "b2": out[-1]}, losses
+
+    @jax.jit
+    def finetune(w):
+        opt = optax.adam(optax.cosine_decay_schedule(lr, adam_steps, alpha=0.01))
+
+        def step(carry, _):
+            w, s = carry
+            v, g = jax.value_and_grad(full_loss)(w)
+            u, s = opt.update(g, s, w)
+            return (optax.apply_updates(w, u), s), v
+
+        (w, _), losses = jax.lax.scan(step, (w, opt.init(w)), None, length=adam_steps)
         return w, losses
 
-    weights, losses = run(weights, jax.random.PRNGKey(seed + 1))
-    head = {**weights, **frozen}
+    weights, losses = fit({"w1": head["w1"], "b1": head["b1"]})
+    if adam_steps:
+        weights, _ = finetune(weights)
+    head = {**static, **weights}
+    err = np.linalg.norm(np.asarray(jax.vmap(lambda f: apply_head(head, f))(feats) - y), axis=-1)
     return head, {
-        "train_rmse_m": float(np.sqrt(np.mean(np.asarray(losses[-100:])))),
-        "steps": steps,
+        "train_rmse_m": float(np.sqrt(np.mean(err**2))),
+        "train_error_m": float(err.mean()),
+        "lbfgs_steps": steps,
+        "adam_steps": adam_steps,
+        "activation": activation,
+        "omega": float(omega),
         "num_train": int(q_train.shape[0]),
+        "final_normalised_loss": float(losses[-1]),
     }
 
 
@@ -117,29 +184,36 @@ def head_errors(head: dict, features_fn, q, ee) -> np.ndarray:
     return np.linalg.norm(np.asarray(pred) - np.asarray(ee), axis=-1)
 
 
-def save_head(directory, head: dict, meta: dict | None = None) -> Path:
-    """Writes ee_head.npz (weights) and ee_head.json (config: features, sizes, metrics)."""
+def save_head(directory, head: dict, meta: dict | None = None, name: str = "ee_head") -> Path:
+    """Writes NAME.npz (weights, standardisation, omega) and NAME.json (config: features,
+    sizes, activation, metrics) into `directory`."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    np.savez(d / HEAD_FILES[0], **{k: np.asarray(v, np.float32) for k, v in head.items()})
+    arrays = {k: np.asarray(v, np.float32) for k, v in head.items() if k != "activation"}
+    np.savez(d / f"{name}.npz", **arrays)
     cfg = {
+        **(meta or {}),
         "in_dim": int(head["w1"].shape[0]),
         "hidden": int(head["w1"].shape[1]),
-        "activation": "tanh",
+        "activation": head.get("activation", "tanh"),
+        "omega": float(head.get("omega", 1.0)),
         "units": "metres",
-        **(meta or {}),
     }
-    (d / HEAD_FILES[1]).write_text(json.dumps(cfg, indent=2))
+    (d / f"{name}.json").write_text(json.dumps(cfg, indent=2))
     return d
 
 
-def load_head(directory) -> tuple[dict, dict]:
+def load_head(directory, name: str = "ee_head") -> tuple[dict, dict]:
     d = Path(directory)
-    if not (d / HEAD_FILES[0]).is_file():
-        raise FileNotFoundError(f"no end-effector head in {d} (expected {HEAD_FILES[0]})")
-    with np.load(d / HEAD_FILES[0]) as z:
+    npz, cfg = d / f"{name}.npz", d / f"{name}.json"
+    if not npz.is_file():
+        raise FileNotFoundError(f"no end-effector head in {d} (expected {npz.name})")
+    with np.load(npz) as z:
         head = {k: jnp.asarray(z[k]) for k in z.files}
-    meta = json.loads((d / HEAD_FILES[1]).read_text()) if (d / HEAD_FILES[1]).is_file() else {}
+    meta = json.loads(cfg.read_text()) if cfg.is_file() else {}
+    head["activation"] = meta.get("activation", "tanh")
+    if head["activation"] not in ACTIVATIONS:
+        raise ValueError(f"{cfg}: unknown activation {head['activation']!r}")
     return head, meta
 
 
