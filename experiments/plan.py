@@ -145,7 +145,7 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
             scratch = pl.load_head(src, "ee_head_scratch")[0]
         elif (src / "scratch").is_dir():  # the older layout
             scratch = pl.load_head(src / "scratch")[0]
-        rep = {"ee_source": str(src), **meta}
+        rep = {**meta, "ee_source": f"loaded from {src}"}
         tp = meta.get("ee_train_poses", {})
         n, seed = int(tp.get("n", args.ee_poses)), int(tp.get("seed", args.seed + 7))
     else:

@@ -311,3 +311,25 @@ def test_good_target_passes(robot):
 
 def test_home_is_clear_of_cube(robot):
     assert pl.mujoco_box_distance(robot, pl.home_qpos(robot), pl.Cube()) > 0.05
+
+
+def test_shipped_ee_heads_against_mujoco(robot):
+    """The heads shipped beside the pretrained model, on fresh random poses, against MuJoCo's
+    end effector: the one on the frozen K(a) within 2.5 cm mean (measured 1.49 cm), the
+    from-scratch sine head on raw angles within 1 mm (measured 0.002 cm)."""
+    import functools
+    from pathlib import Path
+
+    import vsm_jax
+    from vsm_jax.model import kinematic_features
+
+    d = Path(vsm_jax.__file__).resolve().parents[1] / "assets" / "pretrained" / "widowx200"
+    if not (d / "ee_head.npz").is_file():
+        pytest.skip("no shipped end-effector head")
+    feats = functools.partial(kinematic_features, vsm_jax.load_pretrained())
+    head, meta = pl.load_head(d)
+    scratch, _ = pl.load_head(d, "ee_head_scratch")
+    assert meta["in_dim"] == 128 and meta["hidden"] == 64 and head["w2"].shape == (64, 3)
+    q, ee = pl.ee_dataset(robot, 300, seed=12345)
+    assert pl.head_errors(head, feats, q, ee).mean() < 0.025
+    assert pl.head_errors(scratch, pl.raw_features, q, ee).mean() < 0.001
