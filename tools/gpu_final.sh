@@ -5,7 +5,10 @@
 # Everything lands under /tmp/final, packed as $OUT/final.tgz (the device returns <= 8 files).
 source tools/device_setup.sh
 F=/tmp/final; mkdir -p $F/damage $F/plan
-for c in ${FUSED:-128:2:8:1:raw 128:4:8:1}; do
+# the fused kernel was measured on an H100 already: on another card, re-measure it with the
+# XLA baseline in the same run
+nvidia-smi --query-gpu=name --format=csv,noheader | grep -q H100 && FUSED=${FUSED_H100-}
+for c in ${FUSED-128:2:8:1 xla}; do
   timeout 45 python3 tools/gpu_fused_probe.py $F $c 2>&1 | grep -v warp | tail -1
 done
 sed '/device_setup.sh/d; /experiments.bench damage/d' tools/gpu_damage.sh | OUT=$F/damage bash
