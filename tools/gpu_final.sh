@@ -5,9 +5,9 @@
 # Everything lands under /tmp/final, packed as $OUT/final.tgz (the device returns <= 8 files).
 source tools/device_setup.sh
 F=/tmp/final; mkdir -p $F/damage $F/plan
-# the fused kernel was measured on an H100 already: on another card, re-measure it with the
-# XLA baseline in the same run
-nvidia-smi --query-gpu=name --format=csv,noheader | grep -q H100 && FUSED=${FUSED_H100-}
+# on an H100 (measured there before): the unreduced-sine variant beside the default tile; on
+# another card: the default tile with the XLA baseline in the same run
+nvidia-smi --query-gpu=name --format=csv,noheader | grep -q H100 && FUSED=${FUSED_H100-128:2:8:1 128:2:8:1:raw}
 for c in ${FUSED-128:2:8:1 xla}; do
   timeout 45 python3 tools/gpu_fused_probe.py $F $c 2>&1 | grep -v warp | tail -1
 done
