@@ -249,7 +249,13 @@ def plot_generalisation(path, q_train, q_test, errors: dict) -> Path:
             if sel.any():
                 mids.append(dist[sel].mean())
                 means.append(err[sel].mean())
-        ax.plot(mids, means, "-o", label=f"{name} (mean {err.mean():.2f} cm)")
+        m = err.mean()
+        ax.plot(
+            mids,
+            means,
+            "-o",
+            label=f"{name} (mean {m:.2f} cm)" if m >= 0.1 else f"{name} (mean {m:.4f} cm)",
+        )
     ax.set_xlabel("distance to nearest training pose (rad)")
     ax.set_ylabel("end-effector error (cm)")
     ax.set_title("End-effector head generalisation")
