@@ -102,8 +102,8 @@ def main(argv=None) -> None:
 
 def _load(args, robot):
     """(sdf_fn, ee_fn, source): the learned model from --checkpoint (or the pretrained one with
-    --sdf-source model), with an end-effector head trained here on its frozen kinematic
-    features; otherwise the exact SDF and forward kinematics."""
+    --sdf-source model), with an end-effector head on its frozen kinematic features (the
+    shipped one for the pretrained model, else trained here); otherwise the exact SDF and forward kinematics."""
     want_model = args.sdf_source == "model" or (args.sdf_source == "auto" and args.checkpoint)
     if want_model:
         try:
@@ -116,11 +116,11 @@ def _load(args, robot):
                 else vsm_jax.load_pretrained()
             )
             feats = functools.partial(kinematic_features, params)
-            head = _ee_head(args, robot, feats)
+            head, head_src = _ee_head(args, robot, feats)
             return (
                 functools.partial(query_sdf, params),
                 pl.head_ee_fn(head, feats),
-                args.checkpoint or "pretrained",
+                f"{args.checkpoint or 'pretrained'}; end-effector head {head_src}",
             )
         except Exception as e:  # unattended runs: fall back to the exact SDF unless asked for it
             if args.sdf_source == "model":
@@ -129,7 +129,7 @@ def _load(args, robot):
     return pl.make_fast_gt_sdf(robot), pl.make_exact_ee_fn(robot), "exact ground-truth SDF"
 
 
-def _ee_head(args, robot, feats) -> dict:
+def _ee_head(args, robot, feats) -> tuple[dict, str]:
     """The end-effector head on the frozen features: --ee-head, else the shipped one for the
     pretrained model, else trained here (20,000 seeded poses, 800 L-BFGS steps)."""
     from pathlib import Path
@@ -138,12 +138,12 @@ def _ee_head(args, robot, feats) -> dict:
     src = args.ee_head or (None if args.checkpoint else shipped)
     if src is not None and (Path(src) / pl.ee_head.HEAD_FILES[0]).is_file():
         print(f"end-effector head loaded from {src}")
-        return pl.load_head(src)[0]
+        return pl.load_head(src)[0], f"loaded from {src}"
     q, ee = pl.ee_dataset(robot, 20000, seed=7)
     t0 = time.perf_counter()
     head, _ = pl.train_head(feats, q, ee, steps=800)
     print(f"end-effector head trained in {time.perf_counter() - t0:.1f} s")
-    return head
+    return head, "trained here (20,000 poses, 800 L-BFGS steps)"
 
 
 def _bench_rrt(args, robot, sdf_fn, ee_fn, home) -> dict:
