@@ -102,6 +102,11 @@ def parse_args(argv=None):
     p.add_argument("--surface-points", type=int)
     p.add_argument("--offsurface-points", type=int)
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
+    p.add_argument(
+        "--kin-omega0",
+        type=float,
+        help="the kinematic branch's SIREN frequency (default: omega0 = 30, the paper's)",
+    )
     p.add_argument("--poses", type=int, help="poses to collect when --data is not given")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -132,6 +137,8 @@ def build_configs(args):
     m = pre["model"]
     if args.matmul_dtype:
         m = dataclasses.replace(m, matmul_dtype=args.matmul_dtype)
+    if args.kin_omega0 is not None:
+        m = dataclasses.replace(m, kin_omega0=args.kin_omega0)
     return m, t, LossConfig(kind=args.loss)
 
 

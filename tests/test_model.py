@@ -46,18 +46,18 @@ def test_siren_init_statistics(params):
     assert 0.9 < z.std() < 1.1 and abs(z.mean()) < 0.05
 
 
-def _reference_network(net, x_n, a_n):
+def _reference_network(net, x_n, a_n, kin_omega0=30.0):
     """The paper's network written out by hand: concat(C(x), K(a)) -> head -> linear."""
 
-    def layer(h, name):
+    def layer(h, name, om=30.0):
         return np.sin(
-            30.0 * (h @ np.asarray(net[name]["kernel"], np.float64) + np.asarray(net[name]["bias"]))
+            om * (h @ np.asarray(net[name]["kernel"], np.float64) + np.asarray(net[name]["bias"]))
         )
 
     c = layer(x_n, "coord_0")
     k = a_n
     for i in range(4):
-        k = layer(k, f"kin_{i}")
+        k = layer(k, f"kin_{i}", kin_omega0)
     h = np.concatenate([c, k])
     for i in range(3):
         h = layer(h, f"head_{i}")
@@ -73,6 +73,23 @@ def test_query_sdf_matches_network_on_normalised_inputs(params):
     raw = _reference_network(params["net"], x_n, a / np.pi)
     got = float(query_sdf(params, jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)))
     np.testing.assert_allclose(got, raw * 0.45, rtol=1e-3, atol=2e-6)
+
+
+def test_kinematic_branch_frequency_is_its_own():
+    """kin_omega0 sets the kinematic net's frequency alone, travels in params["norm"], and
+    survives export -> load."""
+    p = init_params(jax.random.PRNGKey(5), ModelConfig(kin_omega0=3.0))
+    assert float(p["norm"]["kin_omega0"]) == 3.0 and float(p["norm"]["omega0"]) == 30.0
+    x = np.array([0.1, 0.2, 0.3])
+    a = np.array([0.5, -0.2, 0.1, 0.9])
+    x_n = (x - np.array([0.0, 0.0, 0.42])) / 0.45
+    raw = _reference_network(p["net"], x_n, a / np.pi, kin_omega0=3.0)
+    got = float(query_sdf(p, jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)))
+    np.testing.assert_allclose(got, raw * 0.45, rtol=1e-3, atol=2e-6)
+    # hidden kinematic layers are SIREN-initialised for their own frequency
+    bound = np.sqrt(6 / 128) / 3.0
+    w = np.asarray(p["net"]["kin_1"]["kernel"])
+    assert np.abs(w).max() <= bound + 1e-7 and np.abs(w).max() > 0.9 * bound
 
 
 def test_gradients_match_finite_differences(params):

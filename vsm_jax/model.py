@@ -29,6 +29,9 @@ class ModelConfig:
     head_width: int = 256  # on concat(C, K): sine layers, then linear -> 1
     head_layers: int = 3
     omega0: float = 30.0  # SIREN frequency
+    # the kinematic branch's own frequency (None: omega0, the paper's). Lower means joint-angle
+    # features that vary slowly with the pose, for heads and fine-tuning that must generalise.
+    kin_omega0: float | None = None
     matmul_dtype: str = "float32"  # "bfloat16" runs the matmuls in bf16 with f32 accumulation
     sine: str = (
         "exact"  # "fast": range-reduced polynomial (|error| < 2e-7), plain mul/add XLA can fuse
@@ -117,8 +120,9 @@ class SelfModel(nn.Module):
             SineLayer(c.coord_width, i == 0, c.omega0, c.matmul_dtype, c.sine, name=f"coord_{i}")
             for i in range(c.coord_layers)
         ]
+        kin_om = c.omega0 if c.kin_omega0 is None else c.kin_omega0
         self.kin = [
-            SineLayer(c.kin_width, i == 0, c.omega0, c.matmul_dtype, c.sine, name=f"kin_{i}")
+            SineLayer(c.kin_width, i == 0, kin_om, c.matmul_dtype, c.sine, name=f"kin_{i}")
             for i in range(c.kin_layers)
         ]
         self.head = [
@@ -147,8 +151,9 @@ class SelfModel(nn.Module):
             h = layer(h, omega0)
         return self.out(h)[..., 0]
 
-    def __call__(self, x_n, a_n, omega0):
-        return self.sdf(x_n, self.kinematic(a_n, omega0), omega0)
+    def __call__(self, x_n, a_n, omega0, kin_omega0=None):
+        k = self.kinematic(a_n, omega0 if kin_omega0 is None else kin_omega0)
+        return self.sdf(x_n, k, omega0)
 
 
 def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
@@ -168,11 +173,13 @@ def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
 
 def init_params(key, cfg: ModelConfig = ModelConfig(), scene_box=PAPER_SCENE_BOX) -> dict:
     """SIREN-initialised params from one dummy point and pose."""
-    net = SelfModel(cfg).init(key, jnp.zeros((3,)), jnp.zeros((cfg.num_joints,)), cfg.omega0)[
-        "params"
-    ]
+    net = SelfModel(cfg).init(
+        key, jnp.zeros((3,)), jnp.zeros((cfg.num_joints,)), cfg.omega0, cfg.kin_omega0
+    )["params"]
     norm = make_normalization(scene_box)
     norm["omega0"] = jnp.asarray(cfg.omega0, jnp.float32)
+    if cfg.kin_omega0 is not None:  # absent from the paper-config params (old checkpoints too)
+        norm["kin_omega0"] = jnp.asarray(cfg.kin_omega0, jnp.float32)
     return {"net": net, "norm": norm}
 
 
@@ -188,6 +195,7 @@ def config_from_params(
     c, k, h = count("coord"), count("kin"), count("head")
     if min(c, k, h) == 0 or "out" not in net:
         raise ValueError(f"params do not look like a vsm_jax self-model (layers: {sorted(net)})")
+    # (kin_omega0 is not read back: it is a value in params["norm"], applied at call time)
     return ModelConfig(
         num_joints=net["kin_0"]["kernel"].shape[0],
         coord_width=net["coord_0"]["kernel"].shape[1],
@@ -214,7 +222,10 @@ def kinematic_features(params: dict, a, matmul_dtype: str | None = None, sine: s
     of the planners sits on these frozen features."""
     n = params["norm"]
     return _module(params, matmul_dtype, sine).apply(
-        {"params": params["net"]}, a * n["angle_scale"], n["omega0"], method=SelfModel.kinematic
+        {"params": params["net"]},
+        a * n["angle_scale"],
+        n.get("kin_omega0", n["omega0"]),
+        method=SelfModel.kinematic,
     )
 
 
