@@ -147,12 +147,15 @@ def fused_forward(
     num_warps: int = 8,
     num_stages: int = 1,
     interpret: bool = False,
-    approx_sine: bool | str = True,
+    approx_sine: bool | str = "raw",
     split: int = 2,
 ):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses. The defaults
-    are the fastest tile measured on an H100 (`tools/gpu_fused.sh`): 128 points, 8 warps,
-    GEMMs in 2 x 2 blocks (bounds the live registers)."""
+    are the fastest measured on an H100 (`tools/gpu_fused_probe.py`): 128-point tiles, 8
+    warps, GEMMs in 2 x 2 blocks (bounds the live registers), the hardware sine without the
+    explicit range reduction (8.7e8 vs 7.3e8 points/s, the same error against the f32 model:
+    the pre-activations stay within a few periods). approx_sine=True reduces first; False is
+    libdevice's sinf (20x slower)."""
     P, N, _ = x.shape
     n_pad = -N % block
     xp = jnp.pad(x, ((0, 0), (0, n_pad), (0, 0)))
