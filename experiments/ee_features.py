@@ -1,0 +1,69 @@
+"""How well the end-effector head reads the end effector out of a self-model's frozen
+kinematic features: the same head recipe on several checkpoints, the same poses.
+
+    python -m experiments.ee_features runs/cpu-kw3 runs/cpu-kw30 assets/pretrained/widowx200 \
+        --out results/ee_features/compare.json
+
+Positions come from MuJoCo's forward kinematics (`ee_dataset`); test poses are disjoint from
+the training poses. Error in cm (mean and median Euclidean distance on the test poses).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m experiments.ee_features")
+    p.add_argument("checkpoints", nargs="+")
+    p.add_argument("--train", type=int, default=20000)
+    p.add_argument("--test", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=600, help="L-BFGS steps of the head")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--out", default="results/ee_features/compare.json")
+    a = p.parse_args(argv)
+
+    import vsm_jax
+    from vsm_jax import planning as pl
+    from vsm_jax.model import kinematic_features
+    from vsm_jax.robot import load_robot
+
+    robot = load_robot("widowx200")
+    q, ee = pl.ee_dataset(robot, a.train + a.test, seed=a.seed)
+    out = {"train_poses": a.train, "test_poses": a.test, "lbfgs_steps": a.steps, "models": {}}
+    for ck in a.checkpoints:
+        params = vsm_jax.load_checkpoint(ck)
+        kin_om = float(params["norm"].get("kin_omega0", params["norm"]["omega0"]))
+        f = jax.jit(functools.partial(kinematic_features, params))
+        head, info = pl.train_head(f, q[: a.train], ee[: a.train], steps=a.steps)
+        err = pl.head_errors(head, f, q[a.train :], ee[a.train :])
+        row = {
+            "kin_omega0": kin_om,
+            "test_mean_cm": float(err.mean() * 100),
+            "test_median_cm": float(np.median(err) * 100),
+            "train_mean_cm": float(info["train_error_m"]) * 100,
+        }
+        out["models"][ck] = row
+        print(
+            f"{ck}: kinematic omega0 {kin_om:g}: test {row['test_mean_cm']:.3f} cm mean "
+            f"({row['test_median_cm']:.3f} median), train {row['train_mean_cm']:.3f} cm",
+            flush=True,
+        )
+    path = Path(a.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    os.replace(tmp, path)
+    print(f"wrote {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
