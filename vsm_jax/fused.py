@@ -153,8 +153,8 @@ def fused_forward(
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for the folded poses. The defaults
     are the fastest measured on an H100 (`tools/gpu_fused_probe.py`): 128-point tiles, 8
     warps, GEMMs in 2 x 2 blocks (bounds the live registers), the hardware sine without the
-    explicit range reduction (8.7e8 vs 7.3e8 points/s, the same error against the f32 model:
-    the pre-activations stay within a few periods). approx_sine=True reduces first; False is
+    explicit range reduction (8.7e8 vs 7.3e8 points/s, the same max and median error against the f32
+    model on an H100). approx_sine=True reduces first; False is
     libdevice's sinf (20x slower)."""
     P, N, _ = x.shape
     n_pad = -N % block
