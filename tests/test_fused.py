@@ -44,7 +44,9 @@ def test_fused_bf16_close_to_f32_and_single_pose(trained, split):
 
 
 def test_fused_other_widths_and_depths():
-    cfg = ModelConfig(coord_width=32, kin_width=16, kin_layers=2, head_width=64, head_layers=2)
+    cfg = ModelConfig(
+        coord_width=32, kin_width=16, kin_layers=2, head_width=64, head_layers=2, kin_omega0=3.0
+    )
     params = init_params(jax.random.PRNGKey(3), cfg)
     x = jax.random.uniform(jax.random.PRNGKey(4), (2, 40, 3), minval=-0.4, maxval=0.4)
     a = jnp.array([[0.1, 0.2, -0.3, 0.4], [1.0, -1.0, 0.5, 0.0]])
