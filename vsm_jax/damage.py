@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsm_jax import robot as R
+from vsm_jax.losses import sdf_loss_terms
 from vsm_jax.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
 
 KINDS = ("broken-motor", "topology-change", "none")
@@ -984,33 +985,32 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
 
     w = loss_cfg.weights()
 
-    def pose_terms(p, a, sx, sn, st, ox, ot):
-        """The fine-tuning loss of one pose in normalised units: |f - t| at surface points
-        (t = 0, or the starting model's value where it explains the point), normals,
-        |f - t| at observed free-space samples, Eikonal on both."""
-        scale = p["norm"]["scale"]
+    def pose_terms(p, a, sx, sn, st, fx, ox, ot):
+        """The training loss terms of one pose (`losses.sdf_loss_terms`), with targets st at
+        the surface points: 0, or the starting model's value where it explains the point."""
         k = kinematic_features(p, a)
-        vg = jax.vmap(jax.value_and_grad(lambda x: sdf_from_features(p, x, k)))
-        fs, gs = vg(sx)
-        fo, go = vg(ox)
-        gsn = jnp.sqrt(jnp.sum(gs * gs, -1) + 1e-12)
-        gon = jnp.sqrt(jnp.sum(go * go, -1) + 1e-12)
-        return {
-            "surface": jnp.mean(jnp.abs(fs - st)) * scale,
-            "normal": jnp.mean(1.0 - jnp.sum(gs * sn, -1) / jnp.maximum(gsn, 1e-6)),
-            "observed": jnp.mean(jnp.abs(fo - ot)) * scale,
-            "eikonal": jnp.mean(jnp.abs(jnp.concatenate([gsn, gon]) - 1.0)),
-        }
+        return sdf_loss_terms(
+            lambda x: sdf_from_features(p, x, k),
+            loss_cfg,
+            sx,
+            sn,
+            fx,
+            ox,
+            ot,
+            p["norm"]["scale"],
+            surf_t=st,
+        )
 
     def loss_fn(net, teacher, norm, key, d):
         kb, kd = jax.random.split(key)
         b = draw(kb, d)
-        terms = jax.vmap(pose_terms, in_axes=(None, 0, 0, 0, 0, 0, 0))(
+        terms = jax.vmap(pose_terms, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))(
             {"net": net, "norm": norm},
             b["qpos"],
             b["surf_x"],
             b["surf_n"],
             b["surf_t"],
+            b["free_x"],
             b["obs_x"],
             b["obs_d"],
         )

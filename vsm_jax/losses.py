@@ -44,14 +44,15 @@ def _safe_norm(x):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
-def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, scale):
+def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, scale, surf_t=None):
     """Unweighted loss terms of one field f(x f32[3] metres) -> SDF in metres, for one pose.
     Values enter the loss in normalised units (x scale); gradients are metric, so the
     Eikonal target |grad f| = 1 holds in both (the scale is isotropic).
 
     surf_x, surf_n (S, 3) observed surface points (metres) and unit normals; free_x (F, 3)
     uniform points in the scene box; obs_x (O, 3), obs_d (O,) observed off-surface samples and
-    their observation-derived signed distances (metres); scale: metres -> normalised units."""
+    their observation-derived signed distances (metres); scale: metres -> normalised units;
+    surf_t (S,) optional targets at the surface points (metres; default 0: on the surface)."""
 
     def f_n(x):
         v, g = jax.value_and_grad(f)(x)
@@ -61,6 +62,8 @@ def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, sca
     fs, gs = vg(surf_x)
     gsn = _safe_norm(gs)
     cos = jnp.sum(gs * surf_n, -1) / jnp.maximum(gsn, 1e-6)
+    if surf_t is not None:
+        fs = fs - surf_t * scale
     terms = {"surface": jnp.mean(jnp.abs(fs)), "normal": jnp.mean(1.0 - cos)}
     eik = [jnp.abs(gsn - 1.0)]
     if cfg.kind == "paper":
