@@ -1,8 +1,8 @@
 """How well the end-effector head reads the end effector out of a self-model's frozen
 kinematic features: the same head recipe on several checkpoints, the same poses.
 
-    python -m experiments.ee_features runs/cpu-kw3 runs/cpu-kw30 assets/pretrained/widowx200 \
-        --out results/ee_features/compare.json
+    python -m experiments.ee_features results/ee_features/models/cpu-kw3 \
+        results/ee_features/models/cpu-kw30 assets/pretrained/widowx200
 
 Positions come from MuJoCo's forward kinematics (`ee_dataset`); test poses are disjoint from
 the training poses. Error in cm (mean and median Euclidean distance on the test poses).

@@ -3,10 +3,10 @@
 XLA runs the SIREN head as separate GEMM and sine kernels, so every 256-wide activation goes
 to HBM and back between layers (~12 KB a point): the forward pass is memory bound near 3e8
 points/s on an H100. Here one program takes a tile of points of one pose through all the
-layers on chip: it reads 16 bytes a point and writes 4, and the GEMMs and sines overlap.
+layers on chip: it reads 12 bytes a point and writes 4.
 
 `fused_sdf(params, x, a)` gives the same field as `model.query_sdf` (bf16 matmuls with f32
-accumulation, hardware sine after range reduction). On a machine without a GPU it runs the
+accumulation, the GPU's hardware sine). On a machine without a GPU it runs the
 same kernel through Pallas' interpreter (slow; used by the tests).
 """
 
@@ -83,7 +83,7 @@ def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
     }
 
 
-def _layer(h, w_ref, b_ref, split: int, approx: bool, dt, b_row=None):
+def _layer(h, w_ref, b_ref, split: int, approx, b_row=None):
     """sin(h W + b) with h given as `split_in` column chunks (bf16) and the result as `split`
     chunks: block-matrix products keep one f32 accumulator chunk live at a time and load W in
     (K/split_in x N/split) tiles, which bounds registers and shared memory."""
@@ -123,9 +123,9 @@ def _kernel(*refs, n_hidden: int, approx, dt, split: int):
     H = w1_ref.shape[1]
     nb = H // split
     b1 = [b1_ref[pl.ds(j * nb, nb)] for j in range(split)]
-    h = [t.astype(dt) for t in _layer(h, w1_ref, None, split, approx, dt, b_row=b1)]
+    h = [t.astype(dt) for t in _layer(h, w1_ref, None, split, approx, b_row=b1)]
     for i in range(n_hidden):
-        h = _layer(h, hid[2 * i], hid[2 * i + 1], split, approx, dt)
+        h = _layer(h, hid[2 * i], hid[2 * i + 1], split, approx)
         if i < n_hidden - 1:
             h = [t.astype(dt) for t in h]
     out = None
@@ -210,10 +210,11 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
     single = x.ndim == 2
     if single:
         x, a = x[None], a[None]
-    if x.ndim != 3 or x.shape[-1] != 3 or a.ndim != 2 or a.shape[0] != x.shape[0]:
+    J = params["net"]["kin_0"]["kernel"].shape[0]
+    if x.ndim != 3 or x.shape[-1] != 3 or a.shape != (x.shape[0], J):
         raise ValueError(
-            f"fused_sdf takes x (N, 3) with a (J,), or x (P, N, 3) with a (P, J); got "
-            f"{x.shape} and {a.shape}"
+            f"fused_sdf takes x (N, 3) metres with a ({J},) radians, or x (P, N, 3) with a "
+            f"(P, {J}); got {x.shape} and {a.shape}"
         )
     if interpret is None:
         interpret = not _on_gpu()
@@ -221,10 +222,4 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
     return out[0] if single else out
 
 
-def flops_per_point(params: dict) -> int:
-    cfg = M.config_from_params(params)
-    C, H = cfg.coord_width, cfg.head_width
-    return int(2 * (3 * C + C * H + (cfg.head_layers - 1) * H * H + H))
-
-
-__all__ = ["fold", "fused_forward", "fused_sdf", "flops_per_point"]
+__all__ = ["fold", "fused_forward", "fused_sdf"]

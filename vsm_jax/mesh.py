@@ -70,22 +70,19 @@ def model_field(params: dict, a, matmul_dtype: str = "float32") -> Field:
     """The self-model at joint angles a f32[J] (radians). The kinematic branch runs once here;
     each chunk only runs the coordinate net and the head. matmul_dtype "fused": the fused
     Pallas kernel (`vsm_jax.fused`, bf16 GEMMs; GPU only)."""
+    if matmul_dtype != "fused" and matmul_dtype not in _MODEL_FNS:
+        choices = sorted([*_MODEL_FNS, "fused"])
+        raise ValueError(f"matmul_dtype must be one of {choices}; got {matmul_dtype!r}")
+    J = params["net"]["kin_0"]["kernel"].shape[0]
+    a = jnp.asarray(a, jnp.float32)
+    if a.shape != (J,):
+        raise ValueError(f"joint angles must have shape ({J},) radians; got {a.shape}")
     if matmul_dtype == "fused":
         from vsm_jax.fused import fold
 
         if jax.default_backend() != "gpu":
             raise ValueError("matmul_dtype='fused' runs the Pallas GPU kernel; no GPU here")
-        J = params["net"]["kin_0"]["kernel"].shape[0]
-        a = jnp.asarray(a, jnp.float32)
-        if a.shape != (J,):
-            raise ValueError(f"joint angles must have shape ({J},) radians; got {a.shape}")
         return Field(_fused_points, (fold(params, a[None]),))
-    if matmul_dtype not in _MODEL_FNS:
-        raise ValueError(f"matmul_dtype must be one of {sorted(_MODEL_FNS)}; got {matmul_dtype!r}")
-    J = params["net"]["kin_0"]["kernel"].shape[0]
-    a = jnp.asarray(a, jnp.float32)
-    if a.shape != (J,):
-        raise ValueError(f"joint angles must have shape ({J},) radians; got {a.shape}")
     k = (_kin_bf16 if matmul_dtype == "bfloat16" else _kin)(params, a)
     return Field(_MODEL_FNS[matmul_dtype], (params, k))
 

@@ -1,0 +1,71 @@
+"""Registers, spills and shared memory of the fused kernel for one tile configuration, on a
+machine without a GPU: lower the kernel to Triton IR with jax's Triton backend, compile it for
+sm_90a with the `triton` PyPI package (in a separate environment: it pins its own LLVM) and
+read ptxas' resource report.
+
+    python3 -m venv /tmp/tvenv && /tmp/tvenv/bin/pip install triton
+    PYTHONPATH=. .venv/bin/python tools/triton_resources.py 128 2 8 --triton-python /tmp/tvenv/bin/python
+"""
+
+import argparse
+import subprocess
+import tempfile
+
+import jax
+import jax.numpy as jnp
+from jax._src.pallas.triton import lowering as TL
+from jax._src.pallas.triton import pallas_call_registration as R
+
+import vsm_jax
+from vsm_jax import fused as F
+
+COMPILE = r"""
+import glob, os, re, subprocess, sys, triton
+from triton.backends.compiler import GPUTarget
+path, warps = sys.argv[1], int(sys.argv[2])
+k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": 1})
+open(path + ".ptx", "w").write(k.asm["ptx"])
+bin_dir = os.path.dirname(triton.__file__) + "/backends/nvidia/bin/"
+ptxas = (glob.glob(bin_dir + "ptxas-blackwell") or glob.glob(bin_dir + "ptxas"))[0]
+r = subprocess.run([ptxas, "-v", "--gpu-name=sm_90a", path + ".ptx", "-o", path + ".cubin"],
+                   capture_output=True, text=True)
+regs = re.findall(r"Used (\d+) registers", r.stdout + r.stderr)
+spill = re.findall(r"(\d+) bytes spill stores", r.stdout + r.stderr)
+print(f"registers {regs[-1] if regs else '?'}, spill stores {spill[-1] if spill else '?'} bytes, "
+      f"shared memory {k.metadata.shared} bytes")
+"""
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("block", type=int)
+    p.add_argument("split", type=int)
+    p.add_argument("warps", type=int)
+    p.add_argument("--triton-python", required=True, help="python of an env with `triton`")
+    a = p.parse_args()
+    params = vsm_jax.load_pretrained()
+    folded = F.fold(params, jnp.zeros((1, 4)))
+    ttir = tempfile.NamedTemporaryFile(suffix=".ttir", delete=False).name
+    orig = TL.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kw):
+        res = orig(*args, **kw)
+        with open(ttir, "w") as f:
+            f.write(res.module.operation.get_asm(enable_debug_info=False))
+        return res
+
+    R.lowering.lower_jaxpr_to_triton_module = capture
+    fn = jax.jit(
+        lambda fo, x: F.fused_forward(fo, x, block=a.block, split=a.split, num_warps=a.warps)
+    )
+    fn.trace(folded, jnp.zeros((1, 4096, 3))).lower(lowering_platforms=("cuda",))
+    print(f"block {a.block}, split {a.split}, {a.warps} warps: ", end="", flush=True)
+    subprocess.run(
+        [a.triton_python, "-c", COMPILE, ttir, str(a.warps)],
+        check=True,
+        env={"TRITON_DEFAULT_FP_FUSION": "1", "PATH": "/usr/bin:/bin"},
+    )
+
+
+if __name__ == "__main__":
+    main()
