@@ -140,11 +140,9 @@ def main(argv=None) -> dict:
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-recover", action="store_true", help="detect and identify only")
-    ap.add_argument(
-        "--single-observer",
-        action="store_true",
-        help="one camera-pipeline compile per scene (one seed, distinct pose ids): GPU runs",
-    )
+    # (kept so that recorded commands still run: observers now compile once per scene, the
+    # sampling seed being an argument of the compiled pipeline)
+    ap.add_argument("--single-observer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument(
         "--save-model", action="store_true", help="export the recovered model to DIR/recovery/model"
     )
@@ -165,11 +163,6 @@ def main(argv=None) -> dict:
     seeds = np.random.SeedSequence(args.seed).generate_state(5)
 
     def observe(scenario, commands, seed):
-        """Each set's own sampling seed; or (--single-observer) one seed and distinct pose ids,
-        so the camera pipeline compiles once per scene (an observer per seed compiles anew)."""
-        if args.single_observer and args.method != "exact":
-            idx = 10_000 * seed + np.arange(len(commands))
-            return D.observe(scenario, commands, seed=0, index=idx, **obs_kw)
         return D.observe(scenario, commands, seed=seed, **obs_kw)
 
     t_all = time.perf_counter()

@@ -214,3 +214,24 @@ def test_real_data_without_off_surface(tmp_path, robot):
     out = data.write_dataset(tmp_path / "real", q, pts, nrm, robot.joint_names, shard_size=2)
     ds = data.load_dataset(out, robot=robot)
     assert not ds.has_off_surface and ds.off_sdf is None and np.array_equal(ds.points, pts)
+
+
+def test_sampling_seed_does_not_recompile_the_observer(robot):
+    """The seed is an argument of the compiled pipeline: two seeds share one observer and one
+    compile, draw different samples, and each seed reproduces itself; the samples of both
+    lie on the true surface (MuJoCo's exact distances)."""
+    q = data.pose_qpos(robot, 5, range(2))
+    kw = dict(width=64, height=48, points=256, off_points=128, batch=2, return_depth=False)
+    o1 = data.render_observation(robot, q, seed=1, **kw)
+    o2 = data.render_observation(robot, q, seed=2, **kw)
+    obs = data.get_observer(robot, 64, 48, "mjx", 256, 128, seed=1)
+    assert obs is data.get_observer(robot, 64, 48, "mjx", 256, 128, seed=2)
+    assert obs._fn._cache_size() == 1
+    assert not np.allclose(o1["points"], o2["points"])
+    again = data.render_observation(robot, q, seed=1, **kw)
+    assert np.array_equal(again["points"], o1["points"])
+    for o in (o1, o2):
+        s = gt_sdf_numpy(robot, o["points"][0], q[0])
+        assert np.mean(np.abs(s) <= 3e-3) >= 0.9
+    with pytest.raises(ValueError, match="seed"):
+        data.render_observation(robot, q, seed=-1, **kw)

@@ -6,14 +6,14 @@
 # step's compile, which recovery.first_call_s holds, and the logged errors, recovery.eval_s);
 # identify.seconds_per_observation_after_first (<= 1 s; seconds_per_observation includes the
 # first compile); the bench JSON times both with compile apart (identify.seconds_per_observation,
-# recovery.steady_s_per_step). --single-observer: one camera-pipeline compile per scene.
+# recovery.steady_s_per_step).
 source tools/device_setup.sh
 LOG=/tmp/gpu_damage.log
 run() { echo "+ $*" | tee -a $LOG; "$@" 2>&1 | grep -v warp | tee -a $LOG | tail -8; }
-run timeout 140 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 --single-observer \
+run timeout 140 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
   --out $OUT/extended-link
 run timeout 140 python3 -m experiments.damage --scenario broken-motor --joint wrist_angle --angle 90 \
-  --size gpu --width 640 --single-observer --out /tmp/broken-wrist_angle-90
+  --size gpu --width 640 --out /tmp/broken-wrist_angle-90
 mkdir -p $OUT/broken-wrist_angle-90 && cp /tmp/broken-wrist_angle-90/results.json $OUT/broken-wrist_angle-90/
 run timeout 90 python3 -m experiments.bench damage --size full --repeats 2 --out $OUT
 grep -E "^\+|detect:|identify:|stuck-joint|recover:|recover |wrote" $LOG > $OUT/summary.txt

@@ -8,13 +8,13 @@
 source tools/device_setup.sh
 F=/tmp/final; mkdir -p $F/plan/g1 $F/plan/g8 $F/damage
 timeout 170 python3 -m experiments.bench plan --sdf-source model --out $F/plan/g1 2>&1 | grep -v warp | tee $F/plan/bench_plan.log
-timeout 140 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 --single-observer \
+timeout 140 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
   --out $F/damage/extended-link 2>&1 | grep -v warp | tee $F/damage/extended-link.log | tail -25
 if [ -n "$FULL" ]; then
   timeout 55 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
     --time-limit 3 --out $F/plan/g8 2>&1 | grep -v warp | tee -a $F/plan/bench_plan.log
   timeout 140 python3 -m experiments.damage --scenario broken-motor --joint wrist_angle --angle 90 \
-    --size gpu --width 640 --single-observer --out $F/damage/broken-wrist_angle-90 2>&1 | grep -v warp | tail -8
+    --size gpu --width 640 --out $F/damage/broken-wrist_angle-90 2>&1 | grep -v warp | tail -8
   for c in 128:2:8:1 128:2:8:1:raw xla; do
     timeout 45 python3 tools/gpu_fused_probe.py $F $c 2>&1 | grep -v warp | tail -1
   done

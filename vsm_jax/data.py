@@ -356,10 +356,11 @@ class Observer:
         rig_true, rig_obs = stack_cameras(self.true_cams), stack_cameras(self.cams)
         qpos0 = jnp.asarray(robot.model.qpos0, jnp.float32)
         adr = jnp.asarray(robot.qpos_adr)
-        base_key = jax.random.key(self.seed)
 
-        def from_depth(depth, index):
-            key = jax.random.fold_in(base_key, index)  # a pure function of (seed, pose index)
+        def from_depth(depth, index, seed):
+            # a pure function of (seed, pose index); the seed is an argument, not a constant,
+            # so one compiled observer serves every sampling seed
+            key = jax.random.fold_in(jax.random.key(seed), index)
             k_noise, k_obs = jax.random.split(key)
             if cfg.depth_noise > 0:
                 depth = add_depth_noise(depth, k_noise, cfg.depth_noise)
@@ -370,24 +371,26 @@ class Observer:
         if backend == "mjx":
             render = make_mjx_depth(robot.model, rig_true, include_static)
 
-            def full(q, index):
-                return from_depth(render(qpos0.at[adr].set(q)), index)
+            def full(q, index, seed):
+                return from_depth(render(qpos0.at[adr].set(q)), index, seed)
 
-            self._fn = jax.jit(_over_poses(full))
+            self._fn = jax.jit(_over_poses_seeded(full))
         else:
             self._gl = GLDepth(robot.model, self.true_cams)
-            self._fn = jax.jit(_over_poses(from_depth), donate_argnums=0)
+            self._fn = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
 
-    def __call__(self, qpos, index):
+    def __call__(self, qpos, index, seed: int | None = None):
         """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids (seed the noise and
-        sampling) -> dict of device arrays with a leading B axis (dispatched asynchronously)."""
+        sampling) -> dict of device arrays with a leading B axis (dispatched asynchronously).
+        seed: the sampling seed (default: the observer's); a new one does not recompile."""
         q = jnp.asarray(qpos, jnp.float32)
         idx = jnp.asarray(index, jnp.int32)
+        s = _seed_array(self.seed if seed is None else seed)
         if self.backend == "mjx":
-            return self._fn(q, idx)
+            return self._fn(q, idx, s)
         full = full_qpos(self.robot, np.asarray(qpos))
         depth = np.stack([self._gl(f) for f in full])
-        return self._fn(jnp.asarray(depth), idx)
+        return self._fn(jnp.asarray(depth), idx, s)
 
     def lower(self, batch: int):
         """The compiled batch function (for benchmarks that time compilation apart)."""
@@ -396,12 +399,26 @@ class Observer:
             return self._fn.lower(
                 jax.ShapeDtypeStruct((batch, J), jnp.float32),
                 jax.ShapeDtypeStruct((batch,), jnp.int32),
+                jax.ShapeDtypeStruct((), jnp.uint32),
             ).compile()
         C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
         return self._fn.lower(
             jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
             jax.ShapeDtypeStruct((batch,), jnp.int32),
+            jax.ShapeDtypeStruct((), jnp.uint32),
         ).compile()
+
+
+def _seed_array(seed) -> jax.Array:
+    s = int(seed)
+    if not 0 <= s < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32); got {seed}")
+    return jnp.asarray(s, jnp.uint32)
+
+
+def _over_poses_seeded(fn):
+    """`_over_poses` over (q or depth, index) with one seed shared by the batch."""
+    return lambda xs, index, seed: _over_poses(lambda x, i: fn(x, i, seed))(xs, index)
 
 
 def _over_poses(fn):
@@ -439,11 +456,13 @@ def get_observer(
     seed=0,
     **cfg_kw,
 ) -> Observer:
-    """A cached Observer (compiles once per robot and settings)."""
+    """A cached Observer (compiles once per robot and settings). Without noise the seed is
+    only the sampling seed, passed at call time, so observers of different seeds are one;
+    with noise it also draws the camera miscalibration, fixed at construction."""
     robot = _robot(robot_or_scene)
     noise_cfg = NoiseConfig() if noise is True else (noise or None)
     cfg = ObserveConfig(points=int(points), off_points=int(off_points), **cfg_kw)
-    key = (id(robot), width, height, backend, cfg, noise_cfg, seed)
+    key = (id(robot), width, height, backend, cfg, noise_cfg, seed if noise_cfg else None)
     hit = _OBSERVERS.get(key)
     if hit is None or hit.robot is not robot:
         hit = _OBSERVERS[key] = Observer(robot, width, height, backend, cfg, noise_cfg, seed)
@@ -480,7 +499,7 @@ def render_observation(
     outs = []
     for s in range(0, len(q), batch):
         qb, ib = _pad(q[s : s + batch], batch), _pad(idx[s : s + batch], batch)
-        o = obs(qb, ib)
+        o = obs(qb, ib, seed)
         n = min(batch, len(q) - s)
         outs.append({k: np.asarray(v)[:n] for k, v in o.items() if return_depth or k != "depth"})
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
@@ -761,7 +780,7 @@ def collect(
             q = pose_qpos(rob, seed, idx)
             for s in range(0, len(idx), batch):
                 n = min(batch, len(idx) - s)
-                res = obs(_pad(q[s : s + n], batch), _pad(idx[s : s + n], batch))  # async dispatch
+                res = obs(_pad(q[s : s + n], batch), _pad(idx[s : s + n], batch), seed)  # async
                 pending.append((k, idx, s, n, res))
                 if len(pending) > 1:  # keep one batch queued on the device while the host works
                     consume(pending.popleft())
