@@ -1,6 +1,6 @@
 # Device call: the self-model retrained with a low-frequency kinematic branch
 # (--kin-omega0 3; same data recipe, network, schedule and time budget as the shipped model of
-# tools/gpu_call2.sh), its held-out metrics, and the end-effector heads on its frozen
+# tools/gpu_call2.sh), its held-out metrics, and
 # the extended-link resilience run at GPU size on it (the end-effector heads train on a CPU).
 # Everything under /tmp/kw3, packed as $OUT/kw3.tgz.
 source tools/device_setup.sh
