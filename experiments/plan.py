@@ -63,6 +63,11 @@ def parse_args(argv=None):
     p.add_argument("--ee-steps", type=int, default=1000, help="full-batch L-BFGS steps per head")
     p.add_argument("--ee-activation", choices=("sin", "tanh"), default="sin")
     p.add_argument("--ee-omega", type=float, default=0.5, help="hidden layer sin(omega * ...)")
+    p.add_argument(
+        "--scratch-from",
+        help="with --train-ee-head: load the from-scratch head from this directory instead of "
+        "training it again (it depends on the robot and the poses, not on the self-model)",
+    )
     p.add_argument("--scratch-activation", choices=("sin", "tanh"), default="sin")
     p.add_argument("--scratch-omega", type=float, default=0.5)
     p.add_argument("--time-limit", type=float, default=1.0, help="avoid: RRT* seconds per plan")
@@ -108,13 +113,27 @@ def ee_head_poses(robot, n: int, n_test: int, seed: int):
     return q[:n], ee[:n], q[n:], ee[n:]
 
 
-def train_ee_heads(robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000):
-    """Both heads on the same poses with the same L-BFGS budget: (head, scratch, report)."""
+def train_ee_heads(robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000, scratch_from=None):
+    """Both heads on the same poses with the same L-BFGS budget: (head, scratch, report).
+    scratch_from: a directory whose from-scratch head was trained on these same poses."""
     q, ee, qt, et = ee_head_poses(robot, n, n_test, seed)
     t0 = time.perf_counter()
     head, info = pl.train_head(features_fn, q, ee, steps=steps, seed=seed, **kw_k)
     t_k = time.perf_counter() - t0
-    scratch, info_s = pl.train_head(pl.raw_features, q, ee, steps=steps, seed=seed, **kw_s)
+    if scratch_from is not None:
+        scratch, info_s = pl.load_head(scratch_from, "ee_head_scratch")
+        # the poses are recorded beside it, in the K head's metadata of the same run
+        poses = pl.load_head(scratch_from)[1].get("ee_train_poses", {})
+        want = {"seed": seed, "n": n}
+        got = {"seed": poses.get("seed"), "n": info_s.get("num_train")}
+        if got != want:
+            raise ValueError(
+                f"{scratch_from}/ee_head_scratch was trained on poses {got}, not {want}: "
+                "pass the same --ee-poses and --seed, or train it here"
+            )
+        info_s = {**info_s, "loaded_from": str(scratch_from)}
+    else:
+        scratch, info_s = pl.train_head(pl.raw_features, q, ee, steps=steps, seed=seed, **kw_s)
     t_s = time.perf_counter() - t0 - t_k
     rep = {
         "ee_train_poses": {"sampler": "vsm_jax.robot.sample_qpos", "seed": seed, "n": n},
@@ -159,6 +178,7 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
             dict(activation=args.ee_activation, omega=args.ee_omega),
             dict(activation=args.scratch_activation, omega=args.scratch_omega),
             args.ee_test_poses,
+            Path(args.scratch_from) if args.scratch_from else None,
         )
         rep = {"ee_source": "head on frozen kinematic features, trained here", **rep}
         pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})
