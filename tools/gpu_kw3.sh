@@ -1,7 +1,7 @@
 # Device call: the self-model retrained with a low-frequency kinematic branch
 # (--kin-omega0 3; same data recipe, network, schedule and time budget as the shipped model of
 # tools/gpu_call2.sh), its held-out metrics, and
-# the extended-link resilience run at GPU size on it (the end-effector heads train on a CPU).
+# with EXT=1 the extended-link resilience run at GPU size on it (the heads train on a CPU).
 # Everything under /tmp/kw3, packed as $OUT/kw3.tgz.
 source tools/device_setup.sh
 F=/tmp/kw3; mkdir -p $F
@@ -17,6 +17,6 @@ timeout 340 python3 -m experiments.train --preset gpu --kin-omega0 ${KW:-3} --da
   --steps ${STEPS:-22000} --max-minutes ${TRAIN_MIN:-4.3} --eval-poses 20 --no-progress 2>&1 | grep -v warp | tee $F/train.log | tail -14
 mkdir -p $F/model; cp /tmp/run_kw3/history.json /tmp/run_kw3/heldout_metrics.json $F/; cp /tmp/run_kw3/model/* $F/model/
 pack
-timeout 130 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
+[ -n "$EXT" ] && timeout 130 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
   --checkpoint $F/model --out $F/extended-link 2>&1 | grep -v warp | tee $F/extended-link.log | tail -10
 pack; ls -la $OUT
