@@ -6,6 +6,8 @@ kinematic features: the same head recipe on several checkpoints, the same poses.
 
 Positions come from MuJoCo's forward kinematics (`ee_dataset`); test poses are disjoint from
 the training poses. Error in cm (mean and median Euclidean distance on the test poses).
+`--scratch-network 30 3` adds the paper's baseline: the same network (kinematic net + head)
+trained from scratch on the same poses.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import functools
 import json
 import os
+import time
 from pathlib import Path
 
 import jax
@@ -27,6 +30,17 @@ def main(argv=None) -> dict:
     p.add_argument("--test", type=int, default=2000)
     p.add_argument("--steps", type=int, default=600, help="L-BFGS steps of the head")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument(
+        "--scratch-network",
+        type=float,
+        nargs="*",
+        default=[],
+        metavar="OMEGA0",
+        help="also the paper's baseline: the kinematic net + head trained from scratch, at "
+        "these kinematic frequencies",
+    )
+    p.add_argument("--scratch-steps", type=int, default=10000, help="its Adam steps")
+    p.add_argument("--scratch-lr", type=float, default=3e-4)
     p.add_argument("--out", default="results/ee_features/compare.json")
     a = p.parse_args(argv)
 
@@ -54,6 +68,29 @@ def main(argv=None) -> dict:
         print(
             f"{ck}: kinematic omega0 {kin_om:g}: test {row['test_mean_cm']:.3f} cm mean "
             f"({row['test_median_cm']:.3f} median), train {row['train_mean_cm']:.3f} cm",
+            flush=True,
+        )
+    for om in a.scratch_network:
+        t = time.perf_counter()
+        f, head, info = pl.ee_head.train_scratch_network(
+            q[: a.train], ee[: a.train], kin_omega0=om, steps=a.scratch_steps, lr=a.scratch_lr
+        )
+        err = pl.head_errors(head, f, q[a.train :], ee[a.train :])
+        row = {
+            "kin_omega0": om,
+            "test_mean_cm": float(err.mean() * 100),
+            "test_median_cm": float(np.median(err) * 100),
+            "train_mean_cm": info["train_error_m"] * 100,
+            "adam_steps": a.scratch_steps,
+            "lr": a.scratch_lr,
+            "batch": info["batch"],
+            "train_s": time.perf_counter() - t,
+        }
+        name = f"scratch network (kinematic net + head from scratch, omega0 {om:g})"
+        out["models"][name] = row
+        print(
+            f"{name}: test {row['test_mean_cm']:.3f} cm mean ({row['test_median_cm']:.3f} "
+            f"median), train {row['train_mean_cm']:.3f} cm, {row['train_s']:.0f} s",
             flush=True,
         )
     path = Path(a.out)

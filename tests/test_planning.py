@@ -244,6 +244,20 @@ def test_ee_head_trains_and_round_trips(robot, tmp_path):
     ).is_file()
 
 
+def test_scratch_network_baseline_learns_the_end_effector(robot):
+    """The paper's Task 2 baseline (kinematic net + head trained jointly from scratch) learns
+    MuJoCo's end effector on held-out poses far better than the training set's mean, and
+    returns its trained kinematic branch as the features the head reads."""
+    q, ee = pl.ee_dataset(robot, 1200, seed=1)
+    f, head, info = pl.ee_head.train_scratch_network(
+        q[:1000], ee[:1000], kin_omega0=3.0, steps=300, batch=256, lr=1e-3
+    )
+    err = pl.head_errors(head, f, q[1000:], ee[1000:]).mean()
+    mean_err = np.linalg.norm(ee[1000:] - ee[:1000].mean(0), axis=-1).mean()
+    assert err < 0.25 * mean_err, (err, mean_err)
+    assert info["adam_steps"] == 300 and f(jnp.asarray(q[0])).shape == (128,)
+
+
 @pytest.mark.parametrize("activation", ["sin", "tanh"])
 def test_ee_head_gradient_matches_finite_differences(robot, activation):
     """The planners descend through the head: its Jacobian in q against central differences

@@ -178,6 +178,87 @@ def train_head(
     }
 
 
+def train_scratch_network(
+    q_train,
+    ee_train,
+    kin_omega0: float = 30.0,
+    steps: int = 5000,
+    batch: int = 1024,
+    lr: float = 1e-4,
+    seed: int = 0,
+    model_cfg=None,
+) -> tuple:
+    """The paper's Task 2 baseline: the same network, the kinematic branch (a fresh SIREN,
+    J -> 128 x 4, SIREN initialisation) and the 128 -> 64 -> 3 sine head, trained from
+    scratch and jointly on the end-effector positions (minibatch Adam, cosine from `lr`, MSE
+    on standardised positions). Returns (features_fn, head, info) with features_fn(q) -> (128,)
+    the trained branch, so `head_errors(head, features_fn, ...)` scores it like the K head."""
+    import dataclasses
+
+    from vsm_jax.model import ModelConfig, init_params, kinematic_features
+
+    q_train = jnp.asarray(q_train, jnp.float32)
+    y = jnp.asarray(ee_train, jnp.float32)
+    if q_train.ndim != 2 or y.shape != (q_train.shape[0], 3):
+        raise ValueError(f"need qpos (N, J) and ee (N, 3); got {q_train.shape}, {y.shape}")
+    cfg = dataclasses.replace(
+        model_cfg or ModelConfig(), num_joints=q_train.shape[1], kin_omega0=kin_omega0
+    )
+    k_net, k_head, k_batch = jax.random.split(jax.random.PRNGKey(seed), 3)
+    params = init_params(k_net, cfg)
+    kin = {k: v for k, v in params["net"].items() if k.startswith("kin_")}
+    head = init_head(k_head, cfg.kin_width, 64, "sin", 1.0)
+    y_mean, y_std = y.mean(0), y.std(0) + 1e-6
+    head.update(y_mean=y_mean, y_std=y_std)  # features stay unstandardised (they train)
+    static = {k: v for k, v in head.items() if k not in WEIGHTS}
+    norm = params["norm"]
+
+    def features(kin_w, q):
+        return kinematic_features({"net": {**params["net"], **kin_w}, "norm": norm}, q)
+
+    def loss(w, qb, yb):
+        f = jax.vmap(lambda q: features(w["kin"], q))(qb)
+        pred = jax.vmap(lambda k: apply_head({**static, **w["head"]}, k))(f)
+        return jnp.mean(jnp.sum(((pred - yb) / y_std) ** 2, -1))
+
+    opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
+    n = q_train.shape[0]
+
+    @jax.jit
+    def run(w, key):
+        def step(carry, k):
+            w, s = carry
+            idx = jax.random.randint(k, (min(batch, n),), 0, n)
+            v, g = jax.value_and_grad(loss)(w, q_train[idx], y[idx])
+            u, s = opt.update(g, s, w)
+            return (optax.apply_updates(w, u), s), v
+
+        (w, _), losses = jax.lax.scan(step, (w, opt.init(w)), jax.random.split(key, steps))
+        return w, losses
+
+    w0 = {"kin": kin, "head": {k: head[k] for k in WEIGHTS}}
+    w, losses = run(w0, k_batch)
+    head = {**static, **w["head"]}
+
+    def features_fn(q):
+        return features(w["kin"], q)
+
+    err = head_errors(head, features_fn, q_train, y)
+    return (
+        features_fn,
+        head,
+        {
+            "train_error_m": float(err.mean()),
+            "adam_steps": steps,
+            "batch": batch,
+            "lr": lr,
+            "kin_omega0": float(kin_omega0),
+            "num_train": int(n),
+            "final_normalised_loss": float(losses[-100:].mean()),
+        },
+    )
+
+
 def head_errors(head: dict, features_fn, q, ee) -> np.ndarray:
     """Per-pose Euclidean error (metres) of the head against true end-effector positions."""
     pred = jax.jit(jax.vmap(head_ee_fn(head, features_fn)))(jnp.asarray(q, jnp.float32))
