@@ -9,7 +9,7 @@ scalar. Only the capsule is fitted (the self-model stays frozen, so nothing else
 forgotten), on the observations' surface points the frozen model cannot explain and on
 their free-space samples.
 
-    PYTHONPATH=. .venv/bin/python results/damage/union/union.py [STEPS]
+    PYTHONPATH=. .venv/bin/python results/damage/union/union.py [STEPS [RIDGE [ORDER]]]
 
 Reads /tmp/dmg/obs.pkl (written by results/damage/recovery-sweep/cache.py: the same
 observation sets experiments.damage uses at --size cpu, 160x120).
@@ -35,11 +35,15 @@ model = vsm_jax.load_pretrained()
 dcfg = D.DetectConfig(points=1024)
 frozen = jax.jit(jax.vmap(vsm_jax.query_sdf, in_axes=(None, 0, None)))
 
-EXPONENTS = np.array(list(itertools.product(range(3), repeat=4)))  # 0: 1, 1: cos, 2: sin
+ORDER = int(sys.argv[3]) if len(sys.argv) > 3 else 4  # most non-constant factors per function
+EXPONENTS = np.array(  # 0: 1, 1: cos, 2: sin
+    [e for e in itertools.product(range(3), repeat=4) if sum(x > 0 for x in e) <= ORDER]
+)
+NB = len(EXPONENTS)
 
 
 def basis(a):
-    """prod_j {1, cos a_j, sin a_j}: (81,) for one pose a (4,) radians."""
+    """prod_j {1, cos a_j, sin a_j}: (NB,) for one pose a (4,) radians (81 at ORDER 4)."""
     f = jnp.stack([jnp.ones_like(a), jnp.cos(a), jnp.sin(a)], -1)  # (4, 3)
     return jnp.prod(f[jnp.arange(4)[None, :], EXPONENTS], axis=1)
 
@@ -78,9 +82,9 @@ FO = jnp.asarray(fo)
 
 # Start: a short capsule at the centroid of the unexplained points, constant in the pose.
 c = (np.asarray(X) * unexpl[..., None]).sum((0, 1)) / unexpl.sum()
-P0 = np.zeros((3, 81), np.float32)
+P0 = np.zeros((3, NB), np.float32)
 P0[:, 0] = c - [0.02, 0, 0]
-Q0 = np.zeros((3, 81), np.float32)
+Q0 = np.zeros((3, NB), np.float32)
 Q0[:, 0] = c + [0.02, 0, 0]
 theta = {"P": jnp.asarray(P0), "Q": jnp.asarray(Q0), "r": jnp.asarray(0.01)}
 
