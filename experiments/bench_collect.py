@@ -30,12 +30,12 @@ def bench_backend(robot, backend, width, height, poses, batch, points, off_point
     q = data.pose_qpos(robot, 0, range(batch))
     idx = np.arange(batch)
     t0 = time.perf_counter()
-    jax.block_until_ready(obs(q, idx))  # first call (jit cache fill)
+    jax.block_until_ready(obs(q, idx, 0))  # first call (jit cache fill)
     first_s = time.perf_counter() - t0
     n_calls = max(1, -(-poses // batch))
     t0 = time.perf_counter()
     for _ in range(n_calls):
-        out = obs(q, idx)
+        out = obs(q, idx, 0)
     jax.block_until_ready(out)
     dt = time.perf_counter() - t0
     return {

@@ -117,24 +117,39 @@ def train_ee_heads(robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000, 
     """Both heads on the same poses with the same L-BFGS budget: (head, scratch, report).
     scratch_from: a directory whose from-scratch head was trained on these same poses."""
     q, ee, qt, et = ee_head_poses(robot, n, n_test, seed)
-    t0 = time.perf_counter()
-    head, info = pl.train_head(features_fn, q, ee, steps=steps, seed=seed, **kw_k)
-    t_k = time.perf_counter() - t0
     if scratch_from is not None:
         scratch, info_s = pl.load_head(scratch_from, "ee_head_scratch")
         # the poses are recorded beside it, in the K head's metadata of the same run
-        poses = pl.load_head(scratch_from)[1].get("ee_train_poses", {})
-        want = {"seed": seed, "n": n}
-        got = {"seed": poses.get("seed"), "n": info_s.get("num_train")}
+        src_meta = pl.load_head(scratch_from)[1]
+        poses = src_meta.get("ee_train_poses", {})
+        want = {
+            "seed": seed,
+            "n": n,
+            "lbfgs_steps": steps,
+            "activation": kw_s["activation"],
+            "omega": float(kw_s["omega"]),
+        }
+        got = {
+            "seed": poses.get("seed"),
+            "n": info_s.get("num_train"),
+            "lbfgs_steps": info_s.get("lbfgs_steps"),
+            "activation": info_s.get("activation"),
+            "omega": info_s.get("omega"),
+        }
         if got != want:
             raise ValueError(
-                f"{scratch_from}/ee_head_scratch was trained on poses {got}, not {want}: "
-                "pass the same --ee-poses and --seed, or train it here"
+                f"{scratch_from}/ee_head_scratch was trained with {got}, not {want}: pass the "
+                "same --ee-poses, --seed, --ee-steps, --scratch-activation and --scratch-omega, "
+                "or train it here"
             )
         info_s = {**info_s, "loaded_from": str(scratch_from)}
-    else:
+        t_s = src_meta.get("scratch_train_s")  # its training time, where it was trained
+    t0 = time.perf_counter()
+    head, info = pl.train_head(features_fn, q, ee, steps=steps, seed=seed, **kw_k)
+    t_k = time.perf_counter() - t0
+    if scratch_from is None:
         scratch, info_s = pl.train_head(pl.raw_features, q, ee, steps=steps, seed=seed, **kw_s)
-    t_s = time.perf_counter() - t0 - t_k
+        t_s = time.perf_counter() - t0 - t_k
     rep = {
         "ee_train_poses": {"sampler": "vsm_jax.robot.sample_qpos", "seed": seed, "n": n},
         "ee_test_poses": {"seed": seed, "n": n_test, "rows": f"{n}..{n + n_test - 1}"},
@@ -155,6 +170,8 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
     if features_fn is None:
         return pl.make_exact_ee_fn(robot), None, {"ee_source": "exact forward kinematics"}
     src = Path(args.ee_head) if args.ee_head else None
+    if args.scratch_from and (src is not None or not (args.checkpoint or args.train_ee_head)):
+        raise ValueError("--scratch-from applies when heads are trained here (--train-ee-head)")
     if src is None and not args.checkpoint and not args.train_ee_head:
         src = SHIPPED_HEAD if (SHIPPED_HEAD / pl.ee_head.HEAD_FILES[0]).is_file() else None
     if src is not None:

@@ -246,8 +246,8 @@ def test_ee_head_trains_and_round_trips(robot, tmp_path):
 
 def test_scratch_network_baseline_learns_the_end_effector(robot):
     """The paper's Task 2 baseline (kinematic net + head trained jointly from scratch) learns
-    MuJoCo's end effector on held-out poses far better than the training set's mean, and
-    returns its trained kinematic branch as the features the head reads."""
+    MuJoCo's end effector on held-out poses far better than the training set's mean; its
+    kinematic branch trains with the head (it moves from its initialisation)."""
     q, ee = pl.ee_dataset(robot, 1200, seed=1)
     f, head, info = pl.ee_head.train_scratch_network(
         q[:1000], ee[:1000], kin_omega0=3.0, steps=300, batch=256, lr=1e-3
@@ -256,6 +256,7 @@ def test_scratch_network_baseline_learns_the_end_effector(robot):
     mean_err = np.linalg.norm(ee[1000:] - ee[:1000].mean(0), axis=-1).mean()
     assert err < 0.25 * mean_err, (err, mean_err)
     assert info["adam_steps"] == 300 and f(jnp.asarray(q[0])).shape == (128,)
+    assert info["kin_rel_change"] > 0.08  # the branch trained (one Adam step moves it ~0.02)
 
 
 @pytest.mark.parametrize("activation", ["sin", "tanh"])
@@ -347,3 +348,23 @@ def test_shipped_ee_heads_against_mujoco(robot):
     q, ee = pl.ee_dataset(robot, 300, seed=12345)
     assert pl.head_errors(head, feats, q, ee).mean() < 0.025
     assert pl.head_errors(scratch, pl.raw_features, q, ee).mean() < 0.001
+
+
+def test_scratch_head_reuse_checks_its_training_before_any_work(robot, tmp_path):
+    """--scratch-from: a from-scratch head trained on the same poses and budget is reused
+    as it is; one trained otherwise is refused (before the K head trains) with the reason."""
+    from experiments.plan import train_ee_heads
+
+    fk = pl.make_chain_fk(robot)
+    feats = jax.jit(lambda q: fk(q)[0].ravel())
+    kw = dict(activation="sin", omega=0.5)
+    head, scratch, rep = train_ee_heads(robot, feats, 300, 20, 7, kw, kw, n_test=50)
+    pl.save_head(tmp_path, head, {"features": "kinematic", **rep})
+    pl.save_head(tmp_path, scratch, {"features": "raw", **rep["scratch"]}, "ee_head_scratch")
+    _, again, rep2 = train_ee_heads(
+        robot, feats, 300, 20, 7, kw, kw, n_test=50, scratch_from=tmp_path
+    )
+    assert all(np.array_equal(again[k], scratch[k]) for k in pl.ee_head.WEIGHTS)
+    assert rep2["scratch"]["loaded_from"] == str(tmp_path)
+    with pytest.raises(ValueError, match="lbfgs_steps"):
+        train_ee_heads(robot, None, 300, 21, 7, kw, kw, n_test=50, scratch_from=tmp_path)

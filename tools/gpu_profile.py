@@ -78,14 +78,14 @@ def main():
             obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)
             q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
             idx = np.arange(B)
-            t = time.perf_counter(); out = jax.block_until_ready(obs(q, idx)); first = time.perf_counter() - t
+            t = time.perf_counter(); out = jax.block_until_ready(obs(q, idx, 0)); first = time.perf_counter() - t
             t = time.perf_counter()
             for _ in range(3):
-                out = jax.block_until_ready(obs(q, idx))
+                out = jax.block_until_ready(obs(q, idx, 0))
             per = (time.perf_counter() - t) / 3
             finite = bool(np.all(np.isfinite(np.asarray(out["points"]))))
             print(f"collect {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}")
-            top_kernels(lambda: obs(q, idx)["points"], f"collect_{W}x{H}_b{B}", n=10)
+            top_kernels(lambda: obs(q, idx, 0)["points"], f"collect_{W}x{H}_b{B}", n=10)
 
 
 if __name__ == "__main__":

@@ -379,13 +379,14 @@ class Observer:
             self._gl = GLDepth(robot.model, self.true_cams)
             self._fn = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
 
-    def __call__(self, qpos, index, seed: int | None = None):
-        """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids (seed the noise and
-        sampling) -> dict of device arrays with a leading B axis (dispatched asynchronously).
-        seed: the sampling seed (default: the observer's); a new one does not recompile."""
+    def __call__(self, qpos, index, seed: int):
+        """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids and seed (the noise and
+        sampling: a new seed does not recompile) -> dict of device arrays with a leading B
+        axis (dispatched asynchronously). The seed is required: `get_observer` shares one
+        observer between seeds, so the one it was built with means nothing here."""
         q = jnp.asarray(qpos, jnp.float32)
         idx = jnp.asarray(index, jnp.int32)
-        s = _seed_array(self.seed if seed is None else seed)
+        s = _seed_array(seed)
         if self.backend == "mjx":
             return self._fn(q, idx, s)
         full = full_qpos(self.robot, np.asarray(qpos))

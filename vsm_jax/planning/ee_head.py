@@ -244,10 +244,13 @@ def train_scratch_network(
         return features(w["kin"], q)
 
     err = head_errors(head, features_fn, q_train, y)
+    # how far the kinematic branch moved from its initialisation (relative L2)
+    moved = _sq_norm(jax.tree_util.tree_map(lambda a, b: a - b, w["kin"], kin))
     return (
         features_fn,
         head,
         {
+            "kin_rel_change": float(np.sqrt(moved / _sq_norm(kin))),
             "train_error_m": float(err.mean()),
             "adam_steps": steps,
             "batch": batch,
@@ -257,6 +260,10 @@ def train_scratch_network(
             "final_normalised_loss": float(losses[-100:].mean()),
         },
     )
+
+
+def _sq_norm(tree) -> float:
+    return float(sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(tree)))
 
 
 def head_errors(head: dict, features_fn, q, ee) -> np.ndarray:
