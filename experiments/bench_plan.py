@@ -134,8 +134,9 @@ def _ee_head(args, robot, feats) -> tuple[dict, str]:
     pretrained model, else trained here (20,000 seeded poses, 800 L-BFGS steps)."""
     from pathlib import Path
 
-    shipped = Path(__file__).resolve().parents[1] / "assets" / "pretrained" / "widowx200"
-    src = args.ee_head or (None if args.checkpoint else shipped)
+    from experiments.plan import SHIPPED_HEAD
+
+    src = args.ee_head or (None if args.checkpoint else SHIPPED_HEAD)
     if src is not None and (Path(src) / pl.ee_head.HEAD_FILES[0]).is_file():
         print(f"end-effector head loaded from {src}")
         return pl.load_head(src)[0], f"loaded from {src}"

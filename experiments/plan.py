@@ -113,10 +113,13 @@ def ee_head_poses(robot, n: int, n_test: int, seed: int):
     return q[:n], ee[:n], q[n:], ee[n:]
 
 
-def train_ee_heads(robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000, scratch_from=None):
+def train_ee_heads(
+    robot, features_fn, n, steps, seed, kw_k, kw_s, n_test=2000, scratch_from=None, poses=None
+):
     """Both heads on the same poses with the same L-BFGS budget: (head, scratch, report).
-    scratch_from: a directory whose from-scratch head was trained on these same poses."""
-    q, ee, qt, et = ee_head_poses(robot, n, n_test, seed)
+    scratch_from: a directory whose from-scratch head was trained on these same poses;
+    poses: `ee_head_poses(robot, n, n_test, seed)` when the caller has them already."""
+    q, ee, _, _ = poses if poses is not None else ee_head_poses(robot, n, n_test, seed)
     if scratch_from is not None:
         scratch, info_s = pl.load_head(scratch_from, "ee_head_scratch")
         # the poses are recorded beside it, in the K head's metadata of the same run
@@ -184,8 +187,10 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
         rep = {**meta, "ee_source": f"loaded from {src}"}
         tp = meta.get("ee_train_poses", {})
         n, seed = int(tp.get("n", args.ee_poses)), int(tp.get("seed", args.seed + 7))
+        poses = ee_head_poses(robot, n, args.ee_test_poses, seed)
     else:
         n, seed = args.ee_poses, args.seed + 7
+        poses = ee_head_poses(robot, n, args.ee_test_poses, seed)
         head, scratch, rep = train_ee_heads(
             robot,
             features_fn,
@@ -196,13 +201,14 @@ def ee_heads(args, robot, features_fn, out: Path) -> tuple:
             dict(activation=args.scratch_activation, omega=args.scratch_omega),
             args.ee_test_poses,
             Path(args.scratch_from) if args.scratch_from else None,
+            poses,
         )
         rep = {"ee_source": "head on frozen kinematic features, trained here", **rep}
         pl.save_head(out / "ee_head", head, {"features": "kinematic", **rep})
         pl.save_head(
             out / "ee_head", scratch, {"features": "raw", **rep["scratch"]}, "ee_head_scratch"
         )
-    q, _, qt, et = ee_head_poses(robot, n, args.ee_test_poses, seed)
+    q, _, qt, et = poses
     err = pl.head_errors(head, features_fn, qt, et)
     rep.update(
         test_error_cm=float(err.mean() * 100),

@@ -368,3 +368,12 @@ def test_scratch_head_reuse_checks_its_training_before_any_work(robot, tmp_path)
     assert rep2["scratch"]["loaded_from"] == str(tmp_path)
     with pytest.raises(ValueError, match="lbfgs_steps"):
         train_ee_heads(robot, None, 300, 21, 7, kw, kw, n_test=50, scratch_from=tmp_path)
+
+
+def test_corrupt_head_files_are_clear_errors(tmp_path):
+    (tmp_path / "ee_head.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ValueError, match="corrupt end-effector head"):
+        pl.load_head(tmp_path)
+    np.savez(tmp_path / "ee_head.npz", w1=np.zeros((4, 8)))
+    with pytest.raises(ValueError, match="missing"):
+        pl.load_head(tmp_path)

@@ -46,3 +46,8 @@ def test_exact_sdf_matches_mujoco_distance(robot):
         assert len(near) >= 5
         mj = np.array([mujoco_sphere_distance(robot, q, x[i], r) for i in near])
         np.testing.assert_allclose(d[near] - r, mj, atol=5e-5)
+
+
+def test_unknown_poser_backend_is_a_clear_error(robot):
+    with pytest.raises(ValueError, match="backend"):
+        make_geom_poser(robot, "warp")

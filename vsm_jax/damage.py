@@ -919,10 +919,6 @@ def _update_mask(net: dict, trainable, frozen_joints) -> dict:
     return {name: layer_mask(name, leaves) for name, leaves in net.items()}
 
 
-def _global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def _lr_schedule(cfg: RecoverConfig):
     import optax
 
@@ -973,14 +969,9 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
         near = d["points"][srcp, src] + 0.02 * jax.random.normal(k4, (DP, DX - n_uni, 3))
         x = jnp.concatenate([uni, near], axis=1)
 
-        def field(p, a1, x1):
-            k = kinematic_features(p, a1)
-            return jax.vmap(sdf_from_features, in_axes=(None, 0, None))(p, x1, k)
-
-        fs = jax.vmap(field, in_axes=(None, 0, 0))({"net": net, "norm": norm}, a, x)
-        ft = jax.lax.stop_gradient(
-            jax.vmap(field, in_axes=(None, 0, 0))({"net": teacher, "norm": norm}, a, x)
-        )
+        field = jax.vmap(_pose_field, in_axes=(None, 0, 0))
+        fs = field({"net": net, "norm": norm}, a, x)
+        ft = jax.lax.stop_gradient(field({"net": teacher, "norm": norm}, a, x))
         return jnp.mean(jnp.minimum(jnp.abs(fs - ft), cfg.distill_clip)) * norm["scale"]
 
     w = loss_cfg.weights()
@@ -1028,7 +1019,7 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
             key, k = jax.random.split(key)
             (loss, terms), g = jax.value_and_grad(loss_fn, has_aux=True)(net, teacher, norm, k, d)
             g = jax.tree_util.tree_map(jnp.multiply, g, mask)
-            terms = {**terms, "grad_norm": _global_norm(g)}
+            terms = {**terms, "grad_norm": optax.tree.norm(g)}
             upd, opt_state = optimizer.update(g, opt_state, net)
             return (optax.apply_updates(net, upd), opt_state, key), {"loss": loss, **terms}
 
@@ -1205,28 +1196,17 @@ def recover(
     }
 
 
+def _pose_field(p, a, x):
+    """The self-model's SDF at points x (P, 3) for one pose a: the kinematic branch once."""
+    k = kinematic_features(p, a)
+    return jax.vmap(sdf_from_features, in_axes=(None, 0, None))(p, x, k)
+
+
 def _fields_at(params, angles, *clouds):
     """The model's SDF (numpy) at each pose's points, for several (n, P, 3) point sets."""
-    fn = _jitted(
-        ("fields", "params"),
-        lambda: jax.jit(
-            jax.vmap(
-                lambda p, a, x: jax.vmap(sdf_from_features, in_axes=(None, 0, None))(
-                    p, x, kinematic_features(p, a)
-                ),
-                in_axes=(None, 0, 0),
-            )
-        ),
-    )
-    return [
-        np.concatenate(
-            [
-                np.asarray(fn(params, jnp.asarray(angles[i : i + 8]), jnp.asarray(c[i : i + 8])))
-                for i in range(0, len(angles), 8)
-            ]
-        )
-        for c in clouds
-    ]
+    fn = _jitted(("fields", "params"), lambda: jax.jit(jax.vmap(_pose_field, in_axes=(None, 0, 0))))
+    f = functools.partial(fn, params)
+    return [_batched(f, [np.asarray(angles, np.float32), np.asarray(c)], 8) for c in clouds]
 
 
 def clamp_joint(params: dict, joint_index: int, angle_rad: float) -> Callable:

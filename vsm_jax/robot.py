@@ -381,6 +381,8 @@ def make_geom_poser(robot: Robot, backend: str = "auto"):
     "chain": the hinge chain above (a few 3x3 products per body: fast, and quick to compile
     under grad/scan, which the planners need); "mjx": MJX's kinematics (any joint tree);
     "auto": the chain where the robot allows it."""
+    if backend not in ("auto", "chain", "mjx"):
+        raise ValueError(f"backend must be 'auto', 'chain' or 'mjx'; got {backend!r}")
     if backend in ("auto", "chain"):
         try:
             fk = make_chain_fk(robot)

@@ -17,6 +17,7 @@ small npz of weights plus a json of their config.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import jax
@@ -245,25 +246,21 @@ def train_scratch_network(
 
     err = head_errors(head, features_fn, q_train, y)
     # how far the kinematic branch moved from its initialisation (relative L2)
-    moved = _sq_norm(jax.tree_util.tree_map(lambda a, b: a - b, w["kin"], kin))
+    moved = optax.tree.norm(jax.tree_util.tree_map(jnp.subtract, w["kin"], kin))
     return (
         features_fn,
         head,
         {
-            "kin_rel_change": float(np.sqrt(moved / _sq_norm(kin))),
+            "kin_rel_change": float(moved / optax.tree.norm(kin)),
             "train_error_m": float(err.mean()),
             "adam_steps": steps,
-            "batch": batch,
+            "batch": min(batch, n),
             "lr": lr,
             "kin_omega0": float(kin_omega0),
             "num_train": int(n),
             "final_normalised_loss": float(losses[-100:].mean()),
         },
     )
-
-
-def _sq_norm(tree) -> float:
-    return float(sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(tree)))
 
 
 def head_errors(head: dict, features_fn, q, ee) -> np.ndarray:
@@ -296,9 +293,15 @@ def load_head(directory, name: str = "ee_head") -> tuple[dict, dict]:
     npz, cfg = d / f"{name}.npz", d / f"{name}.json"
     if not npz.is_file():
         raise FileNotFoundError(f"no end-effector head in {d} (expected {npz.name})")
-    with np.load(npz) as z:
-        head = {k: jnp.asarray(z[k]) for k in z.files}
-    meta = json.loads(cfg.read_text()) if cfg.is_file() else {}
+    try:
+        with np.load(npz) as z:
+            head = {k: jnp.asarray(z[k]) for k in z.files}
+        meta = json.loads(cfg.read_text()) if cfg.is_file() else {}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # a truncated npz or json
+        raise ValueError(f"corrupt end-effector head in {d}: {e}") from e
+    missing = [k for k in WEIGHTS if k not in head]
+    if missing:
+        raise ValueError(f"{npz}: not an end-effector head (missing {missing})")
     head["activation"] = meta.get("activation", "tanh")
     if head["activation"] not in ACTIVATIONS:
         raise ValueError(f"{cfg}: unknown activation {head['activation']!r}")
