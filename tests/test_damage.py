@@ -207,3 +207,17 @@ def test_recovery_freezes_selects_on_validation_and_never_reads_the_heldout(robo
             dataclasses.replace(cfg, val_poses=6),
             dcfg,
         )
+
+
+def test_start_fields_match_query_sdf():
+    """The starting model's field at the new observations (the change-focused targets), in
+    padded chunks of poses, is query_sdf pose by pose (11 poses: a partial last chunk)."""
+    from vsm_jax.model import query_sdf
+
+    p = _tiny_params()
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-1, 1, (11, 4)).astype(np.float32)
+    x = (rng.uniform(-0.3, 0.3, (11, 50, 3)) + [0, 0, 0.3]).astype(np.float32)
+    (f,) = D._fields_at(p, a, x)
+    ref = np.stack([jax.vmap(query_sdf, in_axes=(None, 0, None))(p, x[i], a[i]) for i in range(11)])
+    np.testing.assert_allclose(f, ref, atol=1e-6)
