@@ -140,6 +140,12 @@ def main(argv=None) -> dict:
     )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-recover", action="store_true", help="detect and identify only")
+    ap.add_argument(
+        "--recover-anyway",
+        action="store_true",
+        help="fine-tune even when nothing is identified (as for a topology change: no joint "
+        "frozen), e.g. when the body is known to have changed",
+    )
     # (kept so that recorded commands still run: observers now compile once per scene, the
     # sampling seed being an argument of the compiled pipeline)
     ap.add_argument("--single-observer", action="store_true", help=argparse.SUPPRESS)
@@ -242,7 +248,8 @@ def main(argv=None) -> dict:
     # 3. Recover: fine-tune on new observations of the changed body (self-model params only).
     rec = None
     held = observe(scen, R.sample_qpos(robot, args.heldout_poses, int(seeds[2])), 3)
-    if isinstance(model, dict) and diag["identified"] != "none" and not args.no_recover:
+    wanted = diag["identified"] != "none" or args.recover_anyway
+    if isinstance(model, dict) and wanted and not args.no_recover:
         intact_err = D.summary_error(D.observation_errors(model, intact, dcfg))
         before_err = D.summary_error(D.observation_errors(model, held, dcfg))
         new = observe(scen, R.sample_qpos(robot, args.recover_poses, int(seeds[3])), 4)
