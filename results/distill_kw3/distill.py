@@ -10,7 +10,7 @@ Phase 1 (per pose, no points): the student's kinematic net regresses the teacher
 code b(a) = W0_k K_t(a), the only way the pose enters the head. Saved as OUT/phase1.
 Phase 2 (points): the student's field regresses the teacher's f at points near the teacher's
 surface (one Newton step from uniform points, plus Gaussian offsets) and uniform in the box.
-Measured: phase 2 does not help (all weights at 3e-5: 1.65 -> ~3.5 mm within 500 steps;
+Measured: phase 2 does not help (all weights at 3e-5: 1.65 -> ~3.5 mm within 200 steps;
 kinematic net only at 1e-5: 1.55 -> 1.65 mm on a fixed 32-pose set), so OUT/phase1 is the result.
 
     PYTHONPATH=. .venv/bin/python results/distill_kw3/distill.py OUT P1_STEPS P2_MINUTES P2_LR {kin,all} [PHASE1_DIR]
@@ -100,13 +100,13 @@ else:
     export_model(student, f"{out}/phase1", {"distilled_from": "assets/pretrained/widowx200", "kin_omega0": KW, "phase1_steps": P1})
 p1_s = time.perf_counter() - t0
 
-# ---- phase 2: the field itself, all weights ----
+# ---- phase 2: the field itself (the kinematic net, or all weights) ----
 scale = float(teacher["norm"]["scale"])
 box_lo = teacher["norm"]["center"] - 1.0 / scale
 box_hi = teacher["norm"]["center"] + 1.0 / scale
 POSES, PTS = 8, 1024
 # measured: fine-tuning all weights at 3e-5 on 8-pose batches raised the error from 1.65 to
-# ~3.5 mm within 500 steps (it unlearns the teacher's head); the default trains the kin net only
+# ~3.5 mm within 200 steps (it unlearns the teacher's head); the default trains the kin net only
 P2_STEPS = max(1, int(P2_MIN * 60 / 0.25))
 opt2 = optax.adam(optax.cosine_decay_schedule(P2_LR, P2_STEPS))
 train_keys = [k for k in student["net"] if P2_WHAT == "all" or k.startswith("kin_")]
@@ -114,7 +114,7 @@ s2 = opt2.init({k: student["net"][k] for k in train_keys})
 
 
 def teacher_points(key, a):
-    k1, k2, k3 = jax.random.split(key, 3)
+    k1, k2 = jax.random.split(key)
     u = box_lo + jax.random.uniform(k1, (PTS, 3)) * (box_hi - box_lo)
     kt = kinematic_features(teacher, a)
     f = lambda x: sdf_from_features(teacher, x, kt)  # noqa: E731
@@ -126,22 +126,24 @@ def teacher_points(key, a):
     return x, jax.vmap(f)(x)
 
 
+def field_error(tr, a, xs, ts):
+    """Mean |f_student - f_teacher| (metres) over poses a and their points xs, targets ts."""
+    p = {"net": {**student["net"], **tr}, "norm": student["norm"]}
+
+    def per_pose(q, x, t):
+        k = kinematic_features(p, q)
+        return jnp.mean(jnp.abs(jax.vmap(lambda y: sdf_from_features(p, y, k))(x) - t))
+
+    return jnp.mean(jax.vmap(per_pose)(a, xs, ts))
+
+
 @jax.jit
 def step2(tr, s, key):
     ka, kp = jax.random.split(key)
     a = sample_a(ka, POSES)
     xs, ts = jax.vmap(teacher_points)(jax.random.split(kp, POSES), a)
 
-    def loss(tr):
-        p = {"net": {**student["net"], **tr}, "norm": student["norm"]}
-
-        def per_pose(q, x, t):
-            k = kinematic_features(p, q)
-            return jnp.mean(jnp.abs(jax.vmap(lambda y: sdf_from_features(p, y, k))(x) - t))
-
-        return jnp.mean(jax.vmap(per_pose)(a, xs, ts))
-
-    v, g = jax.value_and_grad(loss)(tr)
+    v, g = jax.value_and_grad(field_error)(tr, a, xs, ts)
     u, s = opt2.update(g, s, tr)
     return optax.apply_updates(tr, u), s, v
 
@@ -152,15 +154,7 @@ ea = sample_a(ek, 32)
 exs, ets = jax.vmap(teacher_points)(jax.random.split(ek, 32), ea)
 
 
-@jax.jit
-def eval2(tr):
-    p = {"net": {**student["net"], **tr}, "norm": student["norm"]}
-
-    def per_pose(q, x, t):
-        k = kinematic_features(p, q)
-        return jnp.mean(jnp.abs(jax.vmap(lambda y: sdf_from_features(p, y, k))(x) - t))
-
-    return jnp.mean(jax.vmap(per_pose)(ea, exs, ets))
+eval2 = jax.jit(lambda tr: field_error(tr, ea, exs, ets))
 
 
 t1 = time.perf_counter()
