@@ -958,7 +958,7 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
 
     def distill(net, teacher, norm, key, d):
         """Truncated-L1 distance of the student's field from the teacher's at random poses."""
-        k1, k2, k3, k4 = jax.random.split(key, 4)
+        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
         a = d["lower"] + jax.random.uniform(k1, (DP, d["lower"].shape[0])) * (
             d["upper"] - d["lower"]
         )
@@ -966,7 +966,7 @@ def _make_recover_step(cfg: RecoverConfig, loss_cfg, optimizer, mask, has_teache
         uni = jax.random.uniform(k2, (DP, n_uni, 3), minval=d["lo"], maxval=d["hi"])
         src = jax.random.randint(k3, (DP, DX - n_uni), 0, d["points"].shape[1])
         srcp = jax.random.randint(k4, (DP, 1), 0, d["points"].shape[0])
-        near = d["points"][srcp, src] + 0.02 * jax.random.normal(k4, (DP, DX - n_uni, 3))
+        near = d["points"][srcp, src] + 0.02 * jax.random.normal(k5, (DP, DX - n_uni, 3))
         x = jnp.concatenate([uni, near], axis=1)
 
         field = jax.vmap(_pose_field, in_axes=(None, 0, 0))
