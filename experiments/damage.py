@@ -175,13 +175,13 @@ def main(argv=None) -> dict:
 
     # 1. Calibrate on intact held-out poses, then detect on a fresh commanded set.
     intact = observe(D.Intact(), R.sample_qpos(robot, args.calib_poses, int(seeds[0])), 1)
-    calib = D.calibrate(model, intact, dcfg)
+    calib = D.calibrate(model, intact, dcfg, set_poses=args.detect_poses)
     cmd = R.sample_qpos(robot, args.detect_poses, int(seeds[1]))
     cur = observe(scen, cmd, 2)
     orig = observe(D.Intact(), cmd, 2)
     det = D.detect(model, cur, calib, orig, dcfg)
     print(
-        f"detect: score {det['score_m'] * 1e3:.2f} mm vs threshold {calib.threshold * 1e3:.2f} mm "
+        f"detect: score {det['score_m'] * 1e3:.2f} mm vs threshold {det['threshold_m'] * 1e3:.2f} mm "
         f"-> {'DAMAGE' if det['detected'] else 'ok'}"
     )
 

@@ -289,7 +289,7 @@ class DetectConfig:
     points: int = 2048  # cloud points per pose the error is measured on
     tail: float = 0.1  # the "tail" error: mean |SDF| of the worst 10% of points
     stat: str = "tail"  # which per-pose error the flag uses: "tail" (local damage shows) or "mean"
-    margin: float = 1.5  # threshold = margin x the worst intact held-out pose
+    margin: float = 1.5  # threshold = margin x the worst intact set's mean (see `calibrate`)
     chunk: int = 8  # poses per jitted call
 
 
@@ -403,32 +403,48 @@ def summary_error(e: dict) -> float:
 
 @dataclasses.dataclass
 class Calibration:
-    threshold: float  # metres, on the per-set error `stat`
+    threshold: float  # metres, on the mean error `stat` of a set of `set_poses` poses
     stat: str
     margin: float
     intact_errors: dict  # per-pose {"mean", "tail"} on the intact held-out poses
+    set_poses: int = 8
+
+    def threshold_for(self, n: int) -> float:
+        """The threshold for a set of n poses: margin x the mean of the n worst intact poses,
+        i.e. of the worst set of that size among the calibration poses. Like with like: the
+        flag compares a set's mean, and one bad intact pose alone should not set the bar for
+        a mean over eight (the max of single poses grows with every pose calibrated on)."""
+        v = np.sort(np.asarray(self.intact_errors[self.stat]))[::-1]
+        return float(self.margin * np.mean(v[: max(1, min(int(n), len(v)))]))
 
     def to_dict(self) -> dict:
         e = self.intact_errors
         return {
             "threshold_m": self.threshold,
+            "set_poses": self.set_poses,
             "stat": self.stat,
             "margin": self.margin,
             "intact_mean_m": float(np.mean(e["mean"])),
             "intact_tail_m": float(np.mean(e["tail"])),
             "intact_max_m": float(np.max(e[self.stat])),
+            "intact_per_pose_m": np.asarray(e[self.stat]).tolist(),
             "poses": int(len(e["mean"])),
         }
 
 
-def calibrate(model, intact: Observation, cfg: DetectConfig = DetectConfig()) -> Calibration:
-    """Threshold from intact held-out poses: margin x the worst pose's error. The flag compares
-    a set's mean error against it, so an intact set can exceed it only if its mean beats the
-    worst single intact pose by the margin."""
+def calibrate(
+    model, intact: Observation, cfg: DetectConfig = DetectConfig(), set_poses: int = 8
+) -> Calibration:
+    """Threshold from intact held-out poses for sets of `set_poses` poses (the detection set's
+    size; `Calibration.threshold_for` gives it for any size): margin x the mean error of the
+    worst `set_poses` intact poses. An intact set is flagged only if its mean beats the worst
+    intact set of its size by the margin."""
     if cfg.stat not in ("mean", "tail"):
         raise ValueError(f"stat must be 'mean' or 'tail'; got {cfg.stat!r}")
     e = pose_errors(model, intact.points, intact.commands, cfg)
-    return Calibration(float(cfg.margin * np.max(e[cfg.stat])), cfg.stat, cfg.margin, e)
+    c = Calibration(0.0, cfg.stat, cfg.margin, e, int(set_poses))
+    c.threshold = c.threshold_for(set_poses)
+    return c
 
 
 def detect(
@@ -443,10 +459,11 @@ def detect(
     observations for the same commands, when the robot has them) is reported beside it."""
     e = pose_errors(model, current.points, current.commands, cfg)
     score = float(np.mean(e[calib.stat]))
+    threshold = calib.threshold_for(len(current))
     out = {
-        "detected": bool(score > calib.threshold),
+        "detected": bool(score > threshold),
         "score_m": score,
-        "threshold_m": calib.threshold,
+        "threshold_m": threshold,
         "stat": calib.stat,
         "current_mean_m": e["mean"].tolist(),
         "current_tail_m": e["tail"].tolist(),
@@ -799,7 +816,7 @@ def fit_stuck_joint(
         "commanded_cost_m": base,
         "score_m": score,
         "stat": stat,
-        "explained": None if calib is None else bool(score <= calib.threshold),
+        "explained": None if calib is None else bool(score <= calib.threshold_for(n)),
         "per_joint": per,
     }
 
