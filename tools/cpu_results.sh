@@ -1,6 +1,6 @@
 # Re-runs every CPU result the README quotes for the shipped model (after a new one ships):
 # damage (intact, three broken motors, extended link), planning (Tasks 1-3) and evaluation.
-# One job at a time (a 2-core machine): logs under runs/cpu_results/. ~40 min.
+# One job at a time (a 2-core machine): logs under runs/cpu_results/. ~50 min.
 set -u
 PY=${PY:-.venv/bin/python}
 L=runs/cpu_results; mkdir -p $L
@@ -18,6 +18,7 @@ job any      -m experiments.plan --task touch-any --inits 256 --iters 300 --out 
 job anypaper -m experiments.plan --task touch-any --objective paper --sphere-points 8 --num-targets 20 --inits 128 --iters 300 --out $P/touch-any-paper
 job avoid8   -m experiments.plan --task avoid --inits 128 --iters 300 --goals 8 --time-limit 3 --out $P/avoid
 job avoid1   -m experiments.plan --task avoid --inits 128 --iters 300 --out $P/avoid-g1
+job avoid8t10 -m experiments.plan --task avoid --inits 128 --iters 300 --goals 8 --time-limit 10 --out $P/avoid-t10
 job eval     -m experiments.evaluate --checkpoint assets/pretrained/widowx200 --grid 256 --poses 20 --out runs/eval_pretrained
 job evalmc   -m experiments.evaluate --checkpoint assets/pretrained/widowx200 --grid 256 --poses 20 --min-component 0.01 --no-figures --out runs/eval_pretrained_mc001
 cp runs/eval_pretrained/results.json results/eval/results_paper_rule.json
