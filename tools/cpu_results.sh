@@ -13,6 +13,7 @@ job intact   -m experiments.damage --size cpu --scenario intact --out $D/intact
 job wrist90  -m experiments.damage --size cpu --scenario broken-motor --joint wrist_angle --angle 90 --out $D/broken-wrist_angle-90
 job elbow30  -m experiments.damage --size cpu --scenario broken-motor --joint elbow --angle 30 --no-recover --out $D/broken-elbow-30
 job shoul45  -m experiments.damage --size cpu --scenario broken-motor --joint shoulder --angle -45 --no-recover --out $D/broken-shoulder--45
+job waist60  -m experiments.damage --size cpu --scenario broken-motor --joint waist --angle 60 --no-recover --out $D/broken-waist-60
 P=results/planning
 job any      -m experiments.plan --task touch-any --inits 256 --iters 300 --out $P/touch-any
 job anypaper -m experiments.plan --task touch-any --objective paper --sphere-points 8 --num-targets 20 --inits 128 --iters 300 --out $P/touch-any-paper
