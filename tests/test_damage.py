@@ -225,7 +225,7 @@ def test_start_fields_match_query_sdf():
 
 def test_threshold_compares_a_set_with_the_worst_intact_set_of_its_size():
     e = {"mean": np.zeros(4), "tail": np.array([1.0, 4.0, 2.0, 3.0])}
-    c = D.Calibration(0.0, "tail", 1.5, e, 2)
+    c = D.Calibration("tail", 1.5, e, 2)
     assert c.threshold_for(1) == 1.5 * 4.0  # one pose: the worst intact pose
     assert c.threshold_for(2) == 1.5 * 3.5  # two: the mean of the two worst
     assert c.threshold_for(10) == 1.5 * 2.5  # more than calibrated: the mean of all

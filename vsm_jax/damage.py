@@ -403,11 +403,15 @@ def summary_error(e: dict) -> float:
 
 @dataclasses.dataclass
 class Calibration:
-    threshold: float  # metres, on the mean error `stat` of a set of `set_poses` poses
     stat: str
     margin: float
     intact_errors: dict  # per-pose {"mean", "tail"} on the intact held-out poses
-    set_poses: int = 8
+    set_poses: int = 8  # the detection set's size, for which `threshold` is given
+
+    @property
+    def threshold(self) -> float:
+        """Metres, on the mean error `stat` of a set of `set_poses` poses."""
+        return self.threshold_for(self.set_poses)
 
     def threshold_for(self, n: int) -> float:
         """The threshold for a set of n poses: margin x the mean of the n worst intact poses,
@@ -442,9 +446,7 @@ def calibrate(
     if cfg.stat not in ("mean", "tail"):
         raise ValueError(f"stat must be 'mean' or 'tail'; got {cfg.stat!r}")
     e = pose_errors(model, intact.points, intact.commands, cfg)
-    c = Calibration(0.0, cfg.stat, cfg.margin, e, int(set_poses))
-    c.threshold = c.threshold_for(set_poses)
-    return c
+    return Calibration(cfg.stat, cfg.margin, e, int(set_poses))
 
 
 def detect(
