@@ -105,6 +105,25 @@ def load_model(args):
     )
 
 
+def frame_head(args, model, robot, out: Path) -> tuple[dict, str]:
+    """The frame head of the model's links (vsm_jax.attach): the one shipped beside the
+    model, else trained here on its kinematic features and saved to OUT/frame_head."""
+    import functools
+
+    from vsm_jax import attach as A
+    from vsm_jax.checkpoint import PRETRAINED
+    from vsm_jax.model import kinematic_features
+    from vsm_jax.planning import ee_head as E
+
+    src = Path(args.checkpoint) if args.checkpoint else PRETRAINED / "widowx200"
+    if (src / "frame_head.npz").is_file():
+        return E.load_head(src, "frame_head")[0], str(src / "frame_head.npz")
+    print(f"no frame head beside {src}: training one on its kinematic features")
+    head, rep = A.train_frame_head(functools.partial(kinematic_features, model), robot)
+    E.save_head(out / "frame_head", head, {"features": "kinematic", **rep}, "frame_head")
+    return head, f"trained here ({out / 'frame_head'})"
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -151,6 +170,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--single-observer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument(
         "--save-model", action="store_true", help="export the recovered model to DIR/recovery/model"
+    )
+    ap.add_argument(
+        "--recover-method",
+        choices=("attach", "finetune"),
+        default="attach",
+        help="recovery from a topology change: attach a rigid part to a link's frame "
+        "(vsm_jax.attach, default) or fine-tune the whole field (damage.recover); a broken "
+        "motor is always fine-tuned from its clamp_params repair",
     )
     ap.add_argument("--width", type=int, default=160, help="camera image width (height: 3/4)")
     args = ap.parse_args(argv)
@@ -263,18 +290,36 @@ def main(argv=None) -> dict:
             clamp_err = D.summary_error(
                 D.observation_errors(D.clamp_joint(model, j, diag["angle_rad"]), held, dcfg)
             )
-        rec = D.recover(
-            start,
-            new,
-            held,
-            out / "recovery" if args.save_model else None,
-            robot,
-            rcfg,
-            dcfg,
-            frozen_joints=frozen,
-        )
+        attach = not frozen and args.recover_method == "attach"
+        if attach:
+            from vsm_jax import attach as A
+
+            rcfg = A.PartConfig()
+            head, head_src = frame_head(args, model, robot, out)
+            rec = A.recover_with_part(
+                model,
+                head,
+                new,
+                held,
+                rcfg,
+                val_poses=size["recover"].val_poses,
+                detect_cfg=dcfg,
+                out_dir=out / "recovery" if args.save_model else None,
+            )
+        else:
+            rec = D.recover(
+                start,
+                new,
+                held,
+                out / "recovery" if args.save_model else None,
+                robot,
+                rcfg,
+                dcfg,
+                frozen_joints=frozen,
+            )
         results["recovery"] = {
             "observations": len(new),
+            "method": "attach" if attach else "finetune",
             "config": dataclasses.asdict(rcfg),
             "start": "clamp_params (identified stuck angle)" if frozen else "pretrained",
             "curve": rec["curve"],
@@ -295,6 +340,15 @@ def main(argv=None) -> dict:
         }
         if clamp_err is not None:
             results["recovery"]["clamp_error_m"] = clamp_err
+        if attach:
+            results["recovery"].update(part=rec["part"], frame_head=head_src)
+            p = rec["part"]
+            if p.get("link") is not None:
+                print(
+                    f"attached part: {p['capsules']} capsule(s) on {robot.body_name(A.link_bodies(robot)[p['link']])}, "
+                    f"radii {np.round(np.asarray(p['radii_m']) * 1e3, 1).tolist()} mm "
+                    f"({p['unexplained_points']} unexplained points; fit {p['time_s']:.1f} s)"
+                )
         print(
             f"recover: {before_err * 1e3:.2f} -> {rec['selected_error_m'] * 1e3:.2f} mm "
             f"(x{rec['selected_error_m'] / intact_err:.2f} of intact {intact_err * 1e3:.2f} mm; "
@@ -418,9 +472,9 @@ def resilience_figure(results: dict, robot, path: Path) -> None:
             1.5 * rec["intact_error_m"] * 1e3, color="g", ls=":", label="1.5 x intact (target)"
         )
         ax[2].set(
-            xlabel="fine-tuning time (s)",
+            xlabel="recovery time (s)",
             ylabel="error (mm)",
-            title=f"recover: {rec['time_s']:.0f} s",
+            title=f"recover ({rec.get('method', 'finetune')}): {rec['time_s']:.0f} s",
         )
         ax[2].legend(fontsize=8)
     else:

@@ -52,6 +52,11 @@ def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
     and the normalisation of x folded in; the kinematic branch and its product with the first
     head layer are computed here, once per pose (plain XLA: P x ~50 kFLOP)."""
     cfg = M.config_from_params(params)
+    if "attached" in params:
+        raise NotImplementedError(
+            "the fused kernel evaluates the body's network only, not an attached part: use "
+            "query_sdf for recovered models (vsm_jax.attach)"
+        )
     if cfg.coord_layers != 1:
         raise NotImplementedError("the fused kernel supports one coordinate layer (the paper's)")
     net, n = params["net"], params["norm"]

@@ -236,7 +236,12 @@ def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine:
     f_n = _module(params, matmul_dtype, sine).apply(
         {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
     )
-    return f_n / n["scale"]
+    f = f_n / n["scale"]
+    if "attached" in params:  # a rigid part fitted after a topology change (vsm_jax.attach)
+        from vsm_jax.attach import part_sdf
+
+        f = jnp.minimum(f, part_sdf(params["attached"], x, k))
+    return f
 
 
 def query_sdf(params: dict, x, a, matmul_dtype: str | None = None, sine: str | None = None):

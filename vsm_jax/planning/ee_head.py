@@ -37,7 +37,14 @@ def raw_features(q):
     return q / jnp.pi
 
 
-def init_head(key, in_dim: int, hidden: int = 64, activation: str = "sin", omega: float = 1.0):
+def init_head(
+    key,
+    in_dim: int,
+    hidden: int = 64,
+    activation: str = "sin",
+    omega: float = 1.0,
+    out_dim: int = 3,
+):
     """Standard-normal-input init: w1 ~ N(0, 1/in_dim); for sin the biases are spread over a
     period (b1 ~ U(+-pi/omega)) so the units start with diverse phases."""
     if activation not in ACTIVATIONS:
@@ -47,13 +54,13 @@ def init_head(key, in_dim: int, hidden: int = 64, activation: str = "sin", omega
     return {
         "w1": jax.random.normal(k1, (in_dim, hidden)) * np.sqrt(1.0 / in_dim),
         "b1": jax.random.uniform(k2, (hidden,), minval=-b_range, maxval=b_range),
-        "w2": jax.random.normal(k3, (hidden, 3)) * np.sqrt(1.0 / hidden),
-        "b2": jnp.zeros(3),
+        "w2": jax.random.normal(k3, (hidden, out_dim)) * np.sqrt(1.0 / hidden),
+        "b2": jnp.zeros(out_dim),
         # Standardisation of inputs and outputs; set from the training data, frozen.
         "x_mean": jnp.zeros(in_dim),
         "x_std": jnp.ones(in_dim),
-        "y_mean": jnp.zeros(3),
-        "y_std": jnp.ones(3),
+        "y_mean": jnp.zeros(out_dim),
+        "y_std": jnp.ones(out_dim),
         "omega": jnp.float32(omega),
         "activation": activation,  # a string: heads are closed over, not traced arguments
     }
@@ -107,10 +114,12 @@ def train_head(
     weights. Returns (head, info with the training RMSE and mean error in metres)."""
     q_train = jnp.asarray(q_train, jnp.float32)
     y = jnp.asarray(ee_train, jnp.float32)
-    if q_train.ndim != 2 or y.shape != (q_train.shape[0], 3):
-        raise ValueError(f"need qpos (N, J) and ee (N, 3); got {q_train.shape}, {y.shape}")
+    if q_train.ndim != 2 or y.ndim != 2 or y.shape[0] != q_train.shape[0]:
+        raise ValueError(f"need qpos (N, J) and targets (N, D); got {q_train.shape}, {y.shape}")
     feats = _features(features_fn, q_train)  # the features are frozen: compute them once
-    head = init_head(jax.random.PRNGKey(seed), feats.shape[-1], hidden, activation, omega)
+    head = init_head(
+        jax.random.PRNGKey(seed), feats.shape[-1], hidden, activation, omega, y.shape[1]
+    )
     x_mean, x_std = feats.mean(0), feats.std(0) + 1e-6
     y_mean, y_std = y.mean(0), y.std(0) + 1e-6
     head.update(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
