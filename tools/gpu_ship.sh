@@ -1,10 +1,13 @@
 # Device call after a new shipped model: planning speed and success (Tasks 1-3, 100 targets;
-# Task 3 also with 8 goal states at 1 s), then the broken-motor resilience run at GPU size (the
-# wrist stuck at 90 degrees; the extended link's GPU run is tools' gpu_damage.sh / README). Everything under /tmp/ship, packed as $OUT/ship.tgz.
+# Task 3 also with 8 goal states at 1 s), the extended link recovered by an attached part, and the
+# broken-motor run at GPU size (the wrist stuck at 90 degrees). Everything under /tmp/ship, packed as $OUT/ship.tgz.
 source tools/device_setup.sh
 F=/tmp/ship; mkdir -p $F/plan/g1 $F/plan/g8 $F/damage
 pack() { tar czf $OUT/ship.tgz -C $F . ; }
 timeout 150 python3 -m experiments.bench plan --sdf-source model --out $F/plan/g1 2>&1 | grep -v warp | tee $F/plan/bench_plan.log | tail -8
+pack
+timeout 130 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
+  --out $F/damage/extended-link-attach 2>&1 | grep -v warp | tee $F/damage/extended-link-attach.log | tail -8
 pack
 timeout 130 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
   --time-limit 1 --out $F/plan/g8 2>&1 | grep -v warp | tee $F/plan/bench_plan_g8.log | tail -4

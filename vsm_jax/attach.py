@@ -25,6 +25,7 @@ The validation observations choose the link and K, or no part at all.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -219,26 +220,38 @@ def _seed_capsules(p, k, seed):
     return np.asarray(A, np.float32), np.asarray(B, np.float32), np.asarray(Rr, np.float32)
 
 
-def _features_and_fields(params, obs):
-    """Per observation: kinematic features at the commands and the frozen field at its surface
-    and free-space points."""
+@functools.cache
+def _field_fns():
     from vsm_jax.model import kinematic_features, sdf_from_features
 
-    base = with_part(params, None)
-    a = jnp.asarray(obs.commands, jnp.float32)
-    k = jax.jit(jax.vmap(lambda q: kinematic_features(base, q)))(a)
+    feats = jax.jit(jax.vmap(kinematic_features, in_axes=(None, 0)))
     field = jax.jit(
         jax.vmap(
-            lambda kk, x: jax.vmap(lambda xx: sdf_from_features(base, xx, kk))(x), in_axes=(0, 0)
+            lambda p, kk, x: jax.vmap(lambda xx: sdf_from_features(p, xx, kk))(x),
+            in_axes=(None, 0, 0),
         )
     )
-    fs = np.concatenate(
-        [np.asarray(field(k[i : i + 8], obs.points[i : i + 8])) for i in range(0, len(a), 8)]
-    )
-    fo = np.concatenate(
-        [np.asarray(field(k[i : i + 8], obs.off_points[i : i + 8])) for i in range(0, len(a), 8)]
-    )
-    return k, fs, fo
+    frames = jax.jit(jax.vmap(head_frames, in_axes=(None, 0)))
+    return feats, field, frames
+
+
+def _features_and_fields(params, obs, chunk: int = 8):
+    """Per observation: kinematic features at the commands and the frozen field at its surface
+    and free-space points."""
+    feats, field, _ = _field_fns()
+    base = with_part(params, None)
+    k = feats(base, jnp.asarray(obs.commands, jnp.float32))
+    n = len(obs.commands)
+
+    def at(x):
+        return np.concatenate(
+            [
+                np.asarray(field(base, k[i : i + chunk], x[i : i + chunk]))
+                for i in range(0, n, chunk)
+            ]
+        )
+
+    return k, at(obs.points), at(obs.off_points)
 
 
 def _local(R, o, x):
@@ -258,25 +271,31 @@ def _objective(clip):
     return loss
 
 
-def _refine(theta, data, cfg: PartConfig):
+@functools.cache
+def _refiner(clip: float, steps: int, lr: float):
+    """jit(Adam refinement of capsules): one compile per (config, K), not per link."""
     import optax
 
-    loss = _objective(cfg.clip)
+    loss = _objective(clip)
     # cosine from lr (big moves first: a seed radius can be off by centimetres) to 1 %
-    opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.steps, alpha=0.01))
+    opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
 
     @jax.jit
-    def run(theta):
+    def run(theta, data):
         def step(carry, _):
             th, s = carry
             v, g = jax.value_and_grad(loss)(th, *data)
             u, s = opt.update(g, s, th)
             return (optax.apply_updates(th, u), s), v
 
-        (th, _), vals = jax.lax.scan(step, (theta, opt.init(theta)), None, length=cfg.steps)
+        (th, _), vals = jax.lax.scan(step, (theta, opt.init(theta)), None, length=steps)
         return th, vals
 
-    return run(theta)
+    return run
+
+
+def _refine(theta, data, cfg: PartConfig):
+    return _refiner(float(cfg.clip), int(cfg.steps), float(cfg.lr))(theta, data)
 
 
 def fit_part(params: dict, frame_head: dict, train_obs, val_obs, cfg: PartConfig = PartConfig()):
@@ -288,9 +307,10 @@ def fit_part(params: dict, frame_head: dict, train_obs, val_obs, cfg: PartConfig
     t0 = time.perf_counter()
     k_tr, fs_tr, fo_tr = _features_and_fields(params, train_obs)
     k_va, fs_va, fo_va = _features_and_fields(params, val_obs)
-    frames = jax.jit(jax.vmap(lambda kk: head_frames(frame_head, kk)))
-    R_tr, o_tr = frames(k_tr)
-    R_va, o_va = frames(k_va)
+    frames = _field_fns()[2]
+    arrays = {k: v for k, v in frame_head.items() if k != "activation"}  # jit takes arrays only
+    R_tr, o_tr = frames(arrays, k_tr)
+    R_va, o_va = frames(arrays, k_va)
     L = R_tr.shape[1]
     xs, xo = jnp.asarray(train_obs.points), jnp.asarray(train_obs.off_points)
     vs, vo = jnp.asarray(val_obs.points), jnp.asarray(val_obs.off_points)
