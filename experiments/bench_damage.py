@@ -7,7 +7,8 @@ Identification: the jitted search is lowered and compiled first (compile time re
 apart), then timed on several observations (targets: <= 1 s per observation on one H100).
 Recovery: fine-tuning on `--observations` exact-geometry observations of a broken-motor body
 for `--steps` steps; compile is the first scanned call minus one call's steady time (target:
-<= 60 s on one H100). The model is the pretrained one when shipped, else a SIREN of the
+<= 60 s on one H100). Attach: the topology change's recovery (`vsm_jax.attach.fit_part`) on
+exact-geometry observations of the extended arm, first fit and steady fit. The model is the pretrained one when shipped, else a SIREN of the
 paper's size at its initialisation (same cost per candidate and per step).
 """
 
@@ -79,6 +80,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32")
     ap.add_argument("--skip-recovery", action="store_true")
+    ap.add_argument("--skip-attach", action="store_true")
     ap.add_argument("--out", default="bench")
     args = ap.parse_args(argv)
 
@@ -169,9 +171,54 @@ def main(argv=None) -> dict:
             f"{base.surface_points + base.offsurface_points} points + distillation "
             f"{base.distill_poses} x {base.distill_points}); {60 / steady_step:.0f} steps in 60 s"
         )
+    if not args.skip_attach:
+        rec["attach"] = _bench_attach(params, robot, args.observations, rsz["points"])
     rec["machine_name"] = machine_name()
     write_json("damage", rec, args.out)
     return rec
+
+
+def _bench_attach(params, robot, n_obs: int, points: int) -> dict:
+    """The topology change's recovery (vsm_jax.attach.fit_part) on exact-geometry observations
+    of the extended arm: the first fit (compiles) and a second, steady one."""
+    from vsm_jax import attach as A
+    from vsm_jax.checkpoint import PRETRAINED
+    from vsm_jax.planning import ee_head as E
+
+    if not isinstance(params, dict) or not (PRETRAINED / "widowx200" / "frame_head.npz").is_file():
+        return {"skipped": "needs the pretrained model and its frame head"}
+    head, _ = E.load_head(PRETRAINED / "widowx200", "frame_head")
+    obs = D.observe(
+        D.ExtendedLink(),
+        R.sample_qpos(robot, n_obs, 11),
+        n_points=points,
+        n_off=points,
+        method="exact",
+        seed=11,
+    )
+    val = min(8, n_obs // 4)
+    tr, va = obs.take(np.arange(val, n_obs)), obs.take(np.arange(val))
+    cfg = A.PartConfig()
+    t0 = time.perf_counter()
+    rep = A.fit_part(params, head, tr, va, cfg)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    A.fit_part(params, head, tr, va, cfg)
+    steady = time.perf_counter() - t0
+    out = {
+        "observations": n_obs,
+        "points_per_pose": 2 * points,
+        "candidates": len(rep["candidates"]),
+        "adam_steps_each": cfg.steps,
+        "first_fit_s_incl_compile": first,
+        "steady_fit_s": steady,
+        "link": rep.get("link"),
+        "val_error_before_m": rep["base_val_error_m"],
+        "val_error_after_m": rep.get("val_error_m"),
+        "target_s_h100": 60.0,
+    }
+    print(f"attach: fit {steady:.2f} s steady ({first:.2f} s with compile), link {out['link']}")
+    return out
 
 
 if __name__ == "__main__":
