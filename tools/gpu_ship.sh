@@ -12,6 +12,14 @@ pack
 timeout 130 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
   --time-limit 1 --out $F/plan/g8 2>&1 | grep -v warp | tee $F/plan/bench_plan_g8.log | tail -4
 pack
+# Issue 3 probe: does XLA's Triton GEMM fusion (elementwise producers/consumers fused into the
+# GEMMs) cut the train step's HBM passes? Baseline and flags in this one session.
+for fl in "" "--xla_gpu_triton_gemm_any=true" "--xla_gpu_enable_triton_gemm=false"; do
+  tag=$(echo "x$fl" | tr -dc 'a-z_'); mkdir -p $F/train/$tag
+  XLA_FLAGS="$fl" timeout 70 python3 -m experiments.bench train --variants default,bf16-fastsin \
+    --steps-per-call 5 --out $F/train/$tag 2>&1 | grep -v warp | tail -2 | sed "s/^/[$tag] /"
+done
+pack
 timeout 130 python3 -m experiments.damage --scenario broken-motor --joint wrist_angle --angle 90 \
   --size gpu --width 640 --out $F/damage/broken-wrist_angle-90 2>&1 | grep -v warp | tee $F/damage/broken.log | tail -8
 pack; ls -la $OUT
