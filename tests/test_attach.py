@@ -135,3 +135,17 @@ def test_attached_params_roundtrip_and_fused_refuses(tmp_path, model, head):
 
     with pytest.raises(NotImplementedError, match="attached part"):
         fused.fold(p, a[None])
+
+
+def test_attach_bad_input_is_a_clear_error(robot, model, head):
+    h, _ = head
+    obs = D.observe(
+        D.ExtendedLink(), R.sample_qpos(robot, 3, 1), n_points=64, n_off=64, method="exact"
+    )
+    blind = D.Observation(
+        obs.commands, obs.actual, obs.points, obs.normals, None, None, obs.scene, obs.method
+    )
+    with pytest.raises(ValueError, match="free-space"):
+        A.fit_part(model, h, blind, blind)
+    with pytest.raises(ValueError, match="val_poses"):
+        A.recover_with_part(model, h, obs, obs, val_poses=3)
