@@ -2,7 +2,7 @@
 # Task 3 also with 8 goal states at 1 s), the extended link recovered by an attached part, and the
 # broken-motor run at GPU size (the wrist stuck at 90 degrees). Everything under /tmp/ship, packed as $OUT/ship.tgz.
 source tools/device_setup.sh
-F=/tmp/ship; mkdir -p $F/plan/g1 $F/plan/g8 $F/damage
+F=/tmp/ship; mkdir -p $F/plan/g1 $F/plan/g8 $F/plan/g8t2 $F/damage
 pack() { tar czf $OUT/ship.tgz -C $F . ; }
 timeout 150 python3 -m experiments.bench plan --sdf-source model --out $F/plan/g1 2>&1 | grep -v warp | tee $F/plan/bench_plan.log | tail -8
 pack
@@ -11,6 +11,10 @@ timeout 130 python3 -m experiments.damage --scenario extended-link --size gpu --
 pack
 timeout 130 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
   --time-limit 1 --out $F/plan/g8 2>&1 | grep -v warp | tee $F/plan/bench_plan_g8.log | tail -4
+pack
+# the 2 s limit (sixth session: 98/100 plans, 0.63 s a plan; at 1 s the RRT runs out of time)
+timeout 160 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
+  --time-limit 2 --out $F/plan/g8t2 2>&1 | grep -v warp | tee $F/plan/g8t2/log.txt | tail -3
 pack
 # Issue 3 probe: does XLA's Triton GEMM fusion (elementwise producers/consumers fused into the
 # GEMMs) cut the train step's HBM passes? Baseline and flags in this one session.
