@@ -34,6 +34,13 @@ def parse_args(argv=None):
     p.add_argument("--targets", help="JSON file: a list of sphere centres [x, y, z] in metres")
     p.add_argument("--checkpoint", help="self-model directory (default: the pretrained model)")
     p.add_argument(
+        "--robot",
+        default="widowx200",
+        help="the body plans are verified on in MuJoCo (and tau tuned on): a scene name "
+        "(widowx200, widowx200_extended) or an MJCF path; e.g. widowx200_extended with a model "
+        "recovered from the extended link (experiments.damage --save-model)",
+    )
+    p.add_argument(
         "--sdf-source",
         choices=("model", "gt"),
         default="model",
@@ -312,7 +319,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = load_robot("widowx200")
+    robot = load_robot(args.robot)
     sdf_fn, features_fn, source = load_sdf(args, robot)
     cube = pl.Cube() if args.task == "avoid" else None
     centres = load_targets(args, robot, cube)
@@ -455,8 +462,9 @@ def plan_avoid(args, robot, sdf_fn, ee_fn, cube, centres, sols, home, true_fn):
     rep["max_goals"] = args.goals
     gap = jax.jit(pl.ee_gap(ee_fn))
     print(
-        f"collision threshold tau = {checker.tau * 1000:.1f} mm along edges (tuned on held-out "
-        f"poses), states need {checker.state_threshold * 1000:.1f} mm"
+        f"collision threshold tau = {checker.tau * 1000:.1f} mm along edges "
+        f"({'given' if args.tau is not None else 'tuned on held-out poses'}), "
+        f"states need {checker.state_threshold * 1000:.1f} mm"
     )
     if not checker.state_valid(home):
         raise SystemExit("the home pose collides with the obstacle according to the self-model")

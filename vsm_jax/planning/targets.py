@@ -7,6 +7,7 @@ planners are judged by these functions. Lengths in metres, angles in radians.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -136,7 +137,15 @@ def sample_targets(
     home = home_qpos(robot)
     out_c, out_q = [], []
     d = mujoco.MjData(robot.model)
+    tries = 0
     while len(out_c) < n:
+        tries += 1
+        if tries > 2000 * n:  # e.g. a body part beyond the end effector fills every sphere
+            raise ValueError(
+                f"found only {len(out_c)} of {n} sphere targets in {tries - 1} random poses of "
+                f"{Path(robot.path).name}: pass --targets FILE.json (e.g. those sampled on the "
+                "intact robot)"
+            )
         q = sample_qpos(robot, 1, rng)[0]
         forward(robot, q, d)
         axis = d.site_xmat[robot.ee_site].reshape(3, 3)[:, 0]
