@@ -377,3 +377,11 @@ def test_corrupt_head_files_are_clear_errors(tmp_path):
     np.savez(tmp_path / "ee_head.npz", w1=np.zeros((4, 8)))
     with pytest.raises(ValueError, match="missing"):
         pl.load_head(tmp_path)
+
+
+def test_target_sampler_gives_up_with_a_clear_error_on_a_body_that_fills_every_sphere():
+    # On the stick-extended arm the sphere one radius beyond the end effector always holds the
+    # stick (MuJoCo: negative distance), so no pose qualifies: an error, not an endless loop.
+    ext = load_robot("widowx200_extended")
+    with pytest.raises(ValueError, match="--targets"):
+        pl.sample_targets(ext, 1, seed=0)
