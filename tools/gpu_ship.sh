@@ -6,7 +6,7 @@ F=/tmp/ship; mkdir -p $F/plan/g1 $F/plan/g8 $F/plan/g8t2 $F/damage
 pack() { tar czf $OUT/ship.tgz -C $F . ; }
 timeout 150 python3 -m experiments.bench plan --sdf-source model --out $F/plan/g1 2>&1 | grep -v warp | tee $F/plan/bench_plan.log | tail -8
 pack
-timeout 130 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
+timeout 200 python3 -m experiments.damage --scenario extended-link --size gpu --width 640 \
   --out $F/damage/extended-link-attach 2>&1 | grep -v warp | tee $F/damage/extended-link-attach.log | tail -8
 pack
 timeout 130 python3 -m experiments.bench plan --sdf-source model --skip-touch --goals 8 \
@@ -24,6 +24,6 @@ for fl in "" "--xla_gpu_triton_gemm_any=true" "--xla_gpu_enable_triton_gemm=fals
     --steps-per-call 5 --out $F/train/$tag 2>&1 | grep -v warp | tail -2 | sed "s/^/[$tag] /"
 done
 pack
-timeout 130 python3 -m experiments.damage --scenario broken-motor --joint wrist_angle --angle 90 \
+timeout 200 python3 -m experiments.damage --scenario broken-motor --joint wrist_angle --angle 90 \
   --size gpu --width 640 --out $F/damage/broken-wrist_angle-90 2>&1 | grep -v warp | tee $F/damage/broken.log | tail -8
 pack; ls -la $OUT
