@@ -1,6 +1,8 @@
 # Device call after a new shipped model: planning speed and success (Tasks 1-3, 100 targets;
 # Task 3 also with 8 goal states at 1 s), the extended link recovered by an attached part, and the
 # broken-motor run at GPU size (the wrist stuck at 90 degrees). Everything under /tmp/ship, packed as $OUT/ship.tgz.
+# In all it can run past one call's 600 s: every step packs its outputs, so a cut call keeps the
+# finished ones; run the rest (e.g. the broken-motor step) in a second call.
 source tools/device_setup.sh
 F=/tmp/ship; mkdir -p $F/plan/g1 $F/plan/g8 $F/plan/g8t2 $F/damage
 pack() { tar czf $OUT/ship.tgz -C $F . ; }
