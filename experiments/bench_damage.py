@@ -8,8 +8,9 @@ apart), then timed on several observations (targets: <= 1 s per observation on o
 Recovery: fine-tuning on `--observations` exact-geometry observations of a broken-motor body
 for `--steps` steps; compile is the first scanned call minus one call's steady time (target:
 <= 60 s on one H100). Attach: the topology change's recovery (`vsm_jax.attach.fit_part`) on
-exact-geometry observations of the extended arm, first fit and steady fit. The model is the pretrained one when shipped, else a SIREN of the
-paper's size at its initialisation (same cost per candidate and per step).
+exact-geometry observations of the extended arm, first fit and steady fit. The model is the
+pretrained one when shipped, else a SIREN of the paper's size at its initialisation (same
+cost per candidate and per step).
 """
 
 from __future__ import annotations

@@ -149,3 +149,25 @@ def test_attach_bad_input_is_a_clear_error(robot, model, head):
         A.fit_part(model, h, blind, blind)
     with pytest.raises(ValueError, match="val_poses"):
         A.recover_with_part(model, h, obs, obs, val_poses=3)
+
+
+def test_corrupt_attached_part_and_mismatched_frame_head_are_clear_errors(
+    tmp_path, robot, model, head
+):
+    h, _ = head
+    part = {
+        "head": A.link_head(h, 3),
+        "a": jnp.zeros((1, 3)),
+        "b": jnp.ones((1, 3)),
+        "r": jnp.ones(1),
+    }
+    bad = A.with_part(model, {k: v for k, v in part.items() if k != "r"})
+    ckpt.export_model(bad, tmp_path / "m")
+    with pytest.raises(ValueError, match="attached part lacks"):
+        vsm_jax.load_checkpoint(tmp_path / "m")
+    obs = D.observe(
+        D.ExtendedLink(), R.sample_qpos(robot, 2, 1), n_points=64, n_off=64, method="exact"
+    )
+    wide = {**h, "w1": jnp.zeros((h["w1"].shape[0] + 1, h["w1"].shape[1]))}
+    with pytest.raises(ValueError, match="kinematic features"):
+        A.fit_part(model, wide, obs, obs)

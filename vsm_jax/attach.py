@@ -65,12 +65,9 @@ def frame_targets(robot, q, bodies=None, span: float = FRAME_SPAN) -> np.ndarray
     return np.asarray(out, np.float32)
 
 
-def head_frames(head: dict, k, span: float = FRAME_SPAN):
-    """Frames (R (L, 3, 3) with columns x, y, z; o (L, 3)) of the links a frame head predicts
-    from kinematic features k."""
-    from vsm_jax.planning.ee_head import apply_head
-
-    pts = apply_head({**head, "activation": "sin"}, k).reshape(-1, 3, 3)
+def frames_from_points(pts):
+    """Frames (R (L, 3, 3) with columns x, y, z; o (L, 3)) from per-link points (L, 3, 3):
+    origin, a point along x, a point along y (Gram-Schmidt)."""
     o = pts[:, 0]
     ex = pts[:, 1] - o
     ex = ex / jnp.linalg.norm(ex, axis=-1, keepdims=True)
@@ -78,6 +75,40 @@ def head_frames(head: dict, k, span: float = FRAME_SPAN):
     ey = ey - jnp.sum(ey * ex, -1, keepdims=True) * ex
     ey = ey / jnp.linalg.norm(ey, axis=-1, keepdims=True)
     return jnp.stack([ex, ey, jnp.cross(ex, ey)], axis=-1), o
+
+
+def head_frames(head: dict, k):
+    """Frames (R (L, 3, 3), o (L, 3)) of the links a frame head predicts from kinematic
+    features k."""
+    from vsm_jax.planning.ee_head import apply_head
+
+    return frames_from_points(apply_head({**head, "activation": "sin"}, k).reshape(-1, 3, 3))
+
+
+HEAD_KEYS = ("w1", "b1", "w2", "b2", "x_mean", "x_std", "y_mean", "y_std", "omega")
+
+
+def check_frame_head(head: dict, kin_width: int, where: str = "frame head") -> None:
+    """A clear error for a frame head that does not fit the model's kinematic features."""
+    missing = [k for k in HEAD_KEYS if k not in head]
+    if missing:
+        raise ValueError(f"{where} lacks {missing}")
+    n_in, n_out = int(head["w1"].shape[0]), int(head["w2"].shape[1])
+    if n_in != kin_width or n_out % 9:
+        raise ValueError(
+            f"{where} maps {n_in} features to {n_out} outputs; the model has {kin_width} "
+            "kinematic features and a frame head gives 9 numbers per link"
+        )
+
+
+def check_part(part: dict, kin_width: int, where: str = "attached part") -> None:
+    missing = [k for k in ("head", "a", "b", "r") if k not in part]
+    if missing:
+        raise ValueError(f"{where} lacks {missing}")
+    check_frame_head(part["head"], kin_width, where + " head")
+    K = int(part["r"].shape[0])
+    if part["a"].shape != (K, 3) or part["b"].shape != (K, 3) or part["head"]["w2"].shape[1] != 9:
+        raise ValueError(f"{where}: need a, b (K, 3), r (K,) and one link's head (9 outputs)")
 
 
 def link_head(head: dict, link: int) -> dict:
@@ -108,7 +139,7 @@ def train_frame_head(
     pred = np.asarray(jax.vmap(lambda f: apply_head(head, f))(feats))
     err = np.linalg.norm((pred - y[n:]).reshape(n_test, -1, 3, 3), axis=-1)  # (N, L, 3)
     R_pred = np.asarray(jax.vmap(lambda f: head_frames(head, f)[0])(feats))
-    R_true = np.asarray(jax.vmap(lambda t: _frames_from_points(t))(jnp.asarray(y[n:])))
+    R_true = np.asarray(jax.vmap(lambda t: frames_from_points(t.reshape(-1, 3, 3))[0])(y[n:]))
     cos = (np.einsum("nlij,nlij->nl", R_pred, R_true) - 1.0) / 2.0
     rot = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     bodies = link_bodies(robot)
@@ -122,23 +153,6 @@ def train_frame_head(
         "test_point_error_m": float(err.mean()),
         "test_rotation_error_deg": rot.mean(0).tolist(),
     }
-
-
-def _frames_from_points(t):
-    return head_frames(
-        {
-            "w1": jnp.zeros((1, 1)),
-            "b1": jnp.zeros(1),
-            "w2": jnp.zeros((1, t.shape[0])),
-            "b2": t,
-            "x_mean": jnp.zeros(1),
-            "x_std": jnp.ones(1),
-            "y_mean": jnp.zeros(t.shape[0]),
-            "y_std": jnp.ones(t.shape[0]),
-            "omega": 1.0,
-        },
-        jnp.zeros(1),
-    )[0]
 
 
 # --------------------------------------------------------------------------- the part
@@ -304,6 +318,9 @@ def fit_part(params: dict, frame_head: dict, train_obs, val_obs, cfg: PartConfig
     "part" (for `with_part`; None when no part lowers the validation error) and the scores."""
     if train_obs.off_points is None or val_obs.off_points is None:
         raise ValueError("fit_part needs observed free-space samples (off_points, off_sdf)")
+    from vsm_jax.model import config_from_params
+
+    check_frame_head(frame_head, config_from_params(params).kin_width)
     t0 = time.perf_counter()
     k_tr, fs_tr, fo_tr = _features_and_fields(params, train_obs)
     k_va, fs_va, fo_va = _features_and_fields(params, val_obs)

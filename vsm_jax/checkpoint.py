@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vsm_jax.attach import PART_KEY, check_part
 from vsm_jax.model import config_from_params
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "assets" / "pretrained"
@@ -82,7 +83,9 @@ def _validate(params, path) -> None:
     for key in ("center", "scale", "angle_scale", "omega0"):
         if key not in params["norm"]:
             raise ValueError(f"checkpoint {path} lacks normalisation entry {key!r}")
-    config_from_params(params)
+    cfg = config_from_params(params)
+    if PART_KEY in params:
+        check_part(params[PART_KEY], cfg.kin_width, f"checkpoint {path}: attached part")
     bad = [k for k, v in _flatten(params).items() if not np.all(np.isfinite(v))]
     if bad:
         raise ValueError(f"checkpoint {path} has non-finite values in {bad[:3]}")

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from . import model as M
+from .attach import PART_KEY
 
 _TWO_PI = 2.0 * math.pi
 
@@ -52,7 +53,7 @@ def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
     and the normalisation of x folded in; the kinematic branch and its product with the first
     head layer are computed here, once per pose (plain XLA: P x ~50 kFLOP)."""
     cfg = M.config_from_params(params)
-    if "attached" in params:
+    if PART_KEY in params:
         raise NotImplementedError(
             "the fused kernel evaluates the body's network only, not an attached part: use "
             "query_sdf for recovered models (vsm_jax.attach)"

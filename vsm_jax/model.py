@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vsm_jax.attach import PART_KEY, part_sdf
+
 # The paper's scene box (metres): x, y in +-0.45, z in 0..0.84.
 PAPER_SCENE_BOX = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
 
@@ -237,10 +239,8 @@ def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine:
         {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
     )
     f = f_n / n["scale"]
-    if "attached" in params:  # a rigid part fitted after a topology change (vsm_jax.attach)
-        from vsm_jax.attach import part_sdf
-
-        f = jnp.minimum(f, part_sdf(params["attached"], x, k))
+    if PART_KEY in params:  # a rigid part fitted after a topology change (vsm_jax.attach)
+        f = jnp.minimum(f, part_sdf(params[PART_KEY], x, k))
     return f
 
 
