@@ -71,7 +71,13 @@ def main(argv=None):
     )
     p.add_argument("--steps-per-call", type=int, default=10)
     p.add_argument("--loss", choices=["metric", "paper"], default="metric")
-    p.add_argument("--variants", default="default,highest,bf16,fastsin,bf16-fastsin")
+    p.add_argument(
+        "--variants",
+        default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
+        help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
+        "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
+        "the polynomial sine; highest = f32 matmuls at 'highest' precision (no TF32)",
+    )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
     if jax.devices()[0].platform == "cpu" and (a.poses, a.points) == (32, 4800):
@@ -92,11 +98,13 @@ def main(argv=None):
             sine="fast" if "fastsin" in v else "exact",
         )
         prec = "highest" if v == "highest" else None
-        first, step_s, loss = bench_step(mcfg, cfg, LossConfig(kind=a.loss), ds, prec)
+        vcfg = dataclasses.replace(cfg, grad_impl="autodiff" if "autodiff" in v else "manual")
+        first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         pts = a.poses * 2 * a.points
         rows.append(
             {
                 "variant": v,
+                "grad_impl": vcfg.grad_impl,
                 "compile_and_first_call_s": first,
                 "step_ms": step_s * 1e3,
                 "points_per_step": pts,
@@ -105,7 +113,7 @@ def main(argv=None):
             }
         )
         print(
-            f"{v:8s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)"
+            f"{v:22s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)"
         )
     write_json("train", {"config": dataclasses.asdict(cfg), "loss": a.loss, "results": rows}, a.out)
 

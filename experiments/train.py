@@ -103,6 +103,12 @@ def parse_args(argv=None):
     p.add_argument("--offsurface-points", type=int)
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
     p.add_argument(
+        "--grad-impl",
+        choices=["manual", "autodiff"],
+        help="parameter gradients through the hand-written backward of the field and its "
+        "x-gradient (manual, default) or jax.grad of jax.grad (autodiff)",
+    )
+    p.add_argument(
         "--kin-omega0",
         type=float,
         help="the kinematic branch's SIREN frequency (default: omega0 = 30, the paper's)",
@@ -130,6 +136,7 @@ def build_configs(args):
             "surface_points": args.surface_points,
             "offsurface_points": args.offsurface_points,
             "seed": args.seed,
+            "grad_impl": args.grad_impl,
         }.items()
         if v is not None
     }

@@ -60,23 +60,29 @@ def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, sca
 
     vg = jax.vmap(f_n)
     fs, gs = vg(surf_x)
+    fo, go = vg(free_x if cfg.kind == "paper" else obs_x)
+    return terms_from_values(cfg, fs, gs, surf_n, fo, go, obs_d, scale, surf_t)
+
+
+def terms_from_values(cfg: LossConfig, fs, gs, surf_n, fo, go, obs_d, scale, surf_t=None):
+    """The loss terms from the field's values (normalised units) and x-gradients at the
+    surface points (fs, gs) and at the other points (fo, go: the uniform ones for the paper's
+    loss, the observed off-surface samples with distances obs_d metres for the metric one)."""
     gsn = _safe_norm(gs)
     cos = jnp.sum(gs * surf_n, -1) / jnp.maximum(gsn, 1e-6)
     if surf_t is not None:
         fs = fs - surf_t * scale
     terms = {"surface": jnp.mean(jnp.abs(fs)), "normal": jnp.mean(1.0 - cos)}
-    eik = [jnp.abs(gsn - 1.0)]
+    zero = jnp.zeros(())
     if cfg.kind == "paper":
-        ff, gf = vg(free_x)
-        terms["offsurface"] = jnp.mean(jnp.exp(-cfg.offsurface_alpha * jnp.abs(ff)))
-        eik.append(jnp.abs(_safe_norm(gf) - 1.0))
-        terms["observed"] = jnp.zeros(())
+        terms["offsurface"] = jnp.mean(jnp.exp(-cfg.offsurface_alpha * jnp.abs(fo)))
+        terms["observed"] = zero
     else:
-        fo, go = vg(obs_x)
         terms["observed"] = jnp.mean(jnp.abs(fo - obs_d * scale))
-        eik.append(jnp.abs(_safe_norm(go) - 1.0))
-        terms["offsurface"] = jnp.zeros(())
-    terms["eikonal"] = jnp.mean(jnp.concatenate(eik))
+        terms["offsurface"] = zero
+    terms["eikonal"] = jnp.mean(
+        jnp.concatenate([jnp.abs(gsn - 1.0), jnp.abs(_safe_norm(go) - 1.0)])
+    )
     return terms
 
 
@@ -94,20 +100,56 @@ def pose_loss_terms(
     return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale)
 
 
-def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None)):
-    """Weighted total over a batch of poses (vmap over the pose axis) and its terms."""
-    terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
-        params,
-        cfg,
-        batch["qpos"],
-        batch["surf_x"],
-        batch["surf_n"],
-        batch["free_x"],
-        batch["obs_x"],
-        batch["obs_d"],
-        compute,
-    )
+def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None), grad_impl="autodiff"):
+    """Weighted total over a batch of poses and its terms. grad_impl "autodiff": jax.grad of
+    the per-pose field (vmap over poses); "manual": `fieldgrad.field_and_grad`, the same values
+    with a hand-written backward pass (the fast path for training, README Speed)."""
+    if grad_impl == "manual":
+        terms = _batch_terms_manual(params, cfg, batch, compute)
+    elif grad_impl == "autodiff":
+        terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
+            params,
+            cfg,
+            batch["qpos"],
+            batch["surf_x"],
+            batch["surf_n"],
+            batch["free_x"],
+            batch["obs_x"],
+            batch["obs_d"],
+            compute,
+        )
+    else:
+        raise ValueError(f"grad_impl must be 'autodiff' or 'manual'; got {grad_impl!r}")
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     w = cfg.weights()
     total = sum(w[k] * terms[k] for k in terms)
     return total, terms
+
+
+def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute):
+    from vsm_jax.fieldgrad import field_and_grad
+
+    md, sine = compute
+    md = md or "float32"
+    k = jax.vmap(lambda a: kinematic_features(params, a))(batch["qpos"])
+    other = batch["free_x"] if cfg.kind == "paper" else batch["obs_x"]
+    S = batch["surf_x"].shape[1]
+    # one call over both point sets: the GEMMs see one (P, S + O) batch
+    f, g = field_and_grad(
+        params,
+        jnp.concatenate([batch["surf_x"], other], axis=1),
+        k,
+        matmul_dtype=md,
+        residual_dtype=md,
+        sine=sine or "exact",
+    )
+    return jax.vmap(terms_from_values, in_axes=(None, 0, 0, 0, 0, 0, 0, None))(
+        cfg,
+        f[:, :S],
+        g[:, :S],
+        batch["surf_n"],
+        f[:, S:],
+        g[:, S:],
+        batch["obs_d"],
+        params["norm"]["scale"],
+    )

@@ -43,6 +43,9 @@ class TrainConfig:
     val_every: int = 500  # steps between validation losses
     ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
     seed: int = 0
+    # "manual": the field and x-gradient with a hand-written backward pass (vsm_jax.fieldgrad;
+    # the same gradients, fewer HBM passes); "autodiff": jax.grad of jax.grad.
+    grad_impl: str = "manual"
 
 
 @flax.struct.dataclass
@@ -158,7 +161,7 @@ def make_train_step(
     shard = NamedSharding(mesh, P("data")) if mesh is not None else None
 
     def loss_fn(net, norm, batch):
-        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute)
+        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute, cfg.grad_impl)
 
     def one_step(state: TrainState, data):
         rng, key = jax.random.split(state.rng)

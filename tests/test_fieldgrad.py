@@ -1,0 +1,137 @@
+"""The hand-written backward pass of the field and its x-gradient (vsm_jax.fieldgrad), the
+training step's core: checked against finite differences and against jax's autodiff."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsm_jax import model as M
+from vsm_jax.fieldgrad import fast_sincos, field_and_grad
+from vsm_jax.losses import LossConfig, batch_loss
+
+SMALL = M.ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=48, head_layers=3)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    p = M.init_params(jax.random.PRNGKey(0), SMALL)
+    kx, ka = jax.random.split(jax.random.PRNGKey(1))
+    x = jax.random.uniform(kx, (2, 40, 3), minval=-0.3, maxval=0.6)
+    a = jax.random.uniform(ka, (2, 4), minval=-2.0, maxval=2.0)
+    k = jax.vmap(lambda q: M.kinematic_features(p, q))(a)
+    return p, x, a, k
+
+
+def test_fast_sincos_matches_numpy():
+    z = np.linspace(-300, 300, 2_000_001, dtype=np.float32)
+    s, c = fast_sincos(jnp.asarray(z))
+    assert np.abs(np.asarray(s) - np.sin(z.astype(np.float64))).max() < 3e-7
+    assert np.abs(np.asarray(c) - np.cos(z.astype(np.float64))).max() < 3e-7
+
+
+def test_values_match_the_model_and_finite_differences(setup):
+    p, x, a, k = setup
+    f, g = field_and_grad(p, x, k)
+    s = float(p["norm"]["scale"])
+    q = jax.vmap(jax.vmap(M.query_sdf, in_axes=(None, 0, None)), in_axes=(None, 0, 0))
+    np.testing.assert_allclose(np.asarray(f) / s, np.asarray(q(p, x, a)), atol=2e-6)
+    # g against central differences of query_sdf (metres per metre)
+    h = 1e-3
+    fd = np.stack(
+        [(q(p, x + h * e, a) - q(p, x - h * e, a)) / (2 * h) for e in np.eye(3, dtype=np.float32)],
+        -1,
+    )
+    np.testing.assert_allclose(np.asarray(g), fd, atol=2e-2 * np.abs(fd).max())
+
+
+def _loss(fn, p, x, a, wf, wg):
+    """A nonlinear scalar of (f, g), like the training loss."""
+    k = jax.vmap(lambda q: M.kinematic_features(p, q))(a)
+    f, g = fn(p, x, k)
+    return jnp.sum(wf * f) + jnp.sum(wg * g) + jnp.sum(jnp.sin(3 * g)) + jnp.sum(f**2)
+
+
+def _autodiff(p, x, k):
+    s = p["norm"]["scale"]
+
+    def one(xx, kk):
+        v, g = jax.value_and_grad(lambda y: M.sdf_from_features(p, y, kk))(xx)
+        return v * s, g
+
+    return jax.vmap(jax.vmap(one, in_axes=(0, None)))(x, k)
+
+
+def test_parameter_gradients_match_finite_differences_and_autodiff(setup):
+    p, x, a, _ = setup
+    wf = jax.random.normal(jax.random.PRNGKey(3), x.shape[:2])
+    wg = jax.random.normal(jax.random.PRNGKey(4), x.shape)
+    grads = jax.grad(lambda net, x, a: _loss(field_and_grad, {**p, "net": net}, x, a, wf, wg),
+                     argnums=(0, 1, 2))(p["net"], x, a)  # fmt: skip
+    # 1) a directional derivative by central differences along a random direction
+    leaves, tree = jax.tree_util.tree_flatten(p["net"])
+    keys = jax.random.split(jax.random.PRNGKey(5), len(leaves))
+    v = jax.tree_util.tree_unflatten(
+        tree, [jax.random.normal(kk, t.shape) * jnp.std(t) for kk, t in zip(keys, leaves)]
+    )
+    eps = 1e-3
+
+    def at(t):
+        net = jax.tree_util.tree_map(lambda w, d: w + t * d, p["net"], v)
+        return _loss(field_and_grad, {**p, "net": net}, x, a, wf, wg)
+
+    fd = (at(eps) - at(-eps)) / (2 * eps)
+    an = sum(
+        jnp.sum(gl * vl)
+        for gl, vl in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(v))
+    )
+    np.testing.assert_allclose(float(an), float(fd), rtol=2e-2)
+    # 2) every leaf, and the gradients in x and a, against jax.grad of jax.grad
+    ref = jax.grad(lambda net, x, a: _loss(_autodiff, {**p, "net": net}, x, a, wf, wg),
+                   argnums=(0, 1, 2))(p["net"], x, a)  # fmt: skip
+    for got, want in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_allclose(
+            np.asarray(got), np.asarray(want), atol=1e-5 * float(np.abs(want).max()) + 1e-7
+        )
+
+
+@pytest.mark.parametrize("kind", ["metric", "paper"])
+def test_batch_loss_manual_equals_autodiff(setup, kind):
+    p, x, a, _ = setup
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(2, 20, 3)).astype(np.float32)
+    batch = {
+        "qpos": a,
+        "surf_x": x[:, :20],
+        "surf_n": jnp.asarray(n / np.linalg.norm(n, axis=-1, keepdims=True)),
+        "free_x": x[:, 20:],
+        "obs_x": x[:, 20:],
+        "obs_d": jnp.asarray(rng.uniform(0, 0.1, (2, 20)).astype(np.float32)),
+    }
+    lc = LossConfig(kind=kind)
+
+    def run(impl, compute=(None, None)):
+        f = lambda net: batch_loss({**p, "net": net}, lc, batch, compute, impl)  # noqa: E731
+        return jax.value_and_grad(f, has_aux=True)(p["net"])
+
+    (l0, t0), g0 = run("autodiff")
+    (l1, t1), g1 = run("manual")
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-5)
+    for name in t0:
+        np.testing.assert_allclose(float(t1[name]), float(t0[name]), rtol=1e-5, atol=1e-7)
+    flat = lambda g: np.concatenate([np.ravel(t) for t in jax.tree_util.tree_leaves(g)])  # noqa: E731
+    np.testing.assert_allclose(flat(g1), flat(g0), atol=1e-5 * np.abs(flat(g0)).max())
+    # bf16 GEMMs and kept activations + the polynomial sine: the same descent direction
+    (_, _), gb = run("manual", ("bfloat16", "fast"))
+    c = flat(gb) @ flat(g0) / np.linalg.norm(flat(gb)) / np.linalg.norm(flat(g0))
+    assert c > 0.99
+
+
+def test_bad_input(setup):
+    p, x, _, k = setup
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        field_and_grad(p, x, k, matmul_dtype="float16")
+    with pytest.raises(NotImplementedError, match="attached part"):
+        field_and_grad({**p, "attached": {}}, x, k)
+    with pytest.raises(ValueError, match="grad_impl"):
+        batch_loss(p, LossConfig(), {}, grad_impl="numeric")

@@ -1,0 +1,202 @@
+"""The field and its x-gradient with a hand-written backward pass: the training step's core.
+
+The loss needs f and g = grad_x f at every point, and training needs the parameter gradient
+of a loss of both. `jax.grad` of `jax.grad` gets there by differentiating the x-gradient's
+own backward pass: XLA then runs tens of elementwise kernels over every 256-wide activation
+(sine, cosine, their products and the second-order terms, each a pass over HBM), and those
+passes, not the GEMMs, set the step time on a GPU (README, Speed).
+
+Here the forward computes f and g in one reverse sweep and keeps, per layer, sin z, cos z and
+the sweep's pre-product e (optionally in bf16); the VJP is written out below. Per layer that
+is 4 GEMMs of the point batch (forward, x-sweep, and the two adjoint sweeps) plus 2 for the
+weight gradient, and a handful of elementwise passes that XLA fuses around them.
+
+Layers in folded form (omega0 in the weights, x normalised): layer 0 is the coordinate layer
+z0 = x W0 + b0 (3 -> C); head layers i = 1..L: z_i = h_{i-1} W_i + b_i with b_1 the pose's
+share q = omega0 (b + k W_k) of the first head layer (kinematic features k); h_i = sin z_i;
+f = h_L w + b_out. The x-sweep: d_L = cos z_L * w, e_{i-1} = d_i W_i^T, d_{i-1} = cos z_{i-1}
+* e_{i-1}, g = d_0 W0^T.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+
+from vsm_jax import model as M
+from vsm_jax.attach import PART_KEY
+
+
+def fast_sincos(x):
+    """(sin x, cos x) sharing one range reduction: x = n pi/2 + r, |r| <= pi/4 (three-part
+    Cody-Waite pi/2), Taylor polynomials to r^9 / r^10: |error| < 3e-7 for |x| < 300, plain
+    multiply/add/round/select that XLA fuses into the neighbouring elementwise work."""
+    n = jnp.round(x * (2.0 / math.pi))
+    r = x - n * 1.5703125
+    r = r - n * 4.837512969970703125e-4
+    r = r - n * 7.549789948768648e-8
+    r2 = r * r
+    s = 2.7557319e-06
+    s = s * r2 - 1.9841270e-04
+    s = s * r2 + 8.3333333e-03
+    s = s * r2 - 1.6666667e-01
+    s = r + r * r2 * s
+    c = -2.7557319e-07
+    c = c * r2 + 2.4801587e-05
+    c = c * r2 - 1.3888889e-03
+    c = c * r2 + 4.1666667e-02
+    c = c * r2 - 0.5
+    c = 1.0 + r2 * c
+    q = n.astype(jnp.int32) & 3
+    sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
+    cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
+    return sin, cos
+
+
+def _sincos(z, sine):
+    return fast_sincos(z) if sine == "fast" else (jnp.sin(z), jnp.cos(z))
+
+
+def _fwd_mm(h, w, dt):  # (P, N, K) @ (K, M)
+    return jnp.einsum("pnk,km->pnm", h.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+
+
+def _bwd_mm(d, w, dt):  # (P, N, M) @ (K, M)^T
+    return jnp.einsum("pnm,km->pnk", d.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+
+
+def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
+    return jnp.einsum("pnk,pnm->km", a.astype(dt), b.astype(dt), preferred_element_type=jnp.float32)
+
+
+def _forward(ws, bs, w_out, x, dt, rdt, sine):
+    """f (P, N), g (P, N, 3) and the residuals. ws[i] (K_i, M_i); bs[i] (M_i,) or, for the
+    first head layer, (P, M_1)."""
+    hs, cs = [], []
+    h = x
+    for i, (w, b) in enumerate(zip(ws, bs)):
+        z = (jnp.einsum("pnk,km->pnm", h, w) if i == 0 else _fwd_mm(h, w, dt)) + (
+            b[:, None, :] if b.ndim == 2 else b
+        )
+        s, c = _sincos(z, sine)
+        hs.append(s.astype(rdt))
+        cs.append(c.astype(rdt))
+        h = s
+    f = jnp.einsum("pnm,m->pn", h, w_out)
+    d = cs[-1].astype(jnp.float32) * w_out
+    es = []
+    for i in range(len(ws) - 1, 0, -1):
+        e = _bwd_mm(d, ws[i], dt)
+        es.insert(0, e.astype(rdt))
+        d = cs[i - 1].astype(jnp.float32) * e
+    g = jnp.einsum("pnm,km->pnk", d, ws[0])  # K = 3: plain f32
+    return f, g, (hs, cs, es)
+
+
+def _field_grad_fwd(ws, bs, w_out, b_out, x, dt, rdt, sine):
+    f, g, res = _forward(ws, bs, w_out, x, dt, rdt, sine)
+    return (f + b_out, g), (ws, bs, w_out, x, res)
+
+
+def _field_grad_bwd(dt, rdt, sine, saved, cot):
+    ws, bs, w_out, x, (hs, cs, es) = saved
+    f_bar, g_bar = cot
+    L = len(ws) - 1
+    f32 = lambda t: t.astype(jnp.float32)  # noqa: E731
+    c = [f32(t) for t in cs]
+    h = [f32(t) for t in hs]
+    e = [f32(t) for t in es] + [None]  # e[i] for i < L; e_L is w_out (broadcast)
+    gw = [None] * (L + 1)
+    gb = [None] * (L + 1)
+
+    # Adjoint of the x-sweep, from g back to d_L: d̄_0 = ḡ W0, then per layer
+    # c̄_i = d̄_i e_i (kept for the second sweep) and ē_i = d̄_i c_i, d̄_{i+1} = ē_i W_{i+1}.
+    d_bar = jnp.einsum("pnk,km->pnm", g_bar, ws[0])
+    gw[0] = jnp.einsum("pnk,pnm->km", g_bar, c[0] * e[0])  # g = d_0 W0^T
+    c_bar = []
+    for i in range(L):
+        c_bar.append(d_bar * e[i])
+        e_bar = d_bar * c[i]
+        gw[i + 1] = _wgrad(e_bar, c[i + 1] * (e[i + 1] if i + 1 < L else w_out), dt)
+        d_bar = _fwd_mm(e_bar, ws[i + 1], dt)
+    c_bar.append(d_bar * w_out)  # d_L = c_L w_out
+    gwo = jnp.einsum("pnm->m", d_bar * c[L]) + jnp.einsum("pn,pnm->m", f_bar, h[L])
+    gbo = jnp.sum(f_bar)
+
+    # Adjoint of the forward pass, from f (and every c̄_i) back to x.
+    h_bar = f_bar[..., None] * w_out
+    for i in range(L, -1, -1):
+        z_bar = h_bar * c[i] - c_bar[i] * h[i]
+        if bs[i].ndim == 2:
+            gb[i] = jnp.sum(z_bar, axis=1)  # per pose: the first head layer's pose share q
+        else:
+            gb[i] = jnp.sum(z_bar, axis=(0, 1))
+        if i > 0:
+            gw[i] = gw[i] + _wgrad(h[i - 1], z_bar, dt)
+            h_bar = _bwd_mm(z_bar, ws[i], dt)
+        else:
+            gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, z_bar)
+            x_bar = jnp.einsum("pnm,km->pnk", z_bar, ws[0])
+    return gw, gb, gwo, gbo, x_bar
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _field_grad(ws, bs, w_out, b_out, x, dt, rdt, sine):
+    f, g, _ = _forward(ws, bs, w_out, x, dt, rdt, sine)
+    return f + b_out, g
+
+
+_field_grad.defvjp(_field_grad_fwd, _field_grad_bwd)
+
+
+def field_and_grad(
+    params: dict,
+    x,
+    k,
+    matmul_dtype: str = "float32",
+    residual_dtype: str = "float32",
+    sine: str = "exact",
+):
+    """The self-model's field in normalised units, f (P, N), and its x-gradient g (P, N, 3)
+    (dimensionless: the scale is isotropic, so it is also the metric gradient) at x (P, N, 3)
+    metres for poses with kinematic features k (P, kin_width). Differentiable in params, x
+    and k by the hand-written VJP above; the same values as `jax.value_and_grad` of
+    `model.sdf_from_features` (times the scale). matmul_dtype / residual_dtype: "float32" or
+    "bfloat16" for the point-batch GEMMs' inputs and the kept activations."""
+    cfg = M.config_from_params(params)
+    if PART_KEY in params:
+        raise NotImplementedError("field_and_grad covers the body's network, not an attached part")
+    if cfg.coord_layers != 1:
+        raise NotImplementedError("field_and_grad supports one coordinate layer (the paper's)")
+    dts = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+    if matmul_dtype not in dts or residual_dtype not in dts or sine not in ("exact", "fast"):
+        raise ValueError(
+            f"matmul_dtype/residual_dtype must be float32 or bfloat16 and sine exact or fast; "
+            f"got {matmul_dtype!r}, {residual_dtype!r}, {sine!r}"
+        )
+    net, n = params["net"], params["norm"]
+    om = n["omega0"]
+    C = net["coord_0"]["kernel"].shape[1]
+    w1 = net["head_0"]["kernel"] * om
+    ws = [net["coord_0"]["kernel"] * om, w1[:C]]
+    bs = [net["coord_0"]["bias"] * om, net["head_0"]["bias"] * om + k @ w1[C:]]
+    for i in range(1, cfg.head_layers):
+        ws.append(net[f"head_{i}"]["kernel"] * om)
+        bs.append(net[f"head_{i}"]["bias"] * om)
+    x_n = (x - n["center"]) * n["scale"]
+    return _field_grad(
+        ws,
+        bs,
+        net["out"]["kernel"][:, 0],
+        net["out"]["bias"][0],
+        x_n,
+        dts[matmul_dtype],
+        dts[residual_dtype],
+        sine,
+    )
+
+
+__all__ = ["fast_sincos", "field_and_grad"]
