@@ -54,16 +54,23 @@ def main():
         mesh = T.data_mesh()
         opt = T.make_optimizer(cfg)
         ds = fake_dataset()
-        for md in ("float32", "bfloat16"):
-            state = {"s": T.init_state(jax.random.PRNGKey(0), ModelConfig(matmul_dtype=md), opt, ds.scene_box, mesh)}
+        # TRAIN_VARIANTS: comma list of matmul_dtype:sine:grad_impl
+        variants = os.environ.get(
+            "TRAIN_VARIANTS", "float32:exact:manual,bfloat16:fast:manual,float32:exact:autodiff"
+        )
+        for v in variants.split(","):
+            md, sn, gi = v.split(":")
+            vcfg = T.TrainConfig(**{**cfg.__dict__, "grad_impl": gi})
+            mcfg = ModelConfig(matmul_dtype=md, sine=sn)
+            state = {"s": T.init_state(jax.random.PRNGKey(0), mcfg, opt, ds.scene_box, mesh)}
             data = T.device_data(ds, mesh)
-            step = T.make_train_step(cfg, LossConfig(), opt, mesh)
+            step = T.make_train_step(vcfg, LossConfig(), opt, mesh, mcfg)
 
             def call():
                 state["s"], m = step(state["s"], data)
                 return m["loss"]
 
-            top_kernels(call, f"train_{md}")
+            top_kernels(call, f"train_{md}_{sn}_{gi}", n=24)
     if "query" in what:
         params = init_params(jax.random.PRNGKey(0))
         x = jax.random.uniform(jax.random.PRNGKey(1), (1 << 22, 3), minval=-0.4, maxval=0.4)
