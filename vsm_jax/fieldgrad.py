@@ -60,12 +60,23 @@ def _sincos(z, sine):
     return fast_sincos(z) if sine == "fast" else (jnp.sin(z), jnp.cos(z))
 
 
-def _fwd_mm(h, w, dt):  # (P, N, K) @ (K, M)
-    return jnp.einsum("pnk,km->pnm", h.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+# The backward GEMMs (x-sweep e, adjoints d̄ and h̄) write their outputs in the residual dtype:
+# f32 accumulation inside the GEMM, half the HBM bytes out and back in for bf16. Only the
+# forward pre-activations z stay f32 (|z| of several rad: bf16 would cost ~1e-2 rad of
+# phase). Benchmarks flip this to compare (`experiments.bench train`, variant "f32out").
+GEMM_OUT_F32 = False
 
 
-def _bwd_mm(d, w, dt):  # (P, N, M) @ (K, M)^T
-    return jnp.einsum("pnm,km->pnk", d.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)
+def _out(rdt):
+    return jnp.float32 if GEMM_OUT_F32 else rdt
+
+
+def _fwd_mm(h, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
+    return jnp.einsum("pnk,km->pnm", h.astype(dt), w.astype(dt), preferred_element_type=out)
+
+
+def _bwd_mm(d, w, dt, out=jnp.float32):  # (P, N, M) @ (K, M)^T
+    return jnp.einsum("pnm,km->pnk", d.astype(dt), w.astype(dt), preferred_element_type=out)
 
 
 def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
@@ -89,9 +100,9 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine):
     d = cs[-1].astype(jnp.float32) * w_out
     es = []
     for i in range(len(ws) - 1, 0, -1):
-        e = _bwd_mm(d, ws[i], dt)
-        es.insert(0, e.astype(rdt))
-        d = cs[i - 1].astype(jnp.float32) * e
+        e = _bwd_mm(d, ws[i], dt, _out(rdt)).astype(rdt)
+        es.insert(0, e)
+        d = cs[i - 1].astype(jnp.float32) * e.astype(jnp.float32)
     g = jnp.einsum("pnm,km->pnk", d, ws[0])  # K = 3: plain f32
     return f, g, (hs, cs, es)
 
@@ -118,25 +129,27 @@ def _field_grad_bwd(dt, rdt, sine, saved, cot):
     gw[0] = jnp.einsum("pnk,pnm->km", g_bar, c[0] * e[0])  # g = d_0 W0^T
     c_bar = []
     for i in range(L):
-        c_bar.append(d_bar * e[i])
+        d_bar = f32(d_bar)
+        c_bar.append((d_bar * e[i]).astype(rdt))
         e_bar = d_bar * c[i]
         gw[i + 1] = _wgrad(e_bar, c[i + 1] * (e[i + 1] if i + 1 < L else w_out), dt)
-        d_bar = _fwd_mm(e_bar, ws[i + 1], dt)
-    c_bar.append(d_bar * w_out)  # d_L = c_L w_out
+        d_bar = _fwd_mm(e_bar, ws[i + 1], dt, _out(rdt))
+    d_bar = f32(d_bar)
+    c_bar.append((d_bar * w_out).astype(rdt))  # d_L = c_L w_out
     gwo = jnp.einsum("pnm->m", d_bar * c[L]) + jnp.einsum("pn,pnm->m", f_bar, h[L])
     gbo = jnp.sum(f_bar)
 
     # Adjoint of the forward pass, from f (and every c̄_i) back to x.
     h_bar = f_bar[..., None] * w_out
     for i in range(L, -1, -1):
-        z_bar = h_bar * c[i] - c_bar[i] * h[i]
+        z_bar = f32(h_bar) * c[i] - f32(c_bar[i]) * h[i]
         if bs[i].ndim == 2:
             gb[i] = jnp.sum(z_bar, axis=1)  # per pose: the first head layer's pose share q
         else:
             gb[i] = jnp.sum(z_bar, axis=(0, 1))
         if i > 0:
             gw[i] = gw[i] + _wgrad(h[i - 1], z_bar, dt)
-            h_bar = _bwd_mm(z_bar, ws[i], dt)
+            h_bar = _bwd_mm(z_bar, ws[i], dt, _out(rdt))
         else:
             gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, z_bar)
             x_bar = jnp.einsum("pnm,km->pnk", z_bar, ws[0])
