@@ -77,7 +77,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; f32out = the hand-written backward's GEMM outputs in f32; highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -99,7 +99,8 @@ def main(argv=None):
             sine="fast" if "fastsin" in v else "exact",
         )
         prec = "highest" if v == "highest" else None
-        vcfg = dataclasses.replace(cfg, grad_impl="autodiff" if "autodiff" in v else "manual")
+        gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
+        vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
         first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         pts = a.poses * 2 * a.points

@@ -104,9 +104,10 @@ def parse_args(argv=None):
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
     p.add_argument(
         "--grad-impl",
-        choices=["manual", "autodiff"],
+        choices=["manual", "fused", "autodiff"],
         help="parameter gradients through the hand-written backward of the field and its "
-        "x-gradient (manual, default) or jax.grad of jax.grad (autodiff)",
+        "x-gradient (manual, default; fused: its GEMMs and their elementwise neighbours in "
+        "Pallas kernels, GPU) or jax.grad of jax.grad (autodiff)",
     )
     p.add_argument(
         "--kin-omega0",

@@ -42,6 +42,11 @@ def main():
     p.add_argument("split", type=int)
     p.add_argument("warps", type=int)
     p.add_argument("--triton-python", required=True, help="python of an env with `triton`")
+    p.add_argument(
+        "--epilogue",
+        help="instead of the forward kernel: the training GEMM + epilogue kernel of this kind "
+        "(sincos, mul, mul2, zbar; `block` = row tile, K = M = 256)",
+    )
     a = p.parse_args()
     params = vsm_jax.load_pretrained()
     folded = F.fold(params, jnp.zeros((1, 4)))
@@ -55,10 +60,23 @@ def main():
         return res
 
     R.lowering.lower_jaxpr_to_triton_module = capture
-    fn = jax.jit(
-        lambda fo, x: F.fused_forward(fo, x, block=a.block, split=a.split, num_warps=a.warps)
-    )
-    fn.trace(folded, jnp.zeros((1, 4096, 3))).lower(lowering_platforms=("cuda",))
+    if a.epilogue:
+        n_in = {"sincos": 0, "mul": 1, "mul2": 2, "zbar": 3}[a.epilogue]
+        act = jnp.zeros((2, 1024, 256), jnp.bfloat16)
+        b = jnp.zeros((2, 256)) if a.epilogue == "sincos" else None
+        fn = jax.jit(
+            lambda a_, w, b, ins: F._mm_epilogue(
+                a.epilogue, a_, w, b, ins, jnp.bfloat16, a.block, a.warps, False
+            )
+        )
+        fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, (act,) * n_in).lower(
+            lowering_platforms=("cuda",)
+        )
+    else:
+        fn = jax.jit(
+            lambda fo, x: F.fused_forward(fo, x, block=a.block, split=a.split, num_warps=a.warps)
+        )
+        fn.trace(folded, jnp.zeros((1, 4096, 3))).lower(lowering_platforms=("cuda",))
     print(f"block {a.block}, split {a.split}, {a.warps} warps: ", end="", flush=True)
     subprocess.run(
         [a.triton_python, "-c", COMPILE, ttir, str(a.warps)],

@@ -83,82 +83,129 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
     return jnp.einsum("pnk,pnm->km", a.astype(dt), b.astype(dt), preferred_element_type=jnp.float32)
 
 
-def _forward(ws, bs, w_out, x, dt, rdt, sine):
+# The four GEMM + elementwise steps of the field's forward and backward sweeps. In XLA each is
+# a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with gemm="pallas"
+# each is one Pallas kernel that applies the elementwise part to the accumulator on chip
+# (vsm_jax.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
+
+
+def _bias(b):
+    return b[:, None, :] if b.ndim == 2 else b
+
+
+def _fwd_layer(h, w, b, dt, rdt, sine, gemm):
+    """z = h W + b -> (sin z, cos z)."""
+    if gemm == "pallas":
+        from vsm_jax import fused as F
+
+        s, c = F.mm_epilogue("sincos", h.astype(dt), w.astype(dt), b, (), rdt)
+        return s, c
+    s, c = _sincos(_fwd_mm(h, w, dt) + _bias(b), sine)
+    return s.astype(rdt), c.astype(rdt)
+
+
+def _xsweep(d, w, c_prev, dt, rdt, gemm):
+    """e = d W^T -> (e, d_prev = cos z_prev * e)."""
+    if gemm == "pallas":
+        from vsm_jax import fused as F
+
+        return F.mm_epilogue("mul", d.astype(dt), w.T.astype(dt), None, (c_prev,), rdt)
+    e = _bwd_mm(d, w, dt, _out(rdt)).astype(rdt)
+    return e, (c_prev.astype(jnp.float32) * e.astype(jnp.float32)).astype(rdt)
+
+
+def _bwd1(e_bar, w, e, c, dt, rdt, gemm):
+    """d̄ = ē W -> (c̄ = d̄ e, ē' = d̄ c)."""
+    if gemm == "pallas":
+        from vsm_jax import fused as F
+
+        return F.mm_epilogue("mul2", e_bar.astype(dt), w.astype(dt), None, (e, c), rdt)
+    d_bar = _fwd_mm(e_bar, w, dt, _out(rdt)).astype(jnp.float32)
+    f32 = jnp.float32
+    return (d_bar * e.astype(f32)).astype(rdt), (d_bar * c.astype(f32)).astype(rdt)
+
+
+def _bwd2(z_bar, w, c, c_bar, h, dt, rdt, gemm):
+    """h̄ = z̄ W^T -> z̄' = h̄ c - c̄ h."""
+    if gemm == "pallas":
+        from vsm_jax import fused as F
+
+        (out,) = F.mm_epilogue("zbar", z_bar.astype(dt), w.T.astype(dt), None, (c, c_bar, h), rdt)
+        return out
+    h_bar = _bwd_mm(z_bar, w, dt, _out(rdt)).astype(jnp.float32)
+    f32 = jnp.float32
+    return (h_bar * c.astype(f32) - c_bar.astype(f32) * h.astype(f32)).astype(rdt)
+
+
+def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     """f (P, N), g (P, N, 3) and the residuals. ws[i] (K_i, M_i); bs[i] (M_i,) or, for the
     first head layer, (P, M_1)."""
-    hs, cs = [], []
-    h = x
-    for i, (w, b) in enumerate(zip(ws, bs)):
-        z = (jnp.einsum("pnk,km->pnm", h, w) if i == 0 else _fwd_mm(h, w, dt)) + (
-            b[:, None, :] if b.ndim == 2 else b
-        )
-        s, c = _sincos(z, sine)
-        hs.append(s.astype(rdt))
-        cs.append(c.astype(rdt))
-        h = s
-    f = jnp.einsum("pnm,m->pn", h, w_out)
-    d = cs[-1].astype(jnp.float32) * w_out
-    es = []
+    f32 = jnp.float32
+    # the coordinate layer (K = 3) in f32 on the vector units: x's phase needs the precision
+    s, c = _sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)
+    hs, cs = [s.astype(rdt)], [c.astype(rdt)]
+    for w, b in zip(ws[1:], bs[1:]):
+        s, c = _fwd_layer(hs[-1], w, b, dt, rdt, sine, gemm)
+        hs.append(s)
+        cs.append(c)
+    f = jnp.einsum("pnm,m->pn", hs[-1].astype(f32), w_out)
+    d = (cs[-1].astype(f32) * w_out).astype(rdt)
+    es, ds = [], [d]
     for i in range(len(ws) - 1, 0, -1):
-        e = _bwd_mm(d, ws[i], dt, _out(rdt)).astype(rdt)
+        e, d = _xsweep(d, ws[i], cs[i - 1], dt, rdt, gemm)
         es.insert(0, e)
-        d = cs[i - 1].astype(jnp.float32) * e.astype(jnp.float32)
-    g = jnp.einsum("pnm,km->pnk", d, ws[0])  # K = 3: plain f32
-    return f, g, (hs, cs, es)
+        ds.insert(0, d)
+    g = jnp.einsum("pnm,km->pnk", d.astype(f32), ws[0])  # K = 3: plain f32
+    return f, g, (hs, cs, es, ds)
 
 
-def _field_grad_fwd(ws, bs, w_out, b_out, x, dt, rdt, sine):
-    f, g, res = _forward(ws, bs, w_out, x, dt, rdt, sine)
+def _field_grad_fwd(ws, bs, w_out, b_out, x, dt, rdt, sine, gemm):
+    f, g, res = _forward(ws, bs, w_out, x, dt, rdt, sine, gemm)
     return (f + b_out, g), (ws, bs, w_out, x, res)
 
 
-def _field_grad_bwd(dt, rdt, sine, saved, cot):
-    ws, bs, w_out, x, (hs, cs, es) = saved
+def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
+    ws, bs, w_out, x, (hs, cs, es, ds) = saved
     f_bar, g_bar = cot
     L = len(ws) - 1
     f32 = lambda t: t.astype(jnp.float32)  # noqa: E731
-    c = [f32(t) for t in cs]
-    h = [f32(t) for t in hs]
-    e = [f32(t) for t in es] + [None]  # e[i] for i < L; e_L is w_out (broadcast)
     gw = [None] * (L + 1)
     gb = [None] * (L + 1)
 
     # Adjoint of the x-sweep, from g back to d_L: d̄_0 = ḡ W0, then per layer
     # c̄_i = d̄_i e_i (kept for the second sweep) and ē_i = d̄_i c_i, d̄_{i+1} = ē_i W_{i+1}.
     d_bar = jnp.einsum("pnk,km->pnm", g_bar, ws[0])
-    gw[0] = jnp.einsum("pnk,pnm->km", g_bar, c[0] * e[0])  # g = d_0 W0^T
-    c_bar = []
+    gw[0] = jnp.einsum("pnk,pnm->km", g_bar, f32(ds[0]))  # g = d_0 W0^T
+    c_bar = [(d_bar * f32(es[0])).astype(rdt)]
+    e_bar = (d_bar * f32(cs[0])).astype(rdt)
     for i in range(L):
-        d_bar = f32(d_bar)
-        c_bar.append((d_bar * e[i]).astype(rdt))
-        e_bar = d_bar * c[i]
-        gw[i + 1] = _wgrad(e_bar, c[i + 1] * (e[i + 1] if i + 1 < L else w_out), dt)
-        d_bar = _fwd_mm(e_bar, ws[i + 1], dt, _out(rdt))
-    d_bar = f32(d_bar)
-    c_bar.append((d_bar * w_out).astype(rdt))  # d_L = c_L w_out
-    gwo = jnp.einsum("pnm->m", d_bar * c[L]) + jnp.einsum("pn,pnm->m", f_bar, h[L])
+        gw[i + 1] = _wgrad(e_bar, ds[i + 1], dt)
+        if i + 1 < L:
+            cb, e_bar = _bwd1(e_bar, ws[i + 1], es[i + 1], cs[i + 1], dt, rdt, gemm)
+            c_bar.append(cb)
+    d_bar = _fwd_mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
+    c_bar.append((d_bar * w_out).astype(rdt))
+    gwo = jnp.einsum("pnm->m", d_bar * f32(cs[L])) + jnp.einsum("pn,pnm->m", f_bar, f32(hs[L]))
     gbo = jnp.sum(f_bar)
 
     # Adjoint of the forward pass, from f (and every c̄_i) back to x.
     h_bar = f_bar[..., None] * w_out
+    z_bar = (h_bar * f32(cs[L]) - f32(c_bar[L]) * f32(hs[L])).astype(rdt)
     for i in range(L, -1, -1):
-        z_bar = f32(h_bar) * c[i] - f32(c_bar[i]) * h[i]
-        if bs[i].ndim == 2:
-            gb[i] = jnp.sum(z_bar, axis=1)  # per pose: the first head layer's pose share q
-        else:
-            gb[i] = jnp.sum(z_bar, axis=(0, 1))
+        zf = f32(z_bar)
+        gb[i] = jnp.sum(zf, axis=1) if bs[i].ndim == 2 else jnp.sum(zf, axis=(0, 1))
         if i > 0:
-            gw[i] = gw[i] + _wgrad(h[i - 1], z_bar, dt)
-            h_bar = _bwd_mm(z_bar, ws[i], dt, _out(rdt))
+            gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
+            z_bar = _bwd2(z_bar, ws[i], cs[i - 1], c_bar[i - 1], hs[i - 1], dt, rdt, gemm)
         else:
-            gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, z_bar)
-            x_bar = jnp.einsum("pnm,km->pnk", z_bar, ws[0])
+            gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, zf)
+            x_bar = jnp.einsum("pnm,km->pnk", zf, ws[0])
     return gw, gb, gwo, gbo, x_bar
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _field_grad(ws, bs, w_out, b_out, x, dt, rdt, sine):
-    f, g, _ = _forward(ws, bs, w_out, x, dt, rdt, sine)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _field_grad(ws, bs, w_out, b_out, x, dt, rdt, sine, gemm):
+    f, g, _ = _forward(ws, bs, w_out, x, dt, rdt, sine, gemm)
     return f + b_out, g
 
 
@@ -172,6 +219,7 @@ def field_and_grad(
     matmul_dtype: str = "float32",
     residual_dtype: str = "float32",
     sine: str = "exact",
+    gemm: str = "xla",
 ):
     """The self-model's field in normalised units, f (P, N), and its x-gradient g (P, N, 3)
     (dimensionless: the scale is isotropic, so it is also the metric gradient) at x (P, N, 3)
@@ -185,10 +233,15 @@ def field_and_grad(
     if cfg.coord_layers != 1:
         raise NotImplementedError("field_and_grad supports one coordinate layer (the paper's)")
     dts = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-    if matmul_dtype not in dts or residual_dtype not in dts or sine not in ("exact", "fast"):
+    if (
+        matmul_dtype not in dts
+        or residual_dtype not in dts
+        or sine not in ("exact", "fast")
+        or gemm not in ("xla", "pallas")
+    ):
         raise ValueError(
-            f"matmul_dtype/residual_dtype must be float32 or bfloat16 and sine exact or fast; "
-            f"got {matmul_dtype!r}, {residual_dtype!r}, {sine!r}"
+            f"matmul_dtype/residual_dtype must be float32 or bfloat16, sine exact or fast and "
+            f"gemm xla or pallas; got {matmul_dtype!r}, {residual_dtype!r}, {sine!r}, {gemm!r}"
         )
     net, n = params["net"], params["norm"]
     om = n["omega0"]
@@ -209,6 +262,7 @@ def field_and_grad(
         dts[matmul_dtype],
         dts[residual_dtype],
         sine,
+        gemm,
     )
 
 

@@ -228,4 +228,102 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
     return out[0] if single else out
 
 
-__all__ = ["fold", "fused_forward", "fused_sdf"]
+def _cos_approx(z):
+    from jax.experimental.pallas import triton as plgpu
+
+    (c,) = plgpu.elementwise_inline_asm(
+        "cos.approx.f32 $0, $1;",
+        args=[z],
+        constraints="=f,f",
+        pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(z.shape, jnp.float32)],
+    )
+    return c
+
+
+def _epilogue(kind, acc, ins, approx):
+    """The elementwise step applied to a GEMM tile's f32 accumulator (vsm_jax.fieldgrad)."""
+    f32 = jnp.float32
+    if kind == "sincos":  # forward layer: (sin z, cos z)
+        if approx:
+            return _sin(acc, "raw"), _cos_approx(acc)
+        return jnp.sin(acc), jnp.cos(acc)
+    if kind == "mul":  # x-sweep: (e, cos z_prev * e)
+        return acc, ins[0].astype(f32) * acc
+    if kind == "mul2":  # first adjoint sweep: (d̄ e, d̄ cos z)
+        return acc * ins[0].astype(f32), acc * ins[1].astype(f32)
+    if kind == "zbar":  # second adjoint sweep: h̄ cos z - c̄ sin z
+        c, cb, h = (t.astype(f32) for t in ins)
+        return (acc * c - cb * h,)
+    raise ValueError(f"unknown epilogue {kind!r}")
+
+
+_N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1}
+
+
+@functools.partial(
+    jax.jit, static_argnames=("kind", "out_dtype", "block", "num_warps", "interpret")
+)
+def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
+    P, N, K = a.shape
+    M = w.shape[1]
+    bm, bn = block, min(block, M)
+    T = N // bm
+    grid = (P * T, M // bn)
+    a2 = a.reshape(P * N, K)
+    row = pl.BlockSpec((bm, K), lambda i, j: (i, 0))
+    tile = pl.BlockSpec((bm, bn), lambda i, j: (i, j))
+    specs, args = [row, pl.BlockSpec((K, bn), lambda i, j: (0, j))], [a2, w]
+    if b is not None:
+        if b.ndim == 2:  # one bias row per pose: tile i lies in pose i // T
+            specs.append(pl.BlockSpec((None, bn), lambda i, j: (i // T, j)))
+        else:
+            specs.append(pl.BlockSpec((bn,), lambda i, j: (j,)))
+        args.append(b.astype(jnp.float32))
+    for t in ins:
+        specs.append(tile)
+        args.append(t.reshape(P * N, M))
+    n_in = len(args)
+
+    def kernel(*refs):
+        acc = jnp.dot(refs[0][...], refs[1][...], preferred_element_type=jnp.float32)
+        if b is not None:
+            acc = acc + refs[2][...][None, :]
+        extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
+        for r, o in zip(refs[n_in:], _epilogue(kind, acc, extra, not interpret)):
+            r[...] = o.astype(r.dtype)
+
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    outs = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * _N_OUT[kind],
+        grid=grid,
+        in_specs=specs,
+        out_specs=[tile] * _N_OUT[kind],
+        interpret=interpret,
+        **kw,
+    )(*args)
+    return tuple(o.reshape(P, N, M) for o in outs)
+
+
+def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, block=128, num_warps=8, interpret=None):
+    """One Pallas kernel for `epilogue(a @ w + b, *ins)` over (P, N, .) activations: the GEMM
+    tile's accumulator stays on chip for the elementwise step, which XLA would run as a second
+    kernel over the GEMM's output in HBM. a (P, N, K) bf16, w (K, M), b None, (M,) or one row
+    per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile."""
+    if interpret is None:
+        interpret = not _on_gpu()
+    P, N, _ = a.shape
+    pad = -N % block
+    if pad:
+        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad), (0, 0)))  # noqa: E731
+        a, ins = padn(a), tuple(padn(t) for t in ins)
+    outs = _mm_epilogue(kind, a, w, b, tuple(ins), out_dtype, block, num_warps, interpret)
+    return tuple(o[:, :N] for o in outs) if pad else outs
+
+
+__all__ = ["fold", "fused_forward", "fused_sdf", "mm_epilogue"]

@@ -103,9 +103,10 @@ def pose_loss_terms(
 def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None), grad_impl="autodiff"):
     """Weighted total over a batch of poses and its terms. grad_impl "autodiff": jax.grad of
     the per-pose field (vmap over poses); "manual": `fieldgrad.field_and_grad`, the same values
-    with a hand-written backward pass (the fast path for training, README Speed)."""
-    if grad_impl == "manual":
-        terms = _batch_terms_manual(params, cfg, batch, compute)
+    with a hand-written backward pass (the fast path for training, README Speed); "fused": the
+    same with each GEMM and its elementwise neighbours in one Pallas kernel (GPU; bf16)."""
+    if grad_impl in ("manual", "fused"):
+        terms = _batch_terms_manual(params, cfg, batch, compute, grad_impl == "fused")
     elif grad_impl == "autodiff":
         terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
             params,
@@ -119,14 +120,14 @@ def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None), grad_
             compute,
         )
     else:
-        raise ValueError(f"grad_impl must be 'autodiff' or 'manual'; got {grad_impl!r}")
+        raise ValueError(f"grad_impl must be 'autodiff', 'manual' or 'fused'; got {grad_impl!r}")
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     w = cfg.weights()
     total = sum(w[k] * terms[k] for k in terms)
     return total, terms
 
 
-def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute):
+def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=False):
     from vsm_jax.fieldgrad import field_and_grad
 
     md, sine = compute
@@ -142,6 +143,7 @@ def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute):
         matmul_dtype=md,
         residual_dtype=md,
         sine=sine or "exact",
+        gemm="pallas" if pallas else "xla",
     )
     return jax.vmap(terms_from_values, in_axes=(None, 0, 0, 0, 0, 0, 0, None))(
         cfg,

@@ -44,7 +44,8 @@ class TrainConfig:
     ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
     seed: int = 0
     # "manual": the field and x-gradient with a hand-written backward pass (vsm_jax.fieldgrad;
-    # the same gradients, fewer HBM passes); "autodiff": jax.grad of jax.grad.
+    # the same gradients, fewer HBM passes); "fused": the same with Pallas GEMM + epilogue
+    # kernels (GPU); "autodiff": jax.grad of jax.grad.
     grad_impl: str = "manual"
 
 
