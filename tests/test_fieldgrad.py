@@ -135,3 +135,22 @@ def test_bad_input(setup):
         field_and_grad({**p, "attached": {}}, x, k)
     with pytest.raises(ValueError, match="grad_impl"):
         batch_loss(p, LossConfig(), {}, grad_impl="numeric")
+
+
+def test_pallas_epilogue_kernels_match_autodiff(setup):
+    """gemm="pallas" (each GEMM and its elementwise neighbours in one Pallas kernel; run by
+    the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile."""
+    p, x, a, _ = setup
+    wf = jax.random.normal(jax.random.PRNGKey(3), x.shape[:2])
+    wg = jax.random.normal(jax.random.PRNGKey(4), x.shape)
+
+    def pallas(p, x, k):
+        return field_and_grad(p, x, k, gemm="pallas")
+
+    got = jax.value_and_grad(lambda net: _loss(pallas, {**p, "net": net}, x, a, wf, wg))(p["net"])
+    ref = jax.value_and_grad(lambda net: _loss(_autodiff, {**p, "net": net}, x, a, wf, wg))(
+        p["net"]
+    )
+    np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)
+    for g, r in zip(jax.tree_util.tree_leaves(got[1]), jax.tree_util.tree_leaves(ref[1])):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
