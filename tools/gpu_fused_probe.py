@@ -2,7 +2,7 @@
 hung compile cannot take the rest down), compile timed apart from the steady state, the
 error against the XLA model in f32, one JSON line appended to OUT/fused_probe.jsonl.
 
-    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw]} [POINTS]
+    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
 """
 
 import json
@@ -76,11 +76,13 @@ def main():
                 row[f"{md}-{sn}_points_per_s"] = N / steady(xla(md, sn), params, x, a, reps=5)
         else:
             b, s, w, st, *rest = what.split(":")
+            md = "float16" if "f16" in rest else "bfloat16"
+            rest = [r for r in rest if r != "f16"]
             sine = {(): True, ("exact",): False, ("raw",): "raw"}[tuple(rest)]
             cfg = dict(
                 block=int(b), split=int(s), num_warps=int(w), num_stages=int(st), approx_sine=sine
             )
-            fo = F.fold(params, a)
+            fo = F.fold(params, a, md)
             fn = jax.jit(lambda fo, x: F.fused_forward(fo, x, **cfg))
             t = time.perf_counter()
             c = fn.lower(fo, x).compile()

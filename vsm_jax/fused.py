@@ -72,7 +72,9 @@ def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
     h0 = net["head_0"]
     w1 = h0["kernel"] * w_om
     b1 = h0["bias"] * w_om + k @ w1[C:]  # [P, H]: the pose's share of the first head layer
-    dt = jnp.bfloat16 if matmul_dtype == "bfloat16" else jnp.float32
+    # float16: the same tensor-core rate as bf16 with 3 more mantissa bits (activations are in
+    # [-1, 1] and the folded weights far inside f16's range)
+    dt = {"bfloat16": jnp.bfloat16, "float16": jnp.float16, "float32": jnp.float32}[matmul_dtype]
     hidden = [
         ((net[f"head_{i}"]["kernel"] * w_om).astype(dt), net[f"head_{i}"]["bias"] * w_om)
         for i in range(1, cfg.head_layers)
