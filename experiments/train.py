@@ -26,7 +26,9 @@ from vsm_jax.train import TrainConfig
 # paper's network and batch with our faster schedule.
 PRESETS = {
     "cpu": dict(
-        model=ModelConfig(head_width=128, head_layers=2),
+        # the polynomial sincos (|error| < 3e-7): XLA's CPU sin and cos are the step's
+        # largest cost there once the backward is hand-written (training 68 s instead of 156 s)
+        model=ModelConfig(head_width=128, head_layers=2, sine="fast"),
         train=TrainConfig(
             steps=1500,
             batch_poses=8,
