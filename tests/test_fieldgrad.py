@@ -133,6 +133,10 @@ def test_bad_input(setup):
         field_and_grad(p, x, k, matmul_dtype="float16")
     with pytest.raises(NotImplementedError, match="attached part"):
         field_and_grad({**p, "attached": {}}, x, k)
+    with pytest.raises(ValueError, match=r"x \(P, N, 3\)"):
+        field_and_grad(p, x[0], k)
+    with pytest.raises(ValueError, match="kinematic features"):
+        field_and_grad(p, x, k[:1])
     with pytest.raises(ValueError, match="grad_impl"):
         batch_loss(p, LossConfig(), {}, grad_impl="numeric")
 

@@ -243,6 +243,11 @@ def field_and_grad(
             f"matmul_dtype/residual_dtype must be float32 or bfloat16, sine exact or fast and "
             f"gemm xla or pallas; got {matmul_dtype!r}, {residual_dtype!r}, {sine!r}, {gemm!r}"
         )
+    if x.ndim != 3 or x.shape[-1] != 3 or k.shape != (x.shape[0], cfg.kin_width):
+        raise ValueError(
+            f"field_and_grad takes x (P, N, 3) metres and kinematic features k (P, "
+            f"{cfg.kin_width}); got {x.shape} and {k.shape}"
+        )
     net, n = params["net"], params["norm"]
     om = n["omega0"]
     C = net["coord_0"]["kernel"].shape[1]
