@@ -6,10 +6,11 @@ own backward pass: XLA then runs tens of elementwise kernels over every 256-wide
 (sine, cosine, their products and the second-order terms, each a pass over HBM), and those
 passes, not the GEMMs, set the step time on a GPU (README, Speed).
 
-Here the forward computes f and g in one reverse sweep and keeps, per layer, sin z, cos z and
-the sweep's pre-product e (optionally in bf16); the VJP is written out below. Per layer that
-is 4 GEMMs of the point batch (forward, x-sweep, and the two adjoint sweeps) plus 2 for the
-weight gradient, and a handful of elementwise passes that XLA fuses around them.
+Here the forward computes f and g in one reverse sweep and keeps, per layer, sin z, cos z,
+the sweep's pre-product e and its product d = cos z * e (optionally in bf16); the VJP is
+written out below. Per layer that is 4 GEMMs of the point batch (forward, x-sweep, and the
+two adjoint sweeps) plus 2 for the weight gradient, and a handful of elementwise passes
+that XLA fuses around them (or, with gemm="pallas", that run inside the GEMM kernels).
 
 Layers in folded form (omega0 in the weights, x normalised): layer 0 is the coordinate layer
 z0 = x W0 + b0 (3 -> C); head layers i = 1..L: z_i = h_{i-1} W_i + b_i with b_1 the pose's
