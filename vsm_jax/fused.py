@@ -319,7 +319,13 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, block=128, num_warps=8, i
     per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile."""
     if interpret is None:
         interpret = not _on_gpu()
-    P, N, _ = a.shape
+    P, N, K = a.shape
+    pow2 = lambda n: n >= 16 and n & (n - 1) == 0  # noqa: E731
+    if not interpret and not (pow2(K) and pow2(w.shape[1])):
+        raise ValueError(
+            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
+            f"(Triton blocks); got {K} -> {w.shape[1]}: use grad_impl='manual'"
+        )
     pad = -N % block
     if pad:
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad), (0, 0)))  # noqa: E731
