@@ -105,6 +105,11 @@ def parse_args(argv=None):
     p.add_argument("--offsurface-points", type=int)
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"])
     p.add_argument(
+        "--sine",
+        choices=["exact", "fast"],
+        help="the field's sine: XLA's (exact) or the range-reduced polynomial (fast, |error| < 3e-7)",
+    )
+    p.add_argument(
         "--grad-impl",
         choices=["manual", "fused", "autodiff"],
         help="parameter gradients through the hand-written backward of the field and its "
@@ -147,6 +152,8 @@ def build_configs(args):
     m = pre["model"]
     if args.matmul_dtype:
         m = dataclasses.replace(m, matmul_dtype=args.matmul_dtype)
+    if args.sine:
+        m = dataclasses.replace(m, sine=args.sine)
     if args.kin_omega0 is not None:
         m = dataclasses.replace(m, kin_omega0=args.kin_omega0)
     return m, t, LossConfig(kind=args.loss)
