@@ -28,7 +28,10 @@ PRESETS = {
     "cpu": dict(
         # the polynomial sincos (|error| < 3e-7): XLA's CPU sin and cos are the step's
         # largest cost there once the backward is hand-written (training 68 s instead of 156 s)
-        model=ModelConfig(head_width=128, head_layers=2, sine="fast"),
+        # and the kinematic branch at omega = 3, as the shipped model: at the paper's 30 the
+        # 900 training poses do not generalise (held-out surface 4.7 mm, but 5.0 mm with a
+        # wrong pose; at 3: 2.7 mm against 82 mm, seventh session)
+        model=ModelConfig(head_width=128, head_layers=2, sine="fast", kin_omega0=3.0),
         train=TrainConfig(
             steps=1500,
             batch_poses=8,
