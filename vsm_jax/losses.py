@@ -132,6 +132,8 @@ def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=Fa
 
     md, sine = compute
     md = md or "float32"
+    # the kinematic branch (P x ~50 kFLOP) in f32 and through autodiff; its features enter
+    # field_and_grad as the first head layer's per-pose bias
     k = jax.vmap(lambda a: kinematic_features(params, a))(batch["qpos"])
     other = batch["free_x"] if cfg.kind == "paper" else batch["obs_x"]
     S = batch["surf_x"].shape[1]
