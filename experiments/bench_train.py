@@ -102,7 +102,14 @@ def main(argv=None):
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
-        first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
+        try:
+            first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
+        except Exception as e:  # one variant failing (e.g. a kernel that does not compile)
+            print(f"{v:22s} FAILED: {type(e).__name__}: {str(e)[:300]}")
+            rows.append({"variant": v, "grad_impl": gi, "error": f"{type(e).__name__}: {e}"[:2000]})
+            continue
+        finally:
+            FG.GEMM_OUT_F32 = False
         pts = a.poses * 2 * a.points
         rows.append(
             {
