@@ -14,6 +14,7 @@ from vsm_jax.data import load_dataset as load_dataset
 from vsm_jax.data import observe_depth as observe_depth
 from vsm_jax.data import render_observation as render_observation
 from vsm_jax.data import write_dataset as write_dataset
+from vsm_jax.fieldgrad import field_and_grad as field_and_grad
 from vsm_jax.fused import fused_sdf as fused_sdf
 from vsm_jax.model import ModelConfig as ModelConfig
 from vsm_jax.model import init_params as init_params
