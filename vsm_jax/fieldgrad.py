@@ -72,70 +72,53 @@ def _out(rdt):
     return jnp.float32 if GEMM_OUT_F32 else rdt
 
 
-def _fwd_mm(h, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
-    return jnp.einsum("pnk,km->pnm", h.astype(dt), w.astype(dt), preferred_element_type=out)
-
-
-def _bwd_mm(d, w, dt, out=jnp.float32):  # (P, N, M) @ (K, M)^T
-    return jnp.einsum("pnm,km->pnk", d.astype(dt), w.astype(dt), preferred_element_type=out)
+def _mm(a, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
+    return jnp.einsum("pnk,km->pnm", a.astype(dt), w.astype(dt), preferred_element_type=out)
 
 
 def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
     return jnp.einsum("pnk,pnm->km", a.astype(dt), b.astype(dt), preferred_element_type=jnp.float32)
 
 
-# The four GEMM + elementwise steps of the field's forward and backward sweeps. In XLA each is
-# a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with gemm="pallas"
-# each is one Pallas kernel that applies the elementwise part to the accumulator on chip
+# The four GEMM + elementwise steps of the sweeps, named by their elementwise part:
+#   "sincos"  forward layer      z = h W + b       -> (sin z, cos z)
+#   "mul"     x-sweep            e = d W^T         -> (e, cos z_prev * e)
+#   "mul2"    first adjoint      d̄ = ē W           -> (c̄ = d̄ e, ē' = d̄ cos z)
+#   "zbar"    second adjoint     h̄ = z̄ W^T         -> z̄' = h̄ cos z - c̄ sin z
+# In XLA each is a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with
+# gemm="pallas" each is one Pallas kernel that applies `epilogue` to the accumulator on chip
 # (vsm_jax.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
+N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1}
 
 
-def _bias(b):
-    return b[:, None, :] if b.ndim == 2 else b
-
-
-def _fwd_layer(h, w, b, dt, rdt, sine, gemm):
-    """z = h W + b -> (sin z, cos z)."""
-    if gemm == "pallas":
-        from vsm_jax import fused as F
-
-        s, c = F.mm_epilogue("sincos", h.astype(dt), w.astype(dt), b, (), rdt)
-        return s, c
-    s, c = _sincos(_fwd_mm(h, w, dt) + _bias(b), sine)
-    return s.astype(rdt), c.astype(rdt)
-
-
-def _xsweep(d, w, c_prev, dt, rdt, gemm):
-    """e = d W^T -> (e, d_prev = cos z_prev * e)."""
-    if gemm == "pallas":
-        from vsm_jax import fused as F
-
-        return F.mm_epilogue("mul", d.astype(dt), w.T.astype(dt), None, (c_prev,), rdt)
-    e = _bwd_mm(d, w, dt, _out(rdt)).astype(rdt)
-    return e, (c_prev.astype(jnp.float32) * e.astype(jnp.float32)).astype(rdt)
-
-
-def _bwd1(e_bar, w, e, c, dt, rdt, gemm):
-    """d̄ = ē W -> (c̄ = d̄ e, ē' = d̄ c)."""
-    if gemm == "pallas":
-        from vsm_jax import fused as F
-
-        return F.mm_epilogue("mul2", e_bar.astype(dt), w.astype(dt), None, (e, c), rdt)
-    d_bar = _fwd_mm(e_bar, w, dt, _out(rdt)).astype(jnp.float32)
+def epilogue(kind, acc, ins, sincos=None):
+    """The elementwise part of step `kind` on the f32 GEMM result acc; ins are the tiles it
+    reads (residuals), sincos the (sin, cos) function of the forward step."""
     f32 = jnp.float32
-    return (d_bar * e.astype(f32)).astype(rdt), (d_bar * c.astype(f32)).astype(rdt)
+    if kind == "sincos":
+        return (sincos or (lambda z: (jnp.sin(z), jnp.cos(z))))(acc)
+    if kind == "mul":
+        return acc, ins[0].astype(f32) * acc
+    if kind == "mul2":
+        return acc * ins[0].astype(f32), acc * ins[1].astype(f32)
+    if kind == "zbar":
+        c, cb, h = (t.astype(f32) for t in ins)
+        return (acc * c - cb * h,)
+    raise ValueError(f"unknown step {kind!r}")
 
 
-def _bwd2(z_bar, w, c, c_bar, h, dt, rdt, gemm):
-    """h̄ = z̄ W^T -> z̄' = h̄ c - c̄ h."""
+def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
+    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype."""
     if gemm == "pallas":
         from vsm_jax import fused as F
 
-        (out,) = F.mm_epilogue("zbar", z_bar.astype(dt), w.T.astype(dt), None, (c, c_bar, h), rdt)
-        return out
-    h_bar = _bwd_mm(z_bar, w, dt, _out(rdt)).astype(jnp.float32)
-    f32 = jnp.float32
-    return (h_bar * c.astype(f32) - c_bar.astype(f32) * h.astype(f32)).astype(rdt)
+        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt)
+    # the forward pre-activations stay f32 (see GEMM_OUT_F32)
+    acc = _mm(a, w, dt, jnp.float32 if kind == "sincos" else _out(rdt)).astype(jnp.float32)
+    if b is not None:
+        acc = acc + (b[:, None, :] if b.ndim == 2 else b)
+    outs = epilogue(kind, acc, ins, lambda z: _sincos(z, sine))
+    return tuple(t.astype(rdt) for t in outs)
 
 
 def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
@@ -146,14 +129,14 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     s, c = _sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)
     hs, cs = [s.astype(rdt)], [c.astype(rdt)]
     for w, b in zip(ws[1:], bs[1:]):
-        s, c = _fwd_layer(hs[-1], w, b, dt, rdt, sine, gemm)
+        s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
         hs.append(s)
         cs.append(c)
     f = jnp.einsum("pnm,m->pn", hs[-1].astype(f32), w_out)
     d = (cs[-1].astype(f32) * w_out).astype(rdt)
     es, ds = [], [d]
     for i in range(len(ws) - 1, 0, -1):
-        e, d = _xsweep(d, ws[i], cs[i - 1], dt, rdt, gemm)
+        e, d = _step("mul", d, ws[i].T, None, (cs[i - 1],), dt, rdt, sine, gemm)
         es.insert(0, e)
         ds.insert(0, d)
     g = jnp.einsum("pnm,km->pnk", d.astype(f32), ws[0])  # K = 3: plain f32
@@ -182,9 +165,11 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     for i in range(L):
         gw[i + 1] = _wgrad(e_bar, ds[i + 1], dt)
         if i + 1 < L:
-            cb, e_bar = _bwd1(e_bar, ws[i + 1], es[i + 1], cs[i + 1], dt, rdt, gemm)
+            cb, e_bar = _step(
+                "mul2", e_bar, ws[i + 1], None, (es[i + 1], cs[i + 1]), dt, rdt, sine, gemm
+            )
             c_bar.append(cb)
-    d_bar = _fwd_mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
+    d_bar = _mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
     c_bar.append((d_bar * w_out).astype(rdt))
     gwo = jnp.einsum("pnm->m", d_bar * f32(cs[L])) + jnp.einsum("pn,pnm->m", f_bar, f32(hs[L]))
     gbo = jnp.sum(f_bar)
@@ -197,7 +182,17 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
         gb[i] = jnp.sum(zf, axis=1) if bs[i].ndim == 2 else jnp.sum(zf, axis=(0, 1))
         if i > 0:
             gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
-            z_bar = _bwd2(z_bar, ws[i], cs[i - 1], c_bar[i - 1], hs[i - 1], dt, rdt, gemm)
+            (z_bar,) = _step(
+                "zbar",
+                z_bar,
+                ws[i].T,
+                None,
+                (cs[i - 1], c_bar[i - 1], hs[i - 1]),
+                dt,
+                rdt,
+                sine,
+                gemm,
+            )
         else:
             gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, zf)
             x_bar = jnp.einsum("pnm,km->pnk", zf, ws[0])

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
+from . import fieldgrad as FG
 from . import model as M
 from .attach import PART_KEY
 
@@ -35,17 +36,22 @@ def _sin(z, approx):
     approx == "raw": no reduction (the MUFU's own error grows ~1e-6 per 2 pi of |z|)."""
     if not approx:
         return jnp.sin(z)
+    r = z if approx == "raw" else z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
+    return _mufu("sin", r)
+
+
+def _mufu(op: str, z):
+    """The GPU's hardware sin.approx / cos.approx (MUFU) on an f32 tile, by inline PTX."""
     from jax.experimental.pallas import triton as plgpu
 
-    r = z if approx == "raw" else z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
-    (s,) = plgpu.elementwise_inline_asm(
-        "sin.approx.f32 $0, $1;",
-        args=[r],
+    (out,) = plgpu.elementwise_inline_asm(
+        f"{op}.approx.f32 $0, $1;",
+        args=[z],
         constraints="=f,f",
         pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct(r.shape, jnp.float32)],
+        result_shape_dtypes=[jax.ShapeDtypeStruct(z.shape, jnp.float32)],
     )
-    return s
+    return out
 
 
 def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
@@ -230,39 +236,6 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
     return out[0] if single else out
 
 
-def _cos_approx(z):
-    from jax.experimental.pallas import triton as plgpu
-
-    (c,) = plgpu.elementwise_inline_asm(
-        "cos.approx.f32 $0, $1;",
-        args=[z],
-        constraints="=f,f",
-        pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct(z.shape, jnp.float32)],
-    )
-    return c
-
-
-def _epilogue(kind, acc, ins, approx):
-    """The elementwise step applied to a GEMM tile's f32 accumulator (vsm_jax.fieldgrad)."""
-    f32 = jnp.float32
-    if kind == "sincos":  # forward layer: (sin z, cos z)
-        if approx:
-            return _sin(acc, "raw"), _cos_approx(acc)
-        return jnp.sin(acc), jnp.cos(acc)
-    if kind == "mul":  # x-sweep: (e, cos z_prev * e)
-        return acc, ins[0].astype(f32) * acc
-    if kind == "mul2":  # first adjoint sweep: (d̄ e, d̄ cos z)
-        return acc * ins[0].astype(f32), acc * ins[1].astype(f32)
-    if kind == "zbar":  # second adjoint sweep: h̄ cos z - c̄ sin z
-        c, cb, h = (t.astype(f32) for t in ins)
-        return (acc * c - cb * h,)
-    raise ValueError(f"unknown epilogue {kind!r}")
-
-
-_N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1}
-
-
 @functools.partial(
     jax.jit, static_argnames=("kind", "out_dtype", "block", "num_warps", "interpret")
 )
@@ -292,7 +265,8 @@ def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
         if b is not None:
             acc = acc + refs[2][...][None, :]
         extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
-        for r, o in zip(refs[n_in:], _epilogue(kind, acc, extra, not interpret)):
+        mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
+        for r, o in zip(refs[n_in:], FG.epilogue(kind, acc, extra, mufu)):
             r[...] = o.astype(r.dtype)
 
     kw = {}
@@ -302,10 +276,10 @@ def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     outs = pl.pallas_call(
         kernel,
-        out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * _N_OUT[kind],
+        out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * FG.N_OUT[kind],
         grid=grid,
         in_specs=specs,
-        out_specs=[tile] * _N_OUT[kind],
+        out_specs=[tile] * FG.N_OUT[kind],
         interpret=interpret,
         **kw,
     )(*args)
