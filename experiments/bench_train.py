@@ -16,6 +16,7 @@ import numpy as np
 
 from experiments._benchutil import timed, write_json
 from vsm_jax import fieldgrad as FG
+from vsm_jax import fused as F
 from vsm_jax import train as T
 from vsm_jax.losses import LossConfig
 from vsm_jax.model import PAPER_SCENE_BOX, ModelConfig
@@ -77,7 +78,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; k64 = the Pallas kernels with a pipelined 64-wide K loop; highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -102,6 +103,8 @@ def main(argv=None):
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
+        if "k64" in v:  # the Pallas kernels with a pipelined K loop (64-wide, 3 stages)
+            F.MM_TILE.update(block_k=64, stages=3)
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)
@@ -110,6 +113,7 @@ def main(argv=None):
             continue
         finally:
             FG.GEMM_OUT_F32 = False
+            F.MM_TILE.update(block_k=None, stages=1)
         pts = a.poses * 2 * a.points
         rows.append(
             {

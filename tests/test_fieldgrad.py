@@ -141,9 +141,14 @@ def test_bad_input(setup):
         batch_loss(p, LossConfig(), {}, grad_impl="numeric")
 
 
-def test_pallas_epilogue_kernels_match_autodiff(setup):
+@pytest.mark.parametrize("tile", [{}, {"block_k": 16, "stages": 2}], ids=["one-k", "k-loop"])
+def test_pallas_epilogue_kernels_match_autodiff(setup, tile, monkeypatch):
     """gemm="pallas" (each GEMM and its elementwise neighbours in one Pallas kernel; run by
-    the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile."""
+    the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile;
+    with the K dimension in one block and as a loop over 16-wide K tiles."""
+    from vsm_jax import fused as F
+
+    monkeypatch.setattr(F, "MM_TILE", {**F.MM_TILE, **tile})
     p, x, a, _ = setup
     wf = jax.random.normal(jax.random.PRNGKey(3), x.shape[:2])
     wg = jax.random.normal(jax.random.PRNGKey(4), x.shape)

@@ -5,7 +5,7 @@
 source tools/device_setup.sh
 mkdir -p $OUT/train $OUT/train-triton-any
 timeout 150 python3 -m experiments.bench train --steps-per-call 5 --out $OUT/train \
-  --variants ${VARIANTS:-bf16,autodiff,default,bf16-f32out,bf16-pallas} 2>&1 | grep -v warp
+  --variants ${VARIANTS:-bf16,autodiff,default,bf16-f32out,bf16-pallas,bf16-pallas-k64} 2>&1 | grep -v warp
 XLA_FLAGS=--xla_gpu_triton_gemm_any=true timeout 60 python3 -m experiments.bench train \
   --steps-per-call 5 --out $OUT/train-triton-any --variants bf16 2>&1 | grep -v warp
 POSES=${POSES:-1000} RUNS=${RUNS:-manual:bfloat16 autodiff:float32} STEPS=${STEPS:-3000} TLIM=75 \

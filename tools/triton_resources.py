@@ -23,7 +23,7 @@ COMPILE = r"""
 import glob, os, re, subprocess, sys, triton
 from triton.backends.compiler import GPUTarget
 path, warps = sys.argv[1], int(sys.argv[2])
-k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": 1})
+k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": int(sys.argv[3])})
 open(path + ".ptx", "w").write(k.asm["ptx"])
 bin_dir = os.path.dirname(triton.__file__) + "/backends/nvidia/bin/"
 ptxas = (glob.glob(bin_dir + "ptxas-blackwell") or glob.glob(bin_dir + "ptxas"))[0]
@@ -47,6 +47,9 @@ def main():
         help="instead of the forward kernel: the training GEMM + epilogue kernel of this kind "
         "(sincos, mul, mul2, zbar; `block` = row tile, K = M = 256)",
     )
+    p.add_argument("--block-n", type=int, help="with --epilogue: the column tile (default block)")
+    p.add_argument("--block-k", type=int, help="with --epilogue: the K tile of a pipelined loop")
+    p.add_argument("--stages", type=int, default=1, help="with --epilogue: pipeline stages")
     a = p.parse_args()
     params = vsm_jax.load_pretrained()
     folded = F.fold(params, jnp.zeros((1, 4)))
@@ -66,7 +69,8 @@ def main():
         b = jnp.zeros((2, 256)) if a.epilogue == "sincos" else None
         fn = jax.jit(
             lambda a_, w, b, ins: F._mm_epilogue(
-                a.epilogue, a_, w, b, ins, jnp.bfloat16, a.block, a.warps, False
+                a.epilogue, a_, w, b, ins, jnp.bfloat16, a.block, a.warps, False, a.block_n,
+                a.block_k, a.stages,
             )
         )
         fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, (act,) * n_in).lower(
@@ -79,7 +83,7 @@ def main():
         fn.trace(folded, jnp.zeros((1, 4096, 3))).lower(lowering_platforms=("cuda",))
     print(f"block {a.block}, split {a.split}, {a.warps} warps: ", end="", flush=True)
     subprocess.run(
-        [a.triton_python, "-c", COMPILE, ttir, str(a.warps)],
+        [a.triton_python, "-c", COMPILE, ttir, str(a.warps), str(a.stages)],
         check=True,
         env={"TRITON_DEFAULT_FP_FUSION": "1", "PATH": "/usr/bin:/bin"},
     )

@@ -237,12 +237,35 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
 
 
 @functools.partial(
-    jax.jit, static_argnames=("kind", "out_dtype", "block", "num_warps", "interpret")
+    jax.jit,
+    static_argnames=(
+        "kind",
+        "out_dtype",
+        "block",
+        "num_warps",
+        "interpret",
+        "block_n",
+        "block_k",
+        "stages",
+    ),
 )
-def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
+def _mm_epilogue(
+    kind,
+    a,
+    w,
+    b,
+    ins,
+    out_dtype,
+    block,
+    num_warps,
+    interpret,
+    block_n=None,
+    block_k=None,
+    stages=1,
+):
     P, N, K = a.shape
     M = w.shape[1]
-    bm, bn = block, min(block, M)
+    bm, bn = block, min(block_n or block, M)
     T = N // bm
     grid = (P * T, M // bn)
     a2 = a.reshape(P * N, K)
@@ -260,8 +283,20 @@ def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
         args.append(t.reshape(P * N, M))
     n_in = len(args)
 
+    bk = block_k or K
+
     def kernel(*refs):
-        acc = jnp.dot(refs[0][...], refs[1][...], preferred_element_type=jnp.float32)
+        # with block_k < K a loop over K that Triton's pipeliner multi-buffers (`stages`): the
+        # next operand tiles load while the current ones multiply
+        def body(i, acc):
+            ks = pl.ds(i * bk, bk)
+            a_, w_ = refs[0][:, ks], refs[1][ks, :]
+            return acc + jnp.dot(a_, w_, preferred_element_type=jnp.float32)
+
+        if bk == K:
+            acc = jnp.dot(refs[0][...], refs[1][...], preferred_element_type=jnp.float32)
+        else:
+            acc = jax.lax.fori_loop(0, K // bk, body, jnp.zeros((bm, bn), jnp.float32))
         if b is not None:
             acc = acc + refs[2][...][None, :]
         extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
@@ -273,7 +308,7 @@ def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
 
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=stages)
     outs = pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * FG.N_OUT[kind],
@@ -286,11 +321,21 @@ def _mm_epilogue(kind, a, w, b, ins, out_dtype, block, num_warps, interpret):
     return tuple(o.reshape(P, N, M) for o in outs)
 
 
-def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, block=128, num_warps=8, interpret=None):
+# The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps; with
+# `block_k` a K loop pipelined over `stages` buffers (128 x 128 x 64 at 3 stages: 96 KB of
+# shared memory, 174-243 registers, no spills for sm_90a by tools/triton_resources.py).
+# Benchmarks set it to compare layouts (`experiments.bench train`, variant "pallas-k64").
+MM_TILE = {"block": 128, "num_warps": 8, "block_n": None, "block_k": None, "stages": 1}
+
+
+def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
     """One Pallas kernel for `epilogue(a @ w + b, *ins)` over (P, N, .) activations: the GEMM
     tile's accumulator stays on chip for the elementwise step, which XLA would run as a second
     kernel over the GEMM's output in HBM. a (P, N, K) bf16, w (K, M), b None, (M,) or one row
-    per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile."""
+    per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile;
+    `tile` overrides MM_TILE's entries."""
+    t = {**MM_TILE, **tile}
+    block = t["block"]
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
@@ -304,7 +349,21 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, block=128, num_warps=8, i
     if pad:
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad), (0, 0)))  # noqa: E731
         a, ins = padn(a), tuple(padn(t) for t in ins)
-    outs = _mm_epilogue(kind, a, w, b, tuple(ins), out_dtype, block, num_warps, interpret)
+    bk = t["block_k"] if t["block_k"] and K % t["block_k"] == 0 and K > t["block_k"] else None
+    outs = _mm_epilogue(
+        kind,
+        a,
+        w,
+        b,
+        tuple(ins),
+        out_dtype,
+        block,
+        t["num_warps"],
+        interpret,
+        t["block_n"],
+        bk,
+        t["stages"] if bk else 1,
+    )
     return tuple(o[:, :N] for o in outs) if pad else outs
 
 
