@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 
 import jax
@@ -78,7 +79,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; k64 = the Pallas kernels with a pipelined 64-wide K loop; highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64 / -k64s2 / -k64s3w4 = the Pallas kernels with a pipelined 64-wide K loop (3 stages, 8 warps unless given); highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -103,8 +104,11 @@ def main(argv=None):
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
-        if "k64" in v:  # the Pallas kernels with a pipelined K loop (64-wide, 3 stages)
-            F.MM_TILE.update(block_k=64, stages=3)
+        kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?", v)
+        if kt:  # the Pallas kernels with a pipelined K loop: -k64 (3 stages), -k64s2, -k64s3w4
+            F.MM_TILE.update(
+                block_k=int(kt[1]), stages=int(kt[2] or 3), num_warps=int(kt[3] or 8)
+            )
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)
@@ -113,7 +117,7 @@ def main(argv=None):
             continue
         finally:
             FG.GEMM_OUT_F32 = False
-            F.MM_TILE.update(block_k=None, stages=1)
+            F.MM_TILE.update(block_k=None, stages=1, num_warps=8)
         pts = a.poses * 2 * a.points
         rows.append(
             {
