@@ -66,6 +66,9 @@ class _null:
         return False
 
 
+_TILE0 = dict(F.MM_TILE)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench train")
     p.add_argument("--poses", type=int, default=32)
@@ -79,7 +82,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64 / -k64s2 / -k64s3w4 = the Pallas kernels with a pipelined 64-wide K loop (3 stages, 8 warps unless given); highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64 / -k64s2 / -k64s3w4 = the Pallas kernels' K loop tile, stages, warps (-k1: K in one block); highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -105,7 +108,10 @@ def main(argv=None):
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
         kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?", v)
-        if kt:  # the Pallas kernels with a pipelined K loop: -k64 (3 stages), -k64s2, -k64s3w4
+        if re.search(r"-k1(?!\d)", v):  # -k1: K in one block, no loop
+            F.MM_TILE.update(block_k=None, stages=1)
+            kt = None
+        if kt:  # the Pallas kernels' K loop: -k64 (3 stages), -k64s2, -k64s3w4 (default MM_TILE)
             F.MM_TILE.update(
                 block_k=int(kt[1]), stages=int(kt[2] or 3), num_warps=int(kt[3] or 8)
             )
@@ -117,7 +123,7 @@ def main(argv=None):
             continue
         finally:
             FG.GEMM_OUT_F32 = False
-            F.MM_TILE.update(block_k=None, stages=1, num_warps=8)
+            F.MM_TILE.update(_TILE0)
         pts = a.poses * 2 * a.points
         rows.append(
             {

@@ -321,11 +321,12 @@ def _mm_epilogue(
     return tuple(o.reshape(P, N, M) for o in outs)
 
 
-# The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps; with
-# `block_k` a K loop pipelined over `stages` buffers (128 x 128 x 64 at 3 stages: 96 KB of
-# shared memory, 174-243 registers, no spills for sm_90a by tools/triton_resources.py).
-# Benchmarks set it to compare layouts (`experiments.bench train`, variant "pallas-k64").
-MM_TILE = {"block": 128, "num_warps": 8, "block_n": None, "block_k": None, "stages": 1}
+# The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps, a
+# K loop over `block_k` (None: one block) pipelined over `stages` buffers. 128 x 128 x 64 at
+# 3 stages (96 KB of shared memory, 174-243 registers, no spills for sm_90a by
+# tools/triton_resources.py) was the fastest train step on an H200 (eighth session, 4.92 ms
+# against 5.30 ms with K in one block; `experiments.bench train` variants "-k64s2" etc.).
+MM_TILE = {"block": 128, "num_warps": 8, "block_n": None, "block_k": 64, "stages": 3}
 
 
 def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
