@@ -82,7 +82,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64 / -k64s2 / -k64s3w4 = the Pallas kernels' K loop tile, stages, warps (-k1: K in one block); highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -107,13 +107,17 @@ def main(argv=None):
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
-        kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?", v)
-        if re.search(r"-k1(?!\d)", v):  # -k1: K in one block, no loop
-            F.MM_TILE.update(block_k=None, stages=1)
-            kt = None
-        if kt:  # the Pallas kernels' K loop: -k64 (3 stages), -k64s2, -k64s3w4 (default MM_TILE)
+        # the Pallas kernels' tiles (MM_TILE): -k64 K loop tile, s3 stages, w8 warps, b128
+        # points, n128 columns (-k1: K in one block); unnamed parts keep MM_TILE's default
+        kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?(?:b(\d+))?(?:n(\d+))?", v)
+        if kt:
+            k_, s_, w_, b_, n_ = (int(t) if t else None for t in kt.groups())
             F.MM_TILE.update(
-                block_k=int(kt[1]), stages=int(kt[2] or 3), num_warps=int(kt[3] or 8)
+                block_k=None if k_ == 1 else k_,
+                stages=s_ or (1 if k_ == 1 else _TILE0["stages"]),
+                num_warps=w_ or _TILE0["num_warps"],
+                block=b_ or _TILE0["block"],
+                block_n=n_,
             )
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
