@@ -247,6 +247,7 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
         "block_n",
         "block_k",
         "stages",
+        "col_first",
     ),
 )
 def _mm_epilogue(
@@ -262,21 +263,30 @@ def _mm_epilogue(
     block_n=None,
     block_k=None,
     stages=1,
+    col_first=False,
 ):
     P, N, K = a.shape
     M = w.shape[1]
     bm, bn = block, min(block_n or block, M)
     T = N // bm
-    grid = (P * T, M // bn)
+    # col_first: the column tiles of one row tile are neighbours in launch order (grid x runs
+    # fastest), so the second read of that row tile of `a` comes from L2 rather than HBM.
+    # CUDA caps grid y at 65,535 rows of tiles.
+    col_first = col_first and M > bn and P * T <= 65535
+    grid = (M // bn, P * T) if col_first else (P * T, M // bn)
+
+    def spec(shape, f):  # f(i = row tile, j = column tile) -> block index
+        return pl.BlockSpec(shape, (lambda j, i: f(i, j)) if col_first else f)
+
     a2 = a.reshape(P * N, K)
-    row = pl.BlockSpec((bm, K), lambda i, j: (i, 0))
-    tile = pl.BlockSpec((bm, bn), lambda i, j: (i, j))
-    specs, args = [row, pl.BlockSpec((K, bn), lambda i, j: (0, j))], [a2, w]
+    row = spec((bm, K), lambda i, j: (i, 0))
+    tile = spec((bm, bn), lambda i, j: (i, j))
+    specs, args = [row, spec((K, bn), lambda i, j: (0, j))], [a2, w]
     if b is not None:
         if b.ndim == 2:  # one bias row per pose: tile i lies in pose i // T
-            specs.append(pl.BlockSpec((None, bn), lambda i, j: (i // T, j)))
+            specs.append(spec((None, bn), lambda i, j: (i // T, j)))
         else:
-            specs.append(pl.BlockSpec((bn,), lambda i, j: (j,)))
+            specs.append(spec((bn,), lambda i, j: (j,)))
         args.append(b.astype(jnp.float32))
     for t in ins:
         specs.append(tile)
@@ -326,7 +336,14 @@ def _mm_epilogue(
 # 3 stages (96 KB of shared memory, 174-243 registers, no spills for sm_90a by
 # tools/triton_resources.py) was the fastest train step on an H200 (eighth session, 4.92 ms
 # against 5.30 ms with K in one block; `experiments.bench train` variants "-k64s2" etc.).
-MM_TILE = {"block": 128, "num_warps": 8, "block_n": None, "block_k": 64, "stages": 3}
+MM_TILE = {
+    "block": 128,
+    "num_warps": 8,
+    "block_n": None,
+    "block_k": 64,
+    "stages": 3,
+    "col_first": False,
+}
 
 
 def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
@@ -364,6 +381,7 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
         t["block_n"],
         bk,
         t["stages"] if bk else 1,
+        t["col_first"],
     )
     return tuple(o[:, :N] for o in outs) if pad else outs
 
