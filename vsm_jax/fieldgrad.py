@@ -108,11 +108,13 @@ def epilogue(kind, acc, ins, sincos=None):
 
 
 def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
-    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype."""
+    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype. The Pallas
+    "zbar" kernel also returns z̄'s sums over each pose's points (P, M), for the bias
+    gradient, which the XLA path takes in the backward pass itself."""
     if gemm == "pallas":
         from vsm_jax import fused as F
 
-        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt)
+        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt, col_sums=kind == "zbar")
     # the forward pre-activations stay f32 (see GEMM_OUT_F32)
     acc = _mm(a, w, dt, jnp.float32 if kind == "sincos" else _out(rdt)).astype(jnp.float32)
     if b is not None:
@@ -177,12 +179,15 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     # Adjoint of the forward pass, from f (and every c̄_i) back to x.
     h_bar = f_bar[..., None] * w_out
     z_bar = (h_bar * f32(cs[L]) - f32(c_bar[L]) * f32(hs[L])).astype(rdt)
+    z_sum = None  # z̄'s sums over each pose's points, where the step returned them
     for i in range(L, -1, -1):
         zf = f32(z_bar)
-        gb[i] = jnp.sum(zf, axis=1) if bs[i].ndim == 2 else jnp.sum(zf, axis=(0, 1))
+        if z_sum is None:
+            z_sum = jnp.sum(zf, axis=1)
+        gb[i] = z_sum if bs[i].ndim == 2 else jnp.sum(z_sum, axis=0)
         if i > 0:
             gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
-            (z_bar,) = _step(
+            z_bar, *z_sum = _step(
                 "zbar",
                 z_bar,
                 ws[i].T,
@@ -193,6 +198,7 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
                 sine,
                 gemm,
             )
+            z_sum = z_sum[0] if z_sum else None
         else:
             gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, zf)
             x_bar = jnp.einsum("pnm,km->pnk", zf, ws[0])

@@ -248,6 +248,7 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
         "block_k",
         "stages",
         "col_first",
+        "col_sums",
     ),
 )
 def _mm_epilogue(
@@ -264,6 +265,7 @@ def _mm_epilogue(
     block_k=None,
     stages=1,
     col_first=False,
+    col_sums=False,
 ):
     P, N, K = a.shape
     M = w.shape[1]
@@ -311,24 +313,35 @@ def _mm_epilogue(
             acc = acc + refs[2][...][None, :]
         extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
         mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
-        for r, o in zip(refs[n_in:], FG.epilogue(kind, acc, extra, mufu)):
+        outs = FG.epilogue(kind, acc, extra, mufu)
+        for r, o in zip(refs[n_in:], outs):
             r[...] = o.astype(r.dtype)
+        if col_sums:  # this tile's column sums of the first output (a bias gradient's share)
+            refs[-1][...] = jnp.sum(outs[0], axis=0)
 
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
 
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=stages)
+    out_shape = [jax.ShapeDtypeStruct((P * N, M), out_dtype)] * FG.N_OUT[kind]
+    out_specs = [tile] * FG.N_OUT[kind]
+    if col_sums:
+        out_shape.append(jax.ShapeDtypeStruct((P * T, M), jnp.float32))
+        out_specs.append(spec((None, bn), lambda i, j: (i, j)))
     outs = pl.pallas_call(
         kernel,
-        out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * FG.N_OUT[kind],
+        out_shape=out_shape,
         grid=grid,
         in_specs=specs,
-        out_specs=[tile] * FG.N_OUT[kind],
+        out_specs=out_specs,
         interpret=interpret,
         **kw,
     )(*args)
-    return tuple(o.reshape(P, N, M) for o in outs)
+    res = tuple(o.reshape(P, N, M) for o in outs[: FG.N_OUT[kind]])
+    if col_sums:  # per pose: the tiles of pose p are rows p T .. p T + T - 1
+        res += (outs[-1].reshape(P, T, M).sum(axis=1),)
+    return res
 
 
 # The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps, a
@@ -346,12 +359,14 @@ MM_TILE = {
 }
 
 
-def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
+def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=False, **tile):
     """One Pallas kernel for `epilogue(a @ w + b, *ins)` over (P, N, .) activations: the GEMM
     tile's accumulator stays on chip for the elementwise step, which XLA would run as a second
     kernel over the GEMM's output in HBM. a (P, N, K) bf16, w (K, M), b None, (M,) or one row
-    per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile;
-    `tile` overrides MM_TILE's entries."""
+    per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile
+    (zero rows, which add nothing to col_sums); `tile` overrides MM_TILE's entries. col_sums:
+    also return the first output's sums over each pose's points, (P, M) f32, taken in the
+    kernel from the f32 values (saves XLA a pass over the output for a bias gradient)."""
     t = {**MM_TILE, **tile}
     block = t["block"]
     if interpret is None:
@@ -382,8 +397,11 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, **tile):
         bk,
         t["stages"] if bk else 1,
         t["col_first"],
+        col_sums,
     )
-    return tuple(o[:, :N] for o in outs) if pad else outs
+    if pad:
+        outs = tuple(o[:, :N] for o in outs[: FG.N_OUT[kind]]) + outs[FG.N_OUT[kind] :]
+    return outs
 
 
 __all__ = ["fold", "fused_forward", "fused_sdf", "mm_epilogue"]
