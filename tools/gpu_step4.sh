@@ -2,6 +2,6 @@
 # more CTAs per SM with 64-point / 64-column tiles) against the default and the baselines.
 source tools/device_setup.sh
 mkdir -p $OUT/train
-timeout 240 python3 -m experiments.bench train --steps-per-call 5 --out $OUT/train --variants \
-  ${VARIANTS:-bf16-pallas,bf16-pallas-cf,bf16-pallas-k64s3w4b64n128,bf16-pallas-k64s3w4b64n128-cf,bf16-pallas-k64s3w4b64n64-cf,bf16-pallas-k64s3w4b128n64-cf,bf16-pallas-k64s3w8b64n256,bf16,autodiff} \
+timeout 150 python3 -m experiments.bench train --steps-per-call 5 --out $OUT/train --variants \
+  ${VARIANTS:-bf16-pallas,bf16-pallas-cf,bf16-pallas-k64s3w4b64n128-cf,bf16-pallas-k64s3w4b64n64-cf,bf16,autodiff} \
   2>&1 | grep -v warp
