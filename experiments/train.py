@@ -23,7 +23,7 @@ from vsm_jax.train import TrainConfig
 
 # Presets: (model, train, collection) — "cpu" fits a 2-core machine in minutes; "paper" is
 # the paper's network and batch (32 poses x 9,600 points) with its lr 5e-5; "gpu" is the
-# paper's network and batch with our faster schedule.
+# paper's network and batch with our faster schedule and bf16 matmuls.
 PRESETS = {
     "cpu": dict(
         # the polynomial sincos (|error| < 3e-7): XLA's CPU sin and cos are the step's
@@ -60,7 +60,10 @@ PRESETS = {
         collect=dict(poses=10_000, width=640, height=480, points=8192, off_points=8192),
     ),
     "gpu": dict(
-        model=ModelConfig(),
+        # bf16 matmuls: with grad_impl "auto" that is the Pallas step (4.9 ms against 8.9 ms for
+        # jax.grad of jax.grad in f32 on an H200), at the f32 model's accuracy (1,000 poses,
+        # 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm; results/gpu-train-8/)
+        model=ModelConfig(matmul_dtype="bfloat16"),
         train=TrainConfig(
             steps=20_000,
             batch_poses=32,
@@ -114,10 +117,11 @@ def parse_args(argv=None):
     )
     p.add_argument(
         "--grad-impl",
-        choices=["manual", "fused", "autodiff"],
+        choices=["auto", "manual", "fused", "autodiff"],
         help="parameter gradients through the hand-written backward of the field and its "
-        "x-gradient (manual, default; fused: its GEMMs and their elementwise neighbours in "
-        "Pallas kernels, GPU) or jax.grad of jax.grad (autodiff)",
+        "x-gradient (manual; fused: its GEMMs and their elementwise neighbours in Pallas "
+        "kernels, one GPU) or jax.grad of jax.grad (autodiff); auto (default): fused on one "
+        "GPU with bf16 matmuls, else manual",
     )
     p.add_argument(
         "--kin-omega0",

@@ -168,3 +168,16 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile, monkeypatch):
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)
     for g, r in zip(jax.tree_util.tree_leaves(got[1]), jax.tree_util.tree_leaves(ref[1])):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
+
+
+def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
+    """ "auto" picks the Pallas step only on one GPU with bf16 matmuls: on this CPU (where Pallas
+    would run in its interpreter) it is the XLA hand-written backward; explicit choices stay."""
+    from vsm_jax.train import resolve_grad_impl
+
+    bf16 = M.ModelConfig(matmul_dtype="bfloat16")
+    assert jax.default_backend() == "cpu"
+    assert resolve_grad_impl("auto", bf16) == "manual"
+    assert resolve_grad_impl("auto", None) == "manual"
+    for gi in ("manual", "fused", "autodiff"):
+        assert resolve_grad_impl(gi, bf16) == gi
