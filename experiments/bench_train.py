@@ -82,7 +82,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32 matmuls at 'highest' precision (no TF32)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -108,7 +108,7 @@ def main(argv=None):
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
         # the Pallas kernels' tiles (MM_TILE): -k64 K loop tile, s3 stages, w8 warps, b128
-        # points, n128 columns (-k1: K in one block); -cf = column tiles of a row tile launched together; unnamed parts keep MM_TILE's default
+        # points, n128 columns (-k1: K in one block); unnamed parts keep MM_TILE's default
         kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?(?:b(\d+))?(?:n(\d+))?", v)
         if kt:
             k_, s_, w_, b_, n_ = (int(t) if t else None for t in kt.groups())
@@ -120,6 +120,7 @@ def main(argv=None):
                 block_n=n_,
             )
         F.MM_TILE["col_first"] = "-cf" in v  # column tiles of a row tile launched together
+        F.MM_TILE["col_sums"] = "-cs" in v  # the zbar kernel sums z̄ for the bias gradient
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)

@@ -50,6 +50,8 @@ def main():
     p.add_argument("--block-n", type=int, help="with --epilogue: the column tile (default block)")
     p.add_argument("--block-k", type=int, help="with --epilogue: the K tile of a pipelined loop")
     p.add_argument("--stages", type=int, default=1, help="with --epilogue: pipeline stages")
+    p.add_argument("--col-first", action="store_true", help="with --epilogue: column-first grid")
+    p.add_argument("--col-sums", action="store_true", help="with --epilogue: column sums out")
     a = p.parse_args()
     params = vsm_jax.load_pretrained()
     folded = F.fold(params, jnp.zeros((1, 4)))
@@ -70,7 +72,7 @@ def main():
         fn = jax.jit(
             lambda a_, w, b, ins: F._mm_epilogue(
                 a.epilogue, a_, w, b, ins, jnp.bfloat16, a.block, a.warps, False, a.block_n,
-                a.block_k, a.stages,
+                a.block_k, a.stages, a.col_first, a.col_sums,
             )
         )
         fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, (act,) * n_in).lower(

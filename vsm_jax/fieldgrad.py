@@ -108,13 +108,14 @@ def epilogue(kind, acc, ins, sincos=None):
 
 
 def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
-    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype. The Pallas
-    "zbar" kernel also returns z̄'s sums over each pose's points (P, M), for the bias
-    gradient, which the XLA path takes in the backward pass itself."""
+    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype. With
+    fused.MM_TILE["col_sums"] the Pallas "zbar" kernel also returns z̄'s sums over each pose's
+    points (P, M) for the bias gradient, which otherwise the backward pass takes itself."""
     if gemm == "pallas":
         from vsm_jax import fused as F
 
-        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt, col_sums=kind == "zbar")
+        sums = kind == "zbar" and F.MM_TILE["col_sums"]
+        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt, col_sums=sums)
     # the forward pre-activations stay f32 (see GEMM_OUT_F32)
     acc = _mm(a, w, dt, jnp.float32 if kind == "sincos" else _out(rdt)).astype(jnp.float32)
     if b is not None:

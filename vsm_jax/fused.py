@@ -349,6 +349,8 @@ def _mm_epilogue(
 # 3 stages (96 KB of shared memory, 174-243 registers, no spills for sm_90a by
 # tools/triton_resources.py) was the fastest train step on an H200 (eighth session, 4.92 ms
 # against 5.30 ms with K in one block; `experiments.bench train` variants "-k64s2" etc.).
+# col_first and col_sums are written and tested in the interpreter, not yet timed on a GPU
+# (variants "-cf", "-cs"), so they are off.
 MM_TILE = {
     "block": 128,
     "num_warps": 8,
@@ -356,6 +358,7 @@ MM_TILE = {
     "block_k": 64,
     "stages": 3,
     "col_first": False,
+    "col_sums": False,  # the zbar kernel also sums z̄ for the bias gradient (fieldgrad._step)
 }
 
 
