@@ -4,5 +4,9 @@
 source tools/device_setup.sh
 mkdir -p $OUT/train
 timeout 200 python3 -m experiments.bench train --steps-per-call 5 --out $OUT/train --variants \
-  ${VARIANTS:-bf16-pallas,bf16-pallas-cs,bf16-pallas-cf,bf16-pallas-cf-cs,bf16-pallas-k64s3w4b64n128-cf,bf16-pallas-k64s3w4b64n64-cf,bf16,autodiff} \
+  ${VARIANTS:-bf16-pallas,bf16-pallas-cs,bf16-pallas-cf,bf16-pallas-cf-cs,bf16-pallas-k64s3w4b64n128-cf,bf16-pallas-k64s3w4b64n64-cf,bf16-pallas-k64s3w8b64n256,bf16,autodiff} \
   2>&1 | grep -v warp
+# the fused forward kernel with f16 GEMMs beside the default bf16 one (16.8 M points, one pose)
+for c in 128:2:8:1:raw 128:2:8:1:raw:f16; do
+  timeout 60 python3 tools/gpu_fused_probe.py $OUT $c 2>&1 | grep -v warp | tail -1
+done
