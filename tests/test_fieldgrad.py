@@ -184,3 +184,8 @@ def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
     assert resolve_grad_impl("auto", None) == "manual"
     for gi in ("manual", "fused", "autodiff"):
         assert resolve_grad_impl(gi, bf16) == gi
+    # a network field_and_grad does not cover trains through jax.grad of jax.grad
+    two = M.ModelConfig(coord_layers=2)
+    with pytest.raises(NotImplementedError):
+        field_and_grad(M.init_params(jax.random.PRNGKey(0), two), jnp.zeros((1, 4, 3)), None)
+    assert resolve_grad_impl("auto", two) == "autodiff"

@@ -53,10 +53,13 @@ class TrainConfig:
 def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None, mesh=None) -> str:
     """The implementation "auto" stands for here. Not fused on CPU (Pallas would run in its
     interpreter), nor over several devices (XLA cannot partition a Pallas call: it would
-    gather the batch onto each device)."""
+    gather the batch onto each device); jax.grad of jax.grad for networks the hand-written
+    backward does not cover (more than one coordinate layer)."""
     if grad_impl != "auto":
         return grad_impl
     m = model_cfg or ModelConfig()
+    if m.coord_layers != 1:  # the hand-written backward covers the paper's one coordinate layer
+        return "autodiff"
     pow2 = lambda n: n >= 16 and n & (n - 1) == 0  # noqa: E731
     fused = (
         jax.default_backend() == "gpu"
