@@ -109,7 +109,7 @@ def test_bad_training_input(synth, tmp_path):
 
 
 SHARDED = textwrap.dedent("""
-    import os, sys, json
+    import dataclasses, os, sys, json
     sys.path.insert(0, {root!r})
     import jax, numpy as np
     from tests._synth import make_synth
@@ -119,17 +119,36 @@ SHARDED = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     ds = make_synth(R.load_robot(), n_poses=5, n_points=256, n_off=256)
     opt = T.make_optimizer(CFG)
-    out = {{}}
-    for n in (1, 2):
-        mesh = T.data_mesh(jax.devices()[:n])
-        state = T.init_state(jax.random.PRNGKey(0), TINY, opt, ds.scene_box, mesh)
-        data = T.device_data(ds, mesh)
-        step = T.make_train_step(CFG, LossConfig(), opt, mesh)
-        state, m = step(state, data)
-        out[n] = (np.asarray(m["loss"]), [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)])
-    np.testing.assert_allclose(out[1][0], out[2][0], rtol=2e-5)
-    for a, b in zip(out[1][1], out[2][1]):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # the default step, and the Pallas one (interpreted here), which runs per device under
+    # shard_map: its parameter gradients must still be summed over both devices' poses
+    for gi, cfg in (("auto", CFG), ("fused", dataclasses.replace(CFG, steps_per_call=3))):
+        cfg = dataclasses.replace(cfg, grad_impl=gi)
+        out = {{}}
+        for n in (1, 2):
+            mesh = T.data_mesh(jax.devices()[:n])
+            state = T.init_state(jax.random.PRNGKey(0), TINY, opt, ds.scene_box, mesh)
+            data = T.device_data(ds, mesh)
+            step = T.make_train_step(cfg, LossConfig(), opt, mesh, TINY)
+            state, m = step(state, data)
+            out[n] = (np.asarray(m["loss"]), [np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)])
+        np.testing.assert_allclose(out[1][0], out[2][0], rtol=2e-5)
+        for a, b in zip(out[1][1], out[2][1]):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # and the parameter gradient itself (Adam's updates hide its scale): the Pallas loss's
+    # on two devices against one
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    from vsm_jax.losses import batch_loss
+    m1, m2 = T.data_mesh(jax.devices()[:1]), T.data_mesh()
+    params = T.init_state(jax.random.PRNGKey(0), TINY, opt, ds.scene_box, m1).params
+    batch = T.draw_batch(jax.random.PRNGKey(5), T.device_data(ds, m1), CFG, True)
+    def grad(mesh, b):
+        p = jax.device_put(params, NamedSharding(mesh, P()))
+        loss = lambda net: batch_loss({{**p, "net": net}}, LossConfig(), b, (None, None), "fused", mesh)[0]
+        return jax.jit(jax.grad(loss))(p["net"])
+    g1 = grad(m1, batch)
+    g2 = grad(m2, jax.device_put(batch, NamedSharding(m2, P("data"))))
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(np.abs(a).max()))
     print("SHARDED_OK")
 """)
 

@@ -7,9 +7,11 @@ where the paper's weights were set. Each term is returned separately for logging
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec as P
 
 from vsm_jax.model import kinematic_features, sdf_from_features
 
@@ -100,13 +102,17 @@ def pose_loss_terms(
     return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale)
 
 
-def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None), grad_impl="autodiff"):
+def batch_loss(
+    params, cfg: LossConfig, batch: dict, compute=(None, None), grad_impl="autodiff", mesh=None
+):
     """Weighted total over a batch of poses and its terms. grad_impl "autodiff": jax.grad of
     the per-pose field (vmap over poses); "manual": `fieldgrad.field_and_grad`, the same values
     with a hand-written backward pass (the fast path for training, README Speed); "fused": the
-    same with each GEMM and its elementwise neighbours in one Pallas kernel (GPU; bf16)."""
+    same with each GEMM and its elementwise neighbours in one Pallas kernel (GPU; bf16). mesh:
+    the 1-D "data" mesh the batch's pose axis is sharded over; with "fused" on several devices
+    each runs the kernels on its own poses (XLA cannot partition a Pallas call itself)."""
     if grad_impl in ("manual", "fused"):
-        terms = _batch_terms_manual(params, cfg, batch, compute, grad_impl == "fused")
+        terms = _batch_terms_manual(params, cfg, batch, compute, grad_impl == "fused", mesh)
     elif grad_impl == "autodiff":
         terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
             params,
@@ -127,7 +133,7 @@ def batch_loss(params, cfg: LossConfig, batch: dict, compute=(None, None), grad_
     return total, terms
 
 
-def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=False):
+def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=False, mesh=None):
     from vsm_jax.fieldgrad import field_and_grad
 
     md, sine = compute
@@ -137,16 +143,26 @@ def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=Fa
     k = jax.vmap(lambda a: kinematic_features(params, a))(batch["qpos"])
     other = batch["free_x"] if cfg.kind == "paper" else batch["obs_x"]
     S = batch["surf_x"].shape[1]
-    # one call over both point sets: the GEMMs see one (P, S + O) batch
-    f, g = field_and_grad(
-        params,
-        jnp.concatenate([batch["surf_x"], other], axis=1),
-        k,
+    fg = functools.partial(
+        field_and_grad,
         matmul_dtype=md,
         residual_dtype=md,
         sine=sine or "exact",
         gemm="pallas" if pallas else "xla",
     )
+    if pallas and mesh is not None and mesh.size > 1:
+        # each device runs the kernels on its poses; params replicated, and shard_map's
+        # transpose sums their gradients over the devices (check_vma off: the custom VJP's
+        # per-device parameter cotangents are summed by that transpose, as the test checks)
+        fg = jax.shard_map(
+            fg,
+            mesh=mesh,
+            in_specs=(P(), P("data"), P("data")),
+            out_specs=(P("data"), P("data")),
+            check_vma=False,
+        )
+    # one call over both point sets: the GEMMs see one (P, S + O) batch
+    f, g = fg(params, jnp.concatenate([batch["surf_x"], other], axis=1), k)
     return jax.vmap(terms_from_values, in_axes=(None, 0, 0, 0, 0, 0, 0, None))(
         cfg,
         f[:, :S],

@@ -45,16 +45,16 @@ class TrainConfig:
     seed: int = 0
     # "manual": the field and x-gradient with a hand-written backward pass (vsm_jax.fieldgrad;
     # the same gradients, fewer HBM passes); "fused": the same with Pallas GEMM + epilogue
-    # kernels (GPU); "autodiff": jax.grad of jax.grad; "auto": fused on one GPU with bf16
+    # kernels (GPU); "autodiff": jax.grad of jax.grad; "auto": fused on GPUs with bf16
     # matmuls and power-of-two widths (the fastest measured step), else manual.
     grad_impl: str = "auto"
 
 
-def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None, mesh=None) -> str:
-    """The implementation "auto" stands for here. Not fused on CPU (Pallas would run in its
-    interpreter), nor over several devices (XLA cannot partition a Pallas call: it would
-    gather the batch onto each device); jax.grad of jax.grad for networks the hand-written
-    backward does not cover (more than one coordinate layer)."""
+def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
+    """The implementation "auto" stands for here: fused on GPUs (over several, each runs the
+    kernels on its own poses: losses.batch_loss), not on CPU (Pallas would run in its
+    interpreter); jax.grad of jax.grad for networks the hand-written backward does not cover
+    (more than one coordinate layer)."""
     if grad_impl != "auto":
         return grad_impl
     m = model_cfg or ModelConfig()
@@ -63,7 +63,6 @@ def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None, mesh=None) 
     pow2 = lambda n: n >= 16 and n & (n - 1) == 0  # noqa: E731
     fused = (
         jax.default_backend() == "gpu"
-        and (mesh is None or mesh.size == 1)
         and m.matmul_dtype == "bfloat16"
         and pow2(m.head_width)
         and pow2(m.coord_width)
@@ -182,10 +181,10 @@ def make_train_step(
     need_obs = loss_cfg.kind == "metric"
     compute = (model_cfg.matmul_dtype, model_cfg.sine) if model_cfg is not None else (None, None)
     shard = NamedSharding(mesh, P("data")) if mesh is not None else None
-    grad_impl = resolve_grad_impl(cfg.grad_impl, model_cfg, mesh)
+    grad_impl = resolve_grad_impl(cfg.grad_impl, model_cfg)
 
     def loss_fn(net, norm, batch):
-        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute, grad_impl)
+        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute, grad_impl, mesh)
 
     def one_step(state: TrainState, data):
         rng, key = jax.random.split(state.rng)
