@@ -120,8 +120,8 @@ def parse_args(argv=None):
         choices=["auto", "manual", "fused", "autodiff"],
         help="parameter gradients through the hand-written backward of the field and its "
         "x-gradient (manual; fused: its GEMMs and their elementwise neighbours in Pallas "
-        "kernels, one GPU) or jax.grad of jax.grad (autodiff); auto (default): fused on one "
-        "GPU with bf16 matmuls, else manual",
+        "kernels, GPU) or jax.grad of jax.grad (autodiff); auto (default): fused on GPUs "
+        "with bf16 matmuls, else manual",
     )
     p.add_argument(
         "--kin-omega0",
