@@ -175,7 +175,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile, monkeypatch):
 
 def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
     """ "auto" picks the Pallas step only on GPUs with bf16 matmuls: on this CPU (where Pallas
-    would run in its interpreter) it is the XLA hand-written backward; explicit choices stay."""
+    would run in its interpreter) it is the XLA hand-written backward, and jax.grad of jax.grad
+    for a network that backward does not cover; explicit choices stay."""
     from vsm_jax.train import resolve_grad_impl
 
     bf16 = M.ModelConfig(matmul_dtype="bfloat16")
