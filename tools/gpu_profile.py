@@ -58,6 +58,11 @@ def main():
         mesh = T.data_mesh()
         opt = T.make_optimizer(cfg)
         ds = fake_dataset()
+        # MM_TILE: a JSON dict of vsm_jax.fused.MM_TILE entries for the Pallas step's kernels
+        if os.environ.get("MM_TILE"):
+            from vsm_jax import fused as F
+
+            F.MM_TILE.update(json.loads(os.environ["MM_TILE"]))
         # TRAIN_VARIANTS: comma list of matmul_dtype:sine:grad_impl
         variants = os.environ.get(
             "TRAIN_VARIANTS", "float32:exact:manual,bfloat16:fast:manual,float32:exact:autodiff"

@@ -10,3 +10,7 @@ timeout 200 python3 -m experiments.bench train --steps-per-call 5 --out $OUT/tra
 for c in 128:2:8:1:raw 128:2:8:1:raw:f16; do
   timeout 60 python3 tools/gpu_fused_probe.py $OUT $c 2>&1 | grep -v warp | tail -1
 done
+# kernel profile of the Pallas step with both written changes on (compare with
+# results/gpu-train-8/profile-H200-call3.txt)
+MM_TILE='{"col_first": true, "col_sums": true}' TRAIN_VARIANTS=bfloat16:exact:fused timeout 90 \
+  python3 tools/gpu_profile.py train 2>&1 | grep -v warp | tee $OUT/profile.txt | grep "pid=1 \|device kernels" | head -30
