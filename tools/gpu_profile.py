@@ -37,8 +37,10 @@ def top_kernels(fn, label, n=14):
     for (pid, _), v in tot.items():
         by_pid[pid] += v
     print(f"== {label}: per-process-track totals (us, 3 calls): {dict(by_pid)}")
-    host = lambda name: name.startswith("$") or "PjRt" in name or "PJRT" in name or "Pjit" in name  # noqa: E731
-    dev = {k: v for k, v in tot.items() if not host(k[1])}
+    # host tracks: those with Python frames ("$file:line") on them (the runtime's thunks,
+    # command buffers and graph launches run there too); the rest are the GPU's streams
+    host_pids = {pid for pid, name in tot if name.startswith("$")}
+    dev = {k: v for k, v in tot.items() if k[0] not in host_pids}
     gemm = sum(v for k, v in dev.items() if any(t in k[1] for t in ("gemm", "nvjet", "cutlass", "sm90", "dot")))
     print(f"   device kernels: {sum(dev.values()) / 3:.1f} us/call, of which GEMMs {gemm / 3:.1f}")
     rows = sorted(dev.items(), key=lambda kv: -kv[1])[:n]
