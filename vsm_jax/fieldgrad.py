@@ -215,6 +215,40 @@ def _field_grad(ws, bs, w_out, b_out, x, dt, rdt, sine, gemm):
 _field_grad.defvjp(_field_grad_fwd, _field_grad_bwd)
 
 
+def body_config(params: dict):
+    """The network's config, with a clear error where the hand-written field (field_and_grad
+    and the fused kernels) does not apply."""
+    cfg = M.config_from_params(params)
+    if PART_KEY in params:
+        raise NotImplementedError(
+            "the hand-written field and the fused kernels cover the body's network, not an "
+            "attached part: use query_sdf for recovered models (vsm_jax.attach)"
+        )
+    if cfg.coord_layers != 1:
+        raise NotImplementedError(
+            "the hand-written field and the fused kernels support one coordinate layer (the "
+            "paper's)"
+        )
+    return cfg
+
+
+def folded_layers(params: dict, k):
+    """The layers in the folded form of the module docstring, for poses with kinematic
+    features k (P, kin_width): weights ws[i] and biases bs[i] with omega0 folded in (bs[1]
+    per pose: the first head layer's bias plus the features' share, (P, M)), and the output
+    layer's w_out (M,), b_out (); normalised units (x normalised, f in normalised units)."""
+    cfg = body_config(params)
+    net, om = params["net"], params["norm"]["omega0"]
+    C = net["coord_0"]["kernel"].shape[1]
+    w1 = net["head_0"]["kernel"] * om
+    ws = [net["coord_0"]["kernel"] * om, w1[:C]]
+    bs = [net["coord_0"]["bias"] * om, net["head_0"]["bias"] * om + k @ w1[C:]]
+    for i in range(1, cfg.head_layers):
+        ws.append(net[f"head_{i}"]["kernel"] * om)
+        bs.append(net[f"head_{i}"]["bias"] * om)
+    return ws, bs, net["out"]["kernel"][:, 0], net["out"]["bias"][0]
+
+
 def field_and_grad(
     params: dict,
     x,
@@ -230,11 +264,7 @@ def field_and_grad(
     and k by the hand-written VJP above; the same values as `jax.value_and_grad` of
     `model.sdf_from_features` (times the scale). matmul_dtype / residual_dtype: "float32" or
     "bfloat16" for the point-batch GEMMs' inputs and the kept activations."""
-    cfg = M.config_from_params(params)
-    if PART_KEY in params:
-        raise NotImplementedError("field_and_grad covers the body's network, not an attached part")
-    if cfg.coord_layers != 1:
-        raise NotImplementedError("field_and_grad supports one coordinate layer (the paper's)")
+    cfg = body_config(params)
     dts = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
     if (
         matmul_dtype not in dts
@@ -251,26 +281,11 @@ def field_and_grad(
             f"field_and_grad takes x (P, N, 3) metres and kinematic features k (P, "
             f"{cfg.kin_width}); got {x.shape} and {k.shape}"
         )
-    net, n = params["net"], params["norm"]
-    om = n["omega0"]
-    C = net["coord_0"]["kernel"].shape[1]
-    w1 = net["head_0"]["kernel"] * om
-    ws = [net["coord_0"]["kernel"] * om, w1[:C]]
-    bs = [net["coord_0"]["bias"] * om, net["head_0"]["bias"] * om + k @ w1[C:]]
-    for i in range(1, cfg.head_layers):
-        ws.append(net[f"head_{i}"]["kernel"] * om)
-        bs.append(net[f"head_{i}"]["bias"] * om)
+    ws, bs, w_out, b_out = folded_layers(params, k)
+    n = params["norm"]
     x_n = (x - n["center"]) * n["scale"]
     return _field_grad(
-        ws,
-        bs,
-        net["out"]["kernel"][:, 0],
-        net["out"]["bias"][0],
-        x_n,
-        dts[matmul_dtype],
-        dts[residual_dtype],
-        sine,
-        gemm,
+        ws, bs, w_out, b_out, x_n, dts[matmul_dtype], dts[residual_dtype], sine, gemm
     )
 
 

@@ -21,7 +21,6 @@ from jax.experimental import pallas as pl
 
 from . import fieldgrad as FG
 from . import model as M
-from .attach import PART_KEY
 
 _TWO_PI = 2.0 * math.pi
 
@@ -58,42 +57,26 @@ def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
     """The kernel's weights for poses a f32[P, J] (radians), in normalised units, with omega0
     and the normalisation of x folded in; the kinematic branch and its product with the first
     head layer are computed here, once per pose (plain XLA: P x ~50 kFLOP)."""
-    cfg = M.config_from_params(params)
-    if PART_KEY in params:
-        raise NotImplementedError(
-            "the fused kernel evaluates the body's network only, not an attached part: use "
-            "query_sdf for recovered models (vsm_jax.attach)"
-        )
-    if cfg.coord_layers != 1:
-        raise NotImplementedError("the fused kernel supports one coordinate layer (the paper's)")
-    net, n = params["net"], params["norm"]
-    w_om = n["omega0"]
+    FG.body_config(params)  # the network the kernel covers, checked before any work
     k = jax.vmap(lambda q: M.kinematic_features(params, q))(a)  # [P, kin]
-    wc, bc = net["coord_0"]["kernel"] * w_om, net["coord_0"]["bias"] * w_om
+    ws, bs, w_out, b_out = FG.folded_layers(params, k)
+    n = params["norm"]
     # x_n = (x - c) s: fold into the coordinate layer so the kernel reads metres.
     s = n["scale"]
-    w0 = wc * s  # [3, C]
-    b0 = bc - (n["center"] * s) @ wc
-    C = wc.shape[1]
-    h0 = net["head_0"]
-    w1 = h0["kernel"] * w_om
-    b1 = h0["bias"] * w_om + k @ w1[C:]  # [P, H]: the pose's share of the first head layer
+    w0 = ws[0] * s  # [3, C]
+    b0 = bs[0] - (n["center"] * s) @ ws[0]
     # float16: the same tensor-core rate as bf16 with 3 more mantissa bits (activations are in
     # [-1, 1] and the folded weights far inside f16's range)
     dt = {"bfloat16": jnp.bfloat16, "float16": jnp.float16, "float32": jnp.float32}[matmul_dtype]
-    hidden = [
-        ((net[f"head_{i}"]["kernel"] * w_om).astype(dt), net[f"head_{i}"]["bias"] * w_om)
-        for i in range(1, cfg.head_layers)
-    ]
     return {
         "w0": jnp.pad(w0, ((0, 1), (0, 0))),  # 4 rows: Triton blocks are powers of two
         "b0": b0,
-        "w1": w1[:C].astype(dt),
-        "b1": b1,
-        "hidden": hidden,
+        "w1": ws[1].astype(dt),
+        "b1": bs[1],  # [P, H]: the pose's share of the first head layer
+        "hidden": [(w.astype(dt), b) for w, b in zip(ws[2:], bs[2:])],
         # the output layer, in metres (the field is scaled by 1/s)
-        "w_out": net["out"]["kernel"][:, 0] / s,
-        "b_out": jnp.reshape(net["out"]["bias"] / s, (1,)),
+        "w_out": w_out / s,
+        "b_out": jnp.reshape(b_out / s, (1,)),
     }
 
 
@@ -344,6 +327,12 @@ def _mm_epilogue(
     return res
 
 
+def pallas_width(n: int) -> bool:
+    """Whether a layer width suits the Pallas training kernels (Triton blocks: a power of
+    two, at least 16)."""
+    return n >= 16 and n & (n - 1) == 0
+
+
 # The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps, a
 # K loop over `block_k` (None: one block) pipelined over `stages` buffers. 128 x 128 x 64 at
 # 3 stages (96 KB of shared memory, 174-243 registers, no spills for sm_90a by
@@ -375,8 +364,7 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
-    pow2 = lambda n: n >= 16 and n & (n - 1) == 0  # noqa: E731
-    if not interpret and not (pow2(K) and pow2(w.shape[1])):
+    if not interpret and not (pallas_width(K) and pallas_width(w.shape[1])):
         raise ValueError(
             f"the Pallas training kernels need layer widths that are powers of two >= 16 "
             f"(Triton blocks); got {K} -> {w.shape[1]}: use grad_impl='manual'"

@@ -55,17 +55,22 @@ def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
     kernels on its own poses: losses.batch_loss), not on CPU (Pallas would run in its
     interpreter); jax.grad of jax.grad for networks the hand-written backward does not cover
     (more than one coordinate layer)."""
+    if grad_impl not in ("auto", "manual", "fused", "autodiff"):
+        raise ValueError(
+            f"grad_impl must be 'auto', 'manual', 'fused' or 'autodiff'; got {grad_impl!r}"
+        )
     if grad_impl != "auto":
         return grad_impl
     m = model_cfg or ModelConfig()
     if m.coord_layers != 1:  # the hand-written backward covers the paper's one coordinate layer
         return "autodiff"
-    pow2 = lambda n: n >= 16 and n & (n - 1) == 0  # noqa: E731
+    from vsm_jax.fused import pallas_width
+
     fused = (
         jax.default_backend() == "gpu"
         and m.matmul_dtype == "bfloat16"
-        and pow2(m.head_width)
-        and pow2(m.coord_width)
+        and pallas_width(m.head_width)
+        and pallas_width(m.coord_width)
     )
     return "fused" if fused else "manual"
 
