@@ -59,3 +59,72 @@ def test_fused_bad_shapes(trained):
         fused.fused_sdf(trained, np.zeros((10, 2)), np.zeros(4), interpret=True)
     with pytest.raises(ValueError, match="fused_sdf takes"):
         fused.fused_sdf(trained, np.zeros((2, 10, 3)), np.zeros((3, 4)), interpret=True)
+
+
+# --- the Mosaic GPU kernel (vsm_jax.fused_wgmma): no interpreter exists for its warpgroup
+# primitives, so on the CPU we check its operands (the weight chunks and per-pose vectors, read
+# in the kernel's documented order) against the model, and that it lowers for CUDA.
+
+
+def _emulate_wgmma(chunks, vec, x, C, H, n_hidden):
+    """The kernel's dataflow in f32 numpy: x f32[P, N, 3] -> field before the output bias."""
+    from vsm_jax.fused_wgmma import _CH
+
+    chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
+    kc, kh = C // _CH, H // _CH
+    out = []
+    for p in range(x.shape[0]):
+        v = vec[p]
+        w0 = np.stack([np.concatenate([v[d * kc + k] for k in range(kc)]) for d in range(3)])
+        b0 = np.concatenate([v[3 * kc + k] for k in range(kc)])
+        h = np.sin(x[p] @ w0 + b0)
+        c = 0
+        for li in range(n_hidden + 1):
+            nk = kc if li == 0 else kh
+            base = 4 * kc + li * kh
+            cols = []
+            for n in range(kh):
+                z = sum(h[:, k * _CH : (k + 1) * _CH] @ chunks[c + k] for k in range(nk))
+                cols.append(np.sin(z + v[base + n]))
+                c += nk
+            h = np.concatenate(cols, axis=1)
+        w_out = np.concatenate([v[4 * kc + (n_hidden + 1) * kh + n] for n in range(kh)])
+        out.append(h @ w_out)
+    return np.stack(out)
+
+
+def test_wgmma_operands_reproduce_the_model(trained):
+    from vsm_jax import fused_wgmma
+
+    rng = np.random.default_rng(5)
+    x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 300, 3)).astype(np.float32)
+    a = rng.uniform(-1.5, 1.5, (2, 4)).astype(np.float32)
+    folded = fused.fold(trained, jnp.asarray(a), "float32")
+    chunks, vec = fused_wgmma.pack(folded)
+    C, H = folded["w1"].shape
+    n_hidden = len(folded["hidden"])
+    assert chunks.shape == (2 + 4 * n_hidden, 128, 128) and vec.shape[1] % 8 == 0
+    got = _emulate_wgmma(chunks, vec, x, C, H, n_hidden) + float(folded["b_out"][0])
+    # bf16 weight chunks (the kernel's operands) against the f32 model: sub-millimetre
+    err = np.abs(got - np.asarray(_reference(trained, x, a)))
+    assert np.median(err) < 3e-4 and err.max() < 3e-3, (np.median(err), err.max())
+
+
+def test_wgmma_kernel_lowers_for_cuda(trained):
+    """Pallas -> Mosaic GPU lowering runs in Python: export for CUDA on this CPU catches API
+    drift between jax versions and shape errors, though not ptxas or runtime ones."""
+    from jax import export
+
+    from vsm_jax import fused_wgmma
+
+    folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
+    f = jax.jit(lambda fo, x: fused_wgmma.wgmma_forward(fo, x, num_sms=132))
+    exp = export.export(f, platforms=["cuda"])(
+        folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
+    )
+    assert "mosaic_gpu" in exp.mlir_module()
+    with pytest.raises(ValueError, match="slots"):
+        export.export(
+            jax.jit(lambda fo, x: fused_wgmma.wgmma_forward(fo, x, slots=3, num_sms=132)),
+            platforms=["cuda"],
+        )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
