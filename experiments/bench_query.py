@@ -19,7 +19,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench query")
     p.add_argument("--points", type=int, default=1 << 24)
     p.add_argument("--chunk", type=int, default=1 << 22)
-    p.add_argument("--variants", default="default,highest,bf16,fastsin,bf16-fastsin,fused")
+    p.add_argument(
+        "--variants", default="default,highest,bf16,fastsin,bf16-fastsin,fused,fused-wgmma"
+    )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
     if jax.devices()[0].platform == "cpu" and a.points == 1 << 24:
@@ -31,11 +33,11 @@ def main(argv=None):
     q = jnp.array([0.3, -0.2, 0.5, 0.1])
     rows = []
     for v in a.variants.split(","):
-        if v == "fused":  # the Pallas kernel (bf16 GEMMs, hardware sine); GPU only
+        if v in ("fused", "fused-wgmma"):  # the Pallas kernels (bf16 GEMMs, hardware sine)
             if jax.devices()[0].platform != "gpu":
-                print("fused: skipped (the Pallas kernel needs a GPU; tests run it interpreted)")
+                print(f"{v}: skipped (the Pallas kernels need a GPU; tests check them on the CPU)")
                 continue
-            rows.append(_bench_fused(params, x, q, a.points))
+            rows.append(_bench_fused(params, x, q, a.points, v))
             continue
         md = "bfloat16" if "bf16" in v else "float32"
         sn = "fast" if "fastsin" in v else "exact"
@@ -75,16 +77,19 @@ def main(argv=None):
     write_json("query", {"results": rows}, a.out)
 
 
-def _bench_fused(params, x, q, points):
+def _bench_fused(params, x, q, points, v):
     from vsm_jax.fused import fused_sdf
 
-    f = jax.jit(lambda params, x, q: fused_sdf(params, x.reshape(1, -1, 3), q[None]).sum())
+    backend = "wgmma" if v == "fused-wgmma" else "triton"
+    f = jax.jit(
+        lambda params, x, q: fused_sdf(params, x.reshape(1, -1, 3), q[None], backend=backend).sum()
+    )
     first, t, _ = timed(f, params, x, q, repeats=5)
     print(
-        f"fused    forward   {points / t:10.3g} points/s  ({t * 1e3:.2f} ms; compile+first {first:.1f} s)"
+        f"{v:8s} forward   {points / t:10.3g} points/s  ({t * 1e3:.2f} ms; compile+first {first:.1f} s)"
     )
     return {
-        "variant": "fused",
+        "variant": v,
         "mode": "forward",
         "points": points,
         "compile_and_first_call_s": first,

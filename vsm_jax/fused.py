@@ -199,10 +199,15 @@ def fused_forward(
     return out[:, :N]
 
 
-def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, **kw):
+def fused_sdf(
+    params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, backend="triton", **kw
+):
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
-    (use `model.query_sdf` for gradients)."""
+    (use `model.query_sdf` for gradients). backend: "triton" (this module's kernel, any GPU,
+    interpreted on the CPU) or "wgmma" (`fused_wgmma`, Hopper GPUs only, bf16)."""
+    if backend not in ("triton", "wgmma"):
+        raise ValueError(f"fused_sdf: backend must be 'triton' or 'wgmma', got {backend!r}")
     x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
     single = x.ndim == 2
     if single:
@@ -213,6 +218,13 @@ def fused_sdf(params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=N
             f"fused_sdf takes x (N, 3) metres with a ({J},) radians, or x (P, N, 3) with a "
             f"(P, {J}); got {x.shape} and {a.shape}"
         )
+    if backend == "wgmma":
+        from .fused_wgmma import wgmma_forward
+
+        if not _on_gpu() or interpret:
+            raise ValueError("fused_sdf: the wgmma backend runs on a Hopper GPU only")
+        out = wgmma_forward(fold(params, a, "bfloat16"), x, **kw)
+        return out[0] if single else out
     if interpret is None:
         interpret = not _on_gpu()
     out = fused_forward(fold(params, a, matmul_dtype), x, interpret=interpret, **kw)
