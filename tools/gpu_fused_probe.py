@@ -2,7 +2,7 @@
 hung compile cannot take the rest down), compile timed apart from the steady state, the
 error against the XLA model in f32, one JSON line appended to OUT/fused_probe.jsonl.
 
-    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:SLOTS]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
+    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:SLOTS][:pp]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
 """
 
 import json
@@ -56,15 +56,16 @@ def xla(md, sn):
 
 
 def wgmma_probe(row, what, params, x, a, N):
-    """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS]. Also checks several poses
+    """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also checks several poses
     and a point count that is not a multiple of the tile against the XLA model."""
     from vsm_jax import fused as F
     from vsm_jax import fused_wgmma as W
 
     parts = what.split(":")
     slots = int(parts[1]) if len(parts) > 1 else 5
+    kw = dict(slots=slots, pingpong="pp" in parts)
     fo = F.fold(params, a)
-    fn = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, slots=slots))
+    fn = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw))
     t = time.perf_counter()
     c = fn.lower(fo, x).compile()
     row["compile_s"] = time.perf_counter() - t
@@ -80,7 +81,7 @@ def wgmma_probe(row, what, params, x, a, N):
     rng = np.random.default_rng(1)
     a3 = jnp.asarray(rng.uniform(-1, 1, (3, a.shape[1])).astype(np.float32))
     x3 = jnp.asarray(rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (3, 50001, 3)).astype(np.float32))
-    g3 = np.asarray(W.wgmma_forward(F.fold(params, a3), x3, slots=slots))
+    g3 = np.asarray(W.wgmma_forward(F.fold(params, a3), x3, **kw))
     r3 = np.stack([np.asarray(xla("float32", "exact")(params, x3[i : i + 1], a3[i : i + 1]))[0] for i in range(3)])
     e3 = np.abs(g3 - r3)
     row.update(poses3_max_err_mm=float(e3.max() * 1e3), poses3_median_err_mm=float(np.median(e3) * 1e3))

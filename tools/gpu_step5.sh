@@ -2,7 +2,7 @@
 # Triton one in one session, then the Pallas training-kernel tile variants of gpu_step4.sh.
 source tools/device_setup.sh
 mkdir -p $OUT/train
-for c in ${FWD:-wgmma:5 wgmma:2 128:2:8:1:raw}; do
+for c in ${FWD:-wgmma:5 128:2:8:1:raw wgmma:5:pp wgmma:2}; do
   MOSAIC_GPU_DUMP_PTXAS=1 timeout ${FWD_T:-120} python3 tools/gpu_fused_probe.py $OUT $c 2>&1 | grep -v warp \
     | grep -i "start\|registers\|spill\|error\|points_per\|Traceback\|Error" | cut -c1-600 | tail -12
 done

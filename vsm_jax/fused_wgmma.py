@@ -69,12 +69,16 @@ def pack(folded: dict):
     return chunks, vec
 
 
-@functools.partial(jax.jit, static_argnames=("slots", "num_sms"))
-def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None):
+@functools.partial(jax.jit, static_argnames=("slots", "num_sms", "pingpong"))
+def wgmma_forward(
+    folded: dict, x, *, slots: int = 5, num_sms: int | None = None, pingpong: bool = False
+):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for `fused.fold`'s poses. GPU
     (sm_90) only: there is no interpreter for Mosaic GPU's warpgroup primitives.
     slots: weight chunks in flight (32 KB of shared memory each; must divide the chunks of
-    a tile, 10 for the paper's network)."""
+    a tile, 10 for the paper's network). pingpong: alternate the two compute warpgroups by a
+    barrier (FlashAttention-3's schedule: one's sines run while the other's GEMM does)
+    instead of leaving the interleaving to the warp schedulers."""
     import jax.experimental.pallas as pl
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
@@ -106,7 +110,7 @@ def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None
     swizzle = plgpu.SwizzleTransform(128)
 
     def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, o_smem, bars):
-        x_full, v_full, x_free, w_full, w_free = bars
+        x_full, v_full, x_free, w_full, w_free, sched = bars
         wg = lax.axis_index("wg")
         sm = lax.axis_index("sm")
         n_tiles = (total - sm + G - 1) // G  # this CTA's tiles: sm, sm + G, ...
@@ -115,6 +119,11 @@ def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None
         def _compute():
             plgpu.set_max_registers(232, action="increase")
             rows = pl.ds(wg * _BM, _BM)
+
+            def rendezvous():
+                if pingpong:
+                    plgpu.barrier_arrive(sched)
+                    plgpu.barrier_wait(sched)
 
             def col(slot, r):  # a row of `vec` as a column-indexed vector, broadcast
                 v = plgpu.load(v_smem.at[slot, r], (), layout=col_l)
@@ -147,9 +156,11 @@ def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None
                         first = c
 
                         def mma(acc_ref, first=first, h=h, nk=nk):
+                            rendezvous()  # the other warpgroup has issued its GEMM
                             for k in range(nk):
                                 plgpu.barrier_wait(w_full.at[(first + k) % slots])
                                 plgpu.wgmma(acc_ref, h[k], w_smem.at[(first + k) % slots])
+                            rendezvous()  # ... and now takes its sines while this GEMM runs
                             return acc_ref[...]
 
                         acc = pl.run_scoped(mma, plgpu.ACC((_BM, _CH), jnp.float32))
@@ -170,7 +181,11 @@ def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None
                 plgpu.copy_smem_to_gmem(o_smem.at[wg], o_ref.at[p, pl.ds(t * tile + wg * _BM, _BM)])
                 return carry
 
+            if pingpong:  # warpgroup 1 runs one rendezvous behind; both pass as many
+                pl.when(wg == 1)(rendezvous)
             lax.fori_loop(0, n_tiles, tile_body, 0)
+            if pingpong:
+                pl.when(wg == 0)(rendezvous)
             plgpu.wait_smem_to_gmem(0)
 
         @pl.when(wg == _WGS)
@@ -221,6 +236,7 @@ def wgmma_forward(folded: dict, x, *, slots: int = 5, num_sms: int | None = None
                 plgpu.Barrier(num_arrivals=_WGS, num_barriers=2),
                 plgpu.Barrier(num_barriers=slots),
                 plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots),
+                plgpu.Barrier(num_arrivals=_WGS),
             ),
         ],
         grid=(G,),
