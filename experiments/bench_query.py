@@ -20,7 +20,8 @@ def main(argv=None):
     p.add_argument("--points", type=int, default=1 << 24)
     p.add_argument("--chunk", type=int, default=1 << 22)
     p.add_argument(
-        "--variants", default="default,highest,bf16,fastsin,bf16-fastsin,fused,fused-wgmma"
+        "--variants",
+        default="default,highest,bf16,fastsin,bf16-fastsin,fused,fused-triton,fused-wgmma",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -33,7 +34,8 @@ def main(argv=None):
     q = jnp.array([0.3, -0.2, 0.5, 0.1])
     rows = []
     for v in a.variants.split(","):
-        if v in ("fused", "fused-wgmma"):  # the Pallas kernels (bf16 GEMMs, hardware sine)
+        # the Pallas kernels (bf16 GEMMs, hardware sine): fused = fused_sdf's auto backend
+        if v in ("fused", "fused-triton", "fused-wgmma"):
             if jax.devices()[0].platform != "gpu":
                 print(f"{v}: skipped (the Pallas kernels need a GPU; tests check them on the CPU)")
                 continue
@@ -80,7 +82,7 @@ def main(argv=None):
 def _bench_fused(params, x, q, points, v):
     from vsm_jax.fused import fused_sdf
 
-    backend = "wgmma" if v == "fused-wgmma" else "triton"
+    backend = {"fused": "auto", "fused-triton": "triton", "fused-wgmma": "wgmma"}[v]
     f = jax.jit(
         lambda params, x, q: fused_sdf(params, x.reshape(1, -1, 3), q[None], backend=backend).sum()
     )

@@ -107,20 +107,23 @@ def main(argv=None):
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         vcfg = dataclasses.replace(cfg, grad_impl=gi)
         FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
-        # the Pallas kernels' tiles (MM_TILE): -k64 K loop tile, s3 stages, w8 warps, b128
-        # points, n128 columns (-k1: K in one block); unnamed parts keep MM_TILE's default
+        # the Pallas kernels' tiles (MM_TILE). A variant without tile parts runs MM_TILE's
+        # default; one with any names all of its layout: -k64 K loop tile, s3 stages, w8 warps,
+        # b128 points, n128 columns (-k1: K in one block; unnamed numbers: 8 warps, 128 points,
+        # columns = points, 3 stages), -cf column tiles of a row launched together, -cs the
+        # zbar kernel sums z̄ for the bias gradient (absent: off)
         kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?(?:b(\d+))?(?:n(\d+))?", v)
-        if kt:
-            k_, s_, w_, b_, n_ = (int(t) if t else None for t in kt.groups())
+        if kt or "-cf" in v or "-cs" in v:
+            k_, s_, w_, b_, n_ = (int(t) if t else None for t in kt.groups()) if kt else [None] * 5
             F.MM_TILE.update(
-                block_k=None if k_ == 1 else k_,
-                stages=s_ or (1 if k_ == 1 else _TILE0["stages"]),
-                num_warps=w_ or _TILE0["num_warps"],
-                block=b_ or _TILE0["block"],
+                block_k=64 if k_ is None else None if k_ == 1 else k_,
+                stages=s_ or (1 if k_ == 1 else 3),
+                num_warps=w_ or 8,
+                block=b_ or 128,
                 block_n=n_,
+                col_first="-cf" in v,
+                col_sums="-cs" in v,
             )
-        F.MM_TILE["col_first"] = "-cf" in v  # column tiles of a row tile launched together
-        F.MM_TILE["col_sums"] = "-cs" in v  # the zbar kernel sums z̄ for the bias gradient
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)

@@ -199,15 +199,27 @@ def fused_forward(
     return out[:, :N]
 
 
+def _hopper() -> bool:
+    d = jax.devices()[0]
+    return d.platform == "gpu" and str(getattr(d, "compute_capability", "")).startswith("9")
+
+
 def fused_sdf(
-    params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, backend="triton", **kw
+    params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, backend="auto", **kw
 ):
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
-    (use `model.query_sdf` for gradients). backend: "triton" (this module's kernel, any GPU,
-    interpreted on the CPU) or "wgmma" (`fused_wgmma`, Hopper GPUs only, bf16)."""
-    if backend not in ("triton", "wgmma"):
-        raise ValueError(f"fused_sdf: backend must be 'triton' or 'wgmma', got {backend!r}")
+    (use `model.query_sdf` for gradients). backend: "wgmma" (`fused_wgmma`, Hopper GPUs,
+    bf16, widths that are multiples of 128; 1.5e9 points/s on an H100), "triton" (this
+    module's kernel, any GPU, interpreted on the CPU; 8.7e8) or "auto": wgmma where it
+    applies, triton elsewhere."""
+    if backend not in ("auto", "triton", "wgmma"):
+        raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
+    if backend == "auto":
+        from .fused_wgmma import supports
+
+        ok = not interpret and matmul_dtype == "bfloat16" and not kw and _hopper()
+        backend = "wgmma" if ok and supports(params) else "triton"
     x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
     single = x.ndim == 2
     if single:
@@ -345,21 +357,22 @@ def pallas_width(n: int) -> bool:
     return n >= 16 and n & (n - 1) == 0
 
 
-# The training kernels' tiles: `block` points x `block_n` columns (None: block), 8 warps, a
-# K loop over `block_k` (None: one block) pipelined over `stages` buffers. 128 x 128 x 64 at
-# 3 stages (96 KB of shared memory, 174-243 registers, no spills for sm_90a by
-# tools/triton_resources.py) was the fastest train step on an H200 (eighth session, 4.92 ms
-# against 5.30 ms with K in one block; `experiments.bench train` variants "-k64s2" etc.).
-# col_first and col_sums are written and tested in the interpreter, not yet timed on a GPU
-# (variants "-cf", "-cs"), so they are off.
+# The training kernels' tiles: `block` points x `block_n` columns (None: block), `num_warps`
+# warps, a K loop over `block_k` (None: one block) pipelined over `stages` buffers; col_first:
+# the column tiles of a row tile run next to each other (its second read comes from L2);
+# col_sums: the zbar kernel also sums z̄ over the points for the bias gradient
+# (fieldgrad._step). 64 x 128 tiles at 4 warps, K loop 64 x 3 stages, col_first and col_sums
+# was the fastest train step on an H100 (ninth session, `tools/gpu_step5.sh` and the calls
+# after it, one process: 4.97 ms against 5.83 ms for 128 x 128 at 8 warps without them and
+# 11.58 ms for autodiff; `experiments.bench train` variants "-k64s3w4b64n128-cf-cs" etc.).
 MM_TILE = {
-    "block": 128,
-    "num_warps": 8,
-    "block_n": None,
+    "block": 64,
+    "num_warps": 4,
+    "block_n": 128,
     "block_k": 64,
     "stages": 3,
-    "col_first": False,
-    "col_sums": False,  # the zbar kernel also sums z̄ for the bias gradient (fieldgrad._step)
+    "col_first": True,
+    "col_sums": True,
 }
 
 

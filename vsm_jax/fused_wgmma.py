@@ -43,6 +43,18 @@ def _plan(C: int, H: int, n_hidden: int):
     ]
 
 
+def supports(params: dict) -> bool:
+    """Whether the kernel covers this network: `fused.fold`'s (one coordinate layer, no
+    attached part) with coordinate and head widths in multiples of _CH."""
+    from .fieldgrad import body_config
+
+    try:
+        cfg = body_config(params)
+    except NotImplementedError:
+        return False
+    return cfg.coord_width % _CH == 0 and cfg.head_width % _CH == 0
+
+
 def pack(folded: dict):
     """The kernel's operands from `fused.fold`'s weights: the bf16 chunks stacked in their
     order of use, and per pose the small f32 vectors as rows of _CH (one TMA box a pose)."""
