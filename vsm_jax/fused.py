@@ -6,8 +6,9 @@ points/s on an H100. Here one program takes a tile of points of one pose through
 layers on chip: it reads 12 bytes a point and writes 4.
 
 `fused_sdf(params, x, a)` gives the same field as `model.query_sdf` (bf16 matmuls with f32
-accumulation, the GPU's hardware sine). On a machine without a GPU it runs the
-same kernel through Pallas' interpreter (slow; used by the tests).
+accumulation, the GPU's hardware sine). On Hopper GPUs it runs `fused_wgmma`'s Mosaic GPU
+kernel (1.8x this one); on a machine without a GPU, this kernel through Pallas' interpreter
+(slow; used by the tests).
 """
 
 from __future__ import annotations

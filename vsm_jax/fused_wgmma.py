@@ -13,7 +13,9 @@ registers the activations take leave room for one CTA per SM, so nothing overlap
 
 The CTAs are persistent (one per SM, looping over tiles of points), so the weight stream
 never drains between tiles. Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate
-layer in f32 on the FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine.
+layer in f32 on the FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
+(ninth session, `tools/gpu_fused_probe.py OUT wgmma:5`, 16.8 M points of one pose): 1.53e9
+points/s on an H100 against 8.65e8 for the Triton kernel in the same call, the same error.
 """
 
 from __future__ import annotations
@@ -95,6 +97,8 @@ def wgmma_forward(
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
     P, N, _ = x.shape
+    if P * N == 0:
+        return jnp.zeros((P, N), jnp.float32)
     C, H = folded["w1"].shape
     n_hidden = len(folded["hidden"])
     plan = _plan(C, H, n_hidden)
