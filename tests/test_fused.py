@@ -128,3 +128,22 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
             jax.jit(lambda fo, x: fused_wgmma.wgmma_forward(fo, x, slots=3, num_sms=132)),
             platforms=["cuda"],
         )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
+
+
+def test_wgmma_backend_choice_and_errors(trained):
+    from vsm_jax import fused_wgmma
+
+    assert fused_wgmma.supports(trained)  # the paper's widths: 128 and 256
+    narrow = init_params(jax.random.PRNGKey(0), ModelConfig(head_width=64))
+    assert not fused_wgmma.supports(narrow)
+    two_coord = init_params(jax.random.PRNGKey(0), ModelConfig(coord_layers=2))
+    assert not fused_wgmma.supports(two_coord)
+    x, a = np.zeros((10, 3), np.float32), np.zeros(4, np.float32)
+    with pytest.raises(ValueError, match="Hopper GPU only"):
+        fused.fused_sdf(trained, x, a, backend="wgmma")
+    with pytest.raises(ValueError, match="backend must be"):
+        fused.fused_sdf(trained, x, a, backend="cuda")
+    # auto on a machine without a Hopper GPU: the Triton kernel (interpreted here)
+    got = fused.fused_sdf(trained, x[:4] + 0.1, a, block=16)
+    ref = _reference(trained, (x[:4] + 0.1)[None], a[None])[0]
+    assert np.abs(np.asarray(got) - np.asarray(ref)).max() < 2e-3
