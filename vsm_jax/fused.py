@@ -236,6 +236,10 @@ def fused_sdf(
 
         if not _on_gpu() or interpret:
             raise ValueError("fused_sdf: the wgmma backend runs on a Hopper GPU only")
+        if matmul_dtype != "bfloat16":
+            raise ValueError(
+                f"fused_sdf: the wgmma backend multiplies in bfloat16, not {matmul_dtype}"
+            )
         out = wgmma_forward(fold(params, a, "bfloat16"), x, **kw)
         return out[0] if single else out
     if interpret is None:
