@@ -144,16 +144,17 @@ def test_bad_input(setup):
 @pytest.mark.parametrize(
     "tile",
     [
-        {"block_k": None},
+        {"block_k": None, "col_first": False, "col_sums": False},
         {"block_k": 16, "stages": 2, "block_n": 16, "col_first": True, "col_sums": True},
     ],
-    ids=["one-k", "k-loop-col-first-sums"],
+    ids=["one-k-row-first-xla-sums", "k-loop-col-first-sums"],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile, monkeypatch):
     """gemm="pallas" (each GEMM and its elementwise neighbours in one Pallas kernel; run by
     the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile;
-    with the K dimension in one block, and as a loop over 16-wide K tiles with 16-column
-    tiles launched column-first and the bias gradient's sums taken in the zbar kernel."""
+    with the K dimension in one block, row tiles first and the bias sums left to XLA, and as
+    a loop over 16-wide K tiles with 16-column tiles launched column-first and the bias
+    gradient's sums taken in the zbar kernel."""
     from vsm_jax import fused as F
 
     monkeypatch.setattr(F, "MM_TILE", {**F.MM_TILE, **tile})

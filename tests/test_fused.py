@@ -67,28 +67,30 @@ def test_fused_bad_shapes(trained):
 
 
 def _emulate_wgmma(chunks, vec, x, C, H, n_hidden):
-    """The kernel's dataflow in f32 numpy: x f32[P, N, 3] -> field before the output bias."""
-    from vsm_jax.fused_wgmma import _CH
+    """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
+    (`fused_wgmma.rows`, chunks in `_plan`'s order): x f32[P, N, 3] -> field before the
+    output bias."""
+    from vsm_jax.fused_wgmma import _CH, rows
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
     kc, kh = C // _CH, H // _CH
+    r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     out = []
     for p in range(x.shape[0]):
         v = vec[p]
-        w0 = np.stack([np.concatenate([v[d * kc + k] for k in range(kc)]) for d in range(3)])
-        b0 = np.concatenate([v[3 * kc + k] for k in range(kc)])
+        w0 = np.stack([np.concatenate([v[r_w0[d] + k] for k in range(kc)]) for d in range(3)])
+        b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
         h = np.sin(x[p] @ w0 + b0)
         c = 0
         for li in range(n_hidden + 1):
             nk = kc if li == 0 else kh
-            base = 4 * kc + li * kh
             cols = []
             for n in range(kh):
                 z = sum(h[:, k * _CH : (k + 1) * _CH] @ chunks[c + k] for k in range(nk))
-                cols.append(np.sin(z + v[base + n]))
+                cols.append(np.sin(z + v[r_b[li + 1] + n]))
                 c += nk
             h = np.concatenate(cols, axis=1)
-        w_out = np.concatenate([v[4 * kc + (n_hidden + 1) * kh + n] for n in range(kh)])
+        w_out = np.concatenate([v[r_out + n] for n in range(kh)])
         out.append(h @ w_out)
     return np.stack(out)
 
@@ -123,14 +125,19 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
         folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
     )
     assert "mosaic_gpu" in exp.mlir_module()
-    with pytest.raises(ValueError, match="slots"):
-        export.export(
-            jax.jit(lambda fo, x: fused_wgmma.wgmma_forward(fo, x, slots=3, num_sms=132)),
-            platforms=["cuda"],
-        )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
+    # rings that would not repeat per tile (3), deadlock (1: an output block waits on 2
+    # chunks before it frees any) or overflow shared memory (10)
+    for slots in (3, 1, 10):
+        with pytest.raises(ValueError, match="weight ring"):
+            export.export(
+                jax.jit(
+                    lambda fo, x, s=slots: fused_wgmma.wgmma_forward(fo, x, slots=s, num_sms=132)
+                ),
+                platforms=["cuda"],
+            )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
 
 
-def test_wgmma_backend_choice_and_errors(trained):
+def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
     from vsm_jax import fused_wgmma
 
     assert fused_wgmma.supports(trained)  # the paper's widths: 128 and 256
@@ -143,6 +150,25 @@ def test_wgmma_backend_choice_and_errors(trained):
         fused.fused_sdf(trained, x, a, backend="wgmma")
     with pytest.raises(ValueError, match="backend must be"):
         fused.fused_sdf(trained, x, a, backend="cuda")
+    # auto on a Hopper GPU (faked: the call is recorded, not run): wgmma for the networks it
+    # covers, the Triton kernel for the others
+    calls = []
+
+    def fake(folded, x, **kw):
+        calls.append(folded["w1"].shape)
+        return jnp.zeros(x.shape[:2])
+
+    with monkeypatch.context() as m:
+        m.setattr(fused, "_hopper", lambda: True)
+        m.setattr(fused, "_on_gpu", lambda: True)
+        m.setattr(fused_wgmma, "wgmma_forward", fake)
+        fused.fused_sdf(trained, x, a)
+        assert calls == [(128, 256)]
+        six = init_params(jax.random.PRNGKey(0), ModelConfig(head_layers=2))  # 6 chunks
+        fused.fused_sdf(six, x, a)
+        assert len(calls) == 2 and fused_wgmma.default_slots(128, 256, 1) == 3
+        wide = init_params(jax.random.PRNGKey(0), ModelConfig(head_width=512))
+        assert not fused_wgmma.supports(wide)
     # auto on a machine without a Hopper GPU: the Triton kernel (interpreted here)
     got = fused.fused_sdf(trained, x[:4] + 0.1, a, block=16)
     ref = _reference(trained, (x[:4] + 0.1)[None], a[None])[0]

@@ -62,8 +62,8 @@ def wgmma_probe(row, what, params, x, a, N):
     from vsm_jax import fused_wgmma as W
 
     parts = what.split(":")
-    slots = int(parts[1]) if len(parts) > 1 else 5
-    kw = dict(slots=slots, pingpong="pp" in parts)
+    nums = [int(t) for t in parts[1:] if t.isdigit()]
+    kw = dict(slots=nums[0] if nums else None, pingpong="pp" in parts)
     fo = F.fold(params, a)
     fn = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw))
     t = time.perf_counter()

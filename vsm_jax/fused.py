@@ -234,7 +234,7 @@ def fused_sdf(
     if backend == "wgmma":
         from .fused_wgmma import wgmma_forward
 
-        if not _on_gpu() or interpret:
+        if not _hopper() or interpret:
             raise ValueError("fused_sdf: the wgmma backend runs on a Hopper GPU only")
         if matmul_dtype != "bfloat16":
             raise ValueError(

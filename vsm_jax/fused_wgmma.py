@@ -45,16 +45,41 @@ def _plan(C: int, H: int, n_hidden: int):
     ]
 
 
+_MAX_SLOTS = 6  # 6 x 32 KB of weights + ~25 KB of x, vectors and output: 227 KB of smem
+
+
+def rows(kc: int, kh: int, n_hidden: int):
+    """Row offsets in `pack`'s per-pose vectors (rows of _CH): the coordinate weights w0 (3 x
+    kc rows), the biases b0 (kc), b1 (kh), the hidden layers' (kh each), w_out (kh)."""
+    r_w0 = [i * kc for i in range(3)]
+    r_b = [3 * kc] + [4 * kc + i * kh for i in range(n_hidden + 1)]
+    return r_w0, r_b, 4 * kc + (n_hidden + 1) * kh
+
+
+def default_slots(C: int, H: int, n_hidden: int) -> int | None:
+    """The largest ring that divides a tile's chunks (so slots repeat from tile to tile) and
+    holds an output block's K chunks at once (each block waits on all of them before it frees
+    any); None where no ring fits."""
+    n, need = len(_plan(C, H, n_hidden)), max(C, H) // _CH
+    fits = [s for s in range(need, min(5, _MAX_SLOTS) + 1) if n % s == 0]
+    return max(fits) if fits else None
+
+
 def supports(params: dict) -> bool:
     """Whether the kernel covers this network: `fused.fold`'s (one coordinate layer, no
-    attached part) with coordinate and head widths in multiples of _CH."""
+    attached part) with coordinate and head widths of 128 or 256 (wider layers hold more
+    activation blocks in registers than the compute warpgroups have) and a weight ring that
+    fits (`default_slots`)."""
     from .fieldgrad import body_config
 
     try:
         cfg = body_config(params)
     except NotImplementedError:
         return False
-    return cfg.coord_width % _CH == 0 and cfg.head_width % _CH == 0
+    C, H = cfg.coord_width, cfg.head_width
+    if C not in (128, 256) or H not in (128, 256):
+        return False
+    return default_slots(C, H, cfg.head_layers - 1) is not None
 
 
 def pack(folded: dict):
@@ -85,12 +110,15 @@ def pack(folded: dict):
 
 @functools.partial(jax.jit, static_argnames=("slots", "num_sms", "pingpong"))
 def wgmma_forward(
-    folded: dict, x, *, slots: int = 5, num_sms: int | None = None, pingpong: bool = False
+    folded: dict, x, *, slots: int | None = None, num_sms: int | None = None, pingpong: bool = False
 ):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for `fused.fold`'s poses. GPU
-    (sm_90) only: there is no interpreter for Mosaic GPU's warpgroup primitives.
+    (sm_90) only: Mosaic GPU's interpreter (private in jax 0.10) covers neither the
+    register A operand nor the layouts this kernel uses, so the CPU tests check its operands
+    and its lowering instead.
     slots: weight chunks in flight (32 KB of shared memory each; must divide the chunks of
-    a tile, 10 for the paper's network). pingpong: alternate the two compute warpgroups by a
+    a tile and hold an output block's K chunks; None: `default_slots`, 5 for the paper's
+    network of 10 chunks). pingpong: alternate the two compute warpgroups by a
     barrier (FlashAttention-3's schedule: one's sines run while the other's GEMM does)
     instead of leaving the interleaving to the warp schedulers."""
     import jax.experimental.pallas as pl
@@ -106,10 +134,14 @@ def wgmma_forward(
     chunks, vec = pack(folded)
     R = vec.shape[1]
     kc, kh = C // _CH, H // _CH
-    # rows of `vec`: w0 (3 x kc), b0 (kc), b1 (kh), hidden biases (kh each), w_out (kh)
-    r_w0 = [i * kc for i in range(3)]
-    r_b = [3 * kc] + [4 * kc + i * kh for i in range(n_hidden + 1)]
-    r_out = 4 * kc + (n_hidden + 1) * kh
+    r_w0, r_b, r_out = rows(kc, kh, n_hidden)
+    if slots is None:
+        slots = default_slots(C, H, n_hidden)
+    if slots is None or n_chunks % slots or not max(kc, kh) <= slots <= _MAX_SLOTS:
+        raise ValueError(
+            f"slots={slots}: the weight ring must divide the {n_chunks} chunks of a tile, hold "
+            f"an output block's {max(kc, kh)} K chunks and fit shared memory (<= {_MAX_SLOTS})"
+        )
 
     tile = _WGS * _BM
     n_pad = -N % tile
@@ -236,8 +268,6 @@ def wgmma_forward(
 
             lax.fori_loop(0, n_tiles, tile_body, 0)
 
-    if n_chunks % slots:
-        raise ValueError(f"slots={slots} must divide the {n_chunks} weight chunks of a tile")
     out = plgpu.kernel(
         body,
         out_type=jax.ShapeDtypeStruct((P, Np), jnp.float32),
