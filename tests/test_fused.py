@@ -59,6 +59,8 @@ def test_fused_bad_shapes(trained):
         fused.fused_sdf(trained, np.zeros((10, 2)), np.zeros(4), interpret=True)
     with pytest.raises(ValueError, match="fused_sdf takes"):
         fused.fused_sdf(trained, np.zeros((2, 10, 3)), np.zeros((3, 4)), interpret=True)
+    with pytest.raises(ValueError, match="NaN"):
+        fused.fused_sdf(trained, np.zeros((10, 3)), np.array([0, np.nan, 0, 0]), interpret=True)
 
 
 # --- the Mosaic GPU kernel (vsm_jax.fused_wgmma): no interpreter exists for its warpgroup

@@ -55,17 +55,9 @@ def xla(md, sn):
     return f
 
 
-def wgmma_probe(row, what, params, x, a, N):
-    """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also checks several poses
-    and a point count that is not a multiple of the tile against the XLA model."""
-    from vsm_jax import fused as F
-    from vsm_jax import fused_wgmma as W
-
-    parts = what.split(":")
-    nums = [int(t) for t in parts[1:] if t.isdigit()]
-    kw = dict(slots=nums[0] if nums else None, pingpong="pp" in parts)
-    fo = F.fold(params, a)
-    fn = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw))
+def compile_and_check(row, fn, fo, x, params, a):
+    """Compile fn(fo, x) (timed apart), run it once, and record its error against the XLA
+    model in f32 on the first 1 M points; returns the compiled function."""
     t = time.perf_counter()
     c = fn.lower(fo, x).compile()
     row["compile_s"] = time.perf_counter() - t
@@ -77,6 +69,21 @@ def wgmma_probe(row, what, params, x, a, N):
     err = np.abs(np.asarray(got[:, : 1 << 20]) - np.asarray(ref))
     row.update(max_err_mm=float(err.max() * 1e3), median_err_mm=float(np.median(err) * 1e3))
     print("error", row, flush=True)
+    return c
+
+
+def wgmma_probe(row, what, params, x, a):
+    """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also
+    checks several poses and a point count that is not a multiple of the tile against the
+    XLA model; returns the compiled kernel and its operands for the timing."""
+    from vsm_jax import fused as F
+    from vsm_jax import fused_wgmma as W
+
+    parts = what.split(":")
+    nums = [int(t) for t in parts[1:] if t.isdigit()]
+    kw = dict(slots=nums[0] if nums else None, pingpong="pp" in parts)
+    fo = F.fold(params, a)
+    c = compile_and_check(row, jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw)), fo, x, params, a)
     # three poses, 50,001 points each
     rng = np.random.default_rng(1)
     a3 = jnp.asarray(rng.uniform(-1, 1, (3, a.shape[1])).astype(np.float32))
@@ -85,8 +92,7 @@ def wgmma_probe(row, what, params, x, a, N):
     r3 = np.stack([np.asarray(xla("float32", "exact")(params, x3[i : i + 1], a3[i : i + 1]))[0] for i in range(3)])
     e3 = np.abs(g3 - r3)
     row.update(poses3_max_err_mm=float(e3.max() * 1e3), poses3_median_err_mm=float(np.median(e3) * 1e3))
-    t = steady(c, fo, x)
-    row.update(s=t, points_per_s=N / t)
+    return c, fo
 
 
 def main():
@@ -109,7 +115,7 @@ def main():
             for md, sn in (("float32", "exact"), ("bfloat16", "fast")):
                 row[f"{md}-{sn}_points_per_s"] = N / steady(xla(md, sn), params, x, a, reps=5)
         elif what.startswith("wgmma"):
-            wgmma_probe(row, what, params, x, a, N)
+            c, fo = wgmma_probe(row, what, params, x, a)
         else:
             b, s, w, st, *rest = what.split(":")
             md = "float16" if "f16" in rest else "bfloat16"
@@ -120,16 +126,8 @@ def main():
             )
             fo = F.fold(params, a, md)
             fn = jax.jit(lambda fo, x: F.fused_forward(fo, x, **cfg))
-            t = time.perf_counter()
-            c = fn.lower(fo, x).compile()
-            row["compile_s"] = time.perf_counter() - t
-            print("compiled", row, flush=True)
-            t = time.perf_counter()
-            got = jax.block_until_ready(c(fo, x))
-            row["first_run_s"] = time.perf_counter() - t
-            ref = xla("float32", "exact")(params, x[:, : 1 << 20], a)
-            err = np.abs(np.asarray(got[:, : 1 << 20]) - np.asarray(ref))
-            row.update(max_err_mm=float(err.max() * 1e3), median_err_mm=float(np.median(err) * 1e3))
+            c = compile_and_check(row, fn, fo, x, params, a)
+        if what != "xla":
             t = steady(c, fo, x)
             row.update(s=t, points_per_s=N / t)
     print(row, flush=True)

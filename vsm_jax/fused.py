@@ -211,7 +211,7 @@ def fused_sdf(
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
     (use `model.query_sdf` for gradients). backend: "wgmma" (`fused_wgmma`, Hopper GPUs,
-    bf16, widths that are multiples of 128; 1.5e9 points/s on an H100), "triton" (this
+    bf16, the body network at widths of 128 or 256; 1.5e9 points/s on an H100), "triton" (this
     module's kernel, any GPU, interpreted on the CPU; 8.7e8) or "auto": wgmma where it
     applies, triton elsewhere."""
     if backend not in ("auto", "triton", "wgmma"):
@@ -231,6 +231,10 @@ def fused_sdf(
             f"fused_sdf takes x (N, 3) metres with a ({J},) radians, or x (P, N, 3) with a "
             f"(P, {J}); got {x.shape} and {a.shape}"
         )
+    try:  # NaN / infinite inputs, where the values are known (not under jit)
+        M.check_query(params, x, a)
+    except jax.errors.TracerArrayConversionError:
+        pass
     if backend == "wgmma":
         from .fused_wgmma import wgmma_forward
 
