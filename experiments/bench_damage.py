@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments._benchutil import machine_name, timed, write_json
-from vsm_jax import damage as D
-from vsm_jax import robot as R
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 IDENTIFY = {
     "full": D.IdentifyConfig(grad_steps=30),
@@ -66,7 +66,7 @@ def _model(kind: str):
             return vsm_jax.load_pretrained(), "pretrained"
         except (FileNotFoundError, OSError, ValueError) as e:
             print(f"no pretrained model ({e}); timing a paper-size SIREN at initialisation")
-    from vsm_jax.model import ModelConfig, init_params
+    from vsm_jax.core.model import ModelConfig, init_params
 
     return init_params(jax.random.PRNGKey(0), ModelConfig()), "paper-size-init"
 
@@ -182,9 +182,9 @@ def main(argv=None) -> dict:
 def _bench_attach(params, robot, n_obs: int, points: int) -> dict:
     """The topology change's recovery (vsm_jax.attach.fit_part) on exact-geometry observations
     of the extended arm: the first fit (compiles) and a second, steady one."""
-    from vsm_jax import attach as A
-    from vsm_jax.checkpoint import PRETRAINED
     from vsm_jax.planning import ee_head as E
+    from vsm_jax.resilience import parts as A
+    from vsm_jax.training.checkpoint import PRETRAINED
 
     if not isinstance(params, dict) or not (PRETRAINED / "widowx200" / "frame_head.npz").is_file():
         return {"skipped": "needs the pretrained model and its frame head"}

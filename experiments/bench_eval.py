@@ -45,14 +45,14 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="bench")
     args = ap.parse_args(argv)
 
-    from vsm_jax import mesh as M
-    from vsm_jax.model import init_params
+    from vsm_jax.core.model import init_params
+    from vsm_jax.evaluation import mesh as M
 
     gpu = jax.devices()[0].platform == "gpu"
     chunk = args.chunk or (1 << 18 if gpu else 1 << 16)
     rng = np.random.default_rng(0)
     if args.sdf_source == "gt":
-        from vsm_jax.robot import load_robot, sample_qpos
+        from vsm_jax.robot.description import load_robot, sample_qpos
 
         robot = load_robot("widowx200")
         poses = sample_qpos(robot, args.repeats + 1, 0)

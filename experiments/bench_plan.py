@@ -22,7 +22,7 @@ import numpy as np
 
 from experiments._benchutil import machine_name, timed, write_json
 from vsm_jax import planning as pl
-from vsm_jax.robot import load_robot
+from vsm_jax.robot.description import load_robot
 
 
 def main(argv=None) -> None:
@@ -108,7 +108,7 @@ def _load(args, robot):
     if want_model:
         try:
             import vsm_jax
-            from vsm_jax.model import kinematic_features, query_sdf
+            from vsm_jax.core.model import kinematic_features, query_sdf
 
             params = (
                 vsm_jax.load_checkpoint(args.checkpoint)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments._benchutil import timed, write_json
-from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
 
 
 def main(argv=None):
@@ -80,7 +80,7 @@ def main(argv=None):
 
 
 def _bench_fused(params, x, q, points, v):
-    from vsm_jax.fused import fused_sdf
+    from vsm_jax.kernels.fused import fused_sdf
 
     backend = {"fused": "auto", "fused-triton": "triton", "fused-wgmma": "wgmma"}[v]
     f = jax.jit(

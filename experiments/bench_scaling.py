@@ -21,9 +21,9 @@ import numpy as np  # noqa: E402
 
 from experiments._benchutil import timed, write_json  # noqa: E402
 from experiments.bench_train import fake_dataset  # noqa: E402
-from vsm_jax import train as T  # noqa: E402
-from vsm_jax.losses import LossConfig  # noqa: E402
-from vsm_jax.model import ModelConfig  # noqa: E402
+from vsm_jax.core.losses import LossConfig  # noqa: E402
+from vsm_jax.core.model import ModelConfig  # noqa: E402
+from vsm_jax.training import loop as T  # noqa: E402
 
 
 def run(n_dev, poses, points, spc, calls=1):

@@ -16,11 +16,10 @@ import jax
 import numpy as np
 
 from experiments._benchutil import timed, write_json
-from vsm_jax import fieldgrad as FG
-from vsm_jax import fused as F
-from vsm_jax import train as T
-from vsm_jax.losses import LossConfig
-from vsm_jax.model import PAPER_SCENE_BOX, ModelConfig
+from vsm_jax.core.losses import LossConfig
+from vsm_jax.core.model import PAPER_SCENE_BOX, ModelConfig
+from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.training import loop as T
 
 
 def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
@@ -66,9 +65,6 @@ class _null:
         return False
 
 
-_TILE0 = dict(F.MM_TILE)
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench train")
     p.add_argument("--poses", type=int, default=32)
@@ -105,9 +101,9 @@ def main(argv=None):
         )
         prec = "highest" if v == "highest" else None
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
-        vcfg = dataclasses.replace(cfg, grad_impl=gi)
-        FG.GEMM_OUT_F32 = "f32out" in v  # the backward GEMMs' outputs in f32 (A/B)
-        # the Pallas kernels' tiles (MM_TILE). A variant without tile parts runs MM_TILE's
+        # "f32out": the backward GEMMs' outputs in f32 (A/B)
+        vcfg = dataclasses.replace(cfg, grad_impl=gi, gemm_out_f32="f32out" in v)
+        # the Pallas kernels' tiles (KernelConfig). A variant without tile parts runs the
         # default; one with any names all of its layout: -k64 K loop tile, s3 stages, w8 warps,
         # b128 points, n128 columns (-k1: K in one block; unnamed numbers: 8 warps, 128 points,
         # columns = points, 3 stages), -cf column tiles of a row launched together, -cs the
@@ -115,7 +111,7 @@ def main(argv=None):
         kt = re.search(r"-k(\d+)(?:s(\d+))?(?:w(\d+))?(?:b(\d+))?(?:n(\d+))?", v)
         if kt or "-cf" in v or "-cs" in v:
             k_, s_, w_, b_, n_ = (int(t) if t else None for t in kt.groups()) if kt else [None] * 5
-            F.MM_TILE.update(
+            kcfg = KernelConfig(
                 block_k=64 if k_ is None else None if k_ == 1 else k_,
                 stages=s_ or (1 if k_ == 1 else 3),
                 num_warps=w_ or 8,
@@ -124,15 +120,13 @@ def main(argv=None):
                 col_first="-cf" in v,
                 col_sums="-cs" in v,
             )
+            vcfg = dataclasses.replace(vcfg, kernel=kcfg)
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)
             print(f"{v:22s} FAILED: {type(e).__name__}: {str(e)[:300]}")
             rows.append({"variant": v, "grad_impl": gi, "error": f"{type(e).__name__}: {e}"[:2000]})
             continue
-        finally:
-            FG.GEMM_OUT_F32 = False
-            F.MM_TILE.update(_TILE0)
         pts = a.poses * 2 * a.points
         rows.append(
             {

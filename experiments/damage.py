@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vsm_jax import damage as D
-from vsm_jax import robot as R
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 # Recovery (README, "Resilience"): fine-tune from the pretrained model (a topology change) or
 # from its clamp_params repair (a broken motor), at a SIREN-sized lr with warm-up, pulled
@@ -110,10 +110,10 @@ def frame_head(args, model, robot, out: Path) -> tuple[dict, str]:
     model, else trained here on its kinematic features and saved to OUT/frame_head."""
     import functools
 
-    from vsm_jax import attach as A
-    from vsm_jax.checkpoint import PRETRAINED
-    from vsm_jax.model import kinematic_features
+    from vsm_jax.core.model import kinematic_features
     from vsm_jax.planning import ee_head as E
+    from vsm_jax.resilience import parts as A
+    from vsm_jax.training.checkpoint import PRETRAINED
 
     src = Path(args.checkpoint) if args.checkpoint else PRETRAINED / "widowx200"
     if (src / "frame_head.npz").is_file():
@@ -292,7 +292,7 @@ def main(argv=None) -> dict:
             )
         attach = not frozen and args.recover_method == "attach"
         if attach:
-            from vsm_jax import attach as A
+            from vsm_jax.resilience import parts as A
 
             rcfg = A.PartConfig()
             head, head_src = frame_head(args, model, robot, out)
@@ -377,7 +377,7 @@ def _surface_points(model, a, res: int = 96, eps: float | None = None) -> np.nda
     import jax
     import jax.numpy as jnp
 
-    from vsm_jax.model import PAPER_SCENE_BOX, query_sdf
+    from vsm_jax.core.model import PAPER_SCENE_BOX, query_sdf
 
     lo, hi = np.asarray(PAPER_SCENE_BOX[0]), np.asarray(PAPER_SCENE_BOX[1])
     axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]

@@ -46,8 +46,8 @@ def main(argv=None) -> dict:
 
     import vsm_jax
     from vsm_jax import planning as pl
-    from vsm_jax.model import kinematic_features
-    from vsm_jax.robot import load_robot
+    from vsm_jax.core.model import kinematic_features
+    from vsm_jax.robot.description import load_robot
 
     robot = load_robot("widowx200")
     q, ee = pl.ee_dataset(robot, a.train + a.test, seed=a.seed)

@@ -100,9 +100,10 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    from vsm_jax import mesh as M
-    from vsm_jax import metrics, viz
-    from vsm_jax.robot import load_robot
+    from vsm_jax.evaluation import figures as viz
+    from vsm_jax.evaluation import mesh as M
+    from vsm_jax.evaluation import metrics as metrics
+    from vsm_jax.robot.description import load_robot
 
     if args.sdf_source == "model" and args.checkpoint is None:
         ap.error("--checkpoint is required unless --sdf-source gt")
@@ -119,7 +120,7 @@ def main(argv=None) -> None:
     if data_dir is not None:
         if not Path(data_dir).exists():
             sys.exit(f"dataset {data_dir} not found (pass --data)")
-        from vsm_jax.data import load_dataset
+        from vsm_jax.data.pipeline import load_dataset
 
         dataset = load_dataset(data_dir)
         _log(f"dataset {data_dir}: {len(dataset.qpos)} poses")

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from vsm_jax import planning as pl
-from vsm_jax.robot import load_robot, sample_qpos
+from vsm_jax.robot.description import load_robot, sample_qpos
 
 TASKS = ("touch-any", "touch-ee", "avoid")
 
@@ -95,7 +95,7 @@ def load_sdf(args, robot):
     if args.sdf_source == "gt":
         return pl.make_fast_gt_sdf(robot), None, "exact ground-truth SDF"
     import vsm_jax
-    from vsm_jax.model import kinematic_features, query_sdf
+    from vsm_jax.core.model import kinematic_features, query_sdf
 
     try:
         params = (
@@ -283,7 +283,7 @@ def render(robot, q, centre, radius, path, cube=None, title=""):
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from vsm_jax.robot import posed_geom_meshes
+    from vsm_jax.robot.description import posed_geom_meshes
 
     fig = plt.figure(figsize=(5, 5))
     ax = fig.add_subplot(projection="3d")

@@ -17,9 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-from vsm_jax.losses import LossConfig
-from vsm_jax.model import ModelConfig
-from vsm_jax.train import TrainConfig
+from vsm_jax.core.losses import LossConfig
+from vsm_jax.core.model import ModelConfig
+from vsm_jax.training.loop import TrainConfig
 
 # Presets: (model, train, collection) — "cpu" fits a 2-core machine in minutes; "paper" is
 # the paper's network and batch (32 poses x 9,600 points) with its lr 5e-5; "gpu" is the
@@ -167,7 +167,7 @@ def build_configs(args):
 
 
 def ensure_data(args) -> Path:
-    from vsm_jax import data as D
+    from vsm_jax.data import pipeline as D
 
     if args.data:
         return Path(args.data)
@@ -192,10 +192,10 @@ def ensure_data(args) -> Path:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    from vsm_jax import data as D
-    from vsm_jax import robot as R
-    from vsm_jax import train as T
-    from vsm_jax.heldout import travelling_report
+    from vsm_jax.data import pipeline as D
+    from vsm_jax.evaluation.heldout import travelling_report
+    from vsm_jax.robot import description as R
+    from vsm_jax.training import loop as T
 
     model_cfg, train_cfg, loss_cfg = build_configs(args)
     t0 = time.perf_counter()

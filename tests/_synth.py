@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax import robot as R
-from vsm_jax.model import PAPER_SCENE_BOX
+from vsm_jax.core.model import PAPER_SCENE_BOX
+from vsm_jax.robot import description as R
 
 
 @dataclasses.dataclass

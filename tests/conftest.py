@@ -9,7 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 @pytest.fixture(scope="session")
 def robot():
-    from vsm_jax.robot import load_robot
+    from vsm_jax.robot.description import load_robot
 
     return load_robot("widowx200")
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import vsm_jax
-from vsm_jax import attach as A
-from vsm_jax import checkpoint as ckpt
-from vsm_jax import damage as D
-from vsm_jax import robot as R
-from vsm_jax.model import kinematic_features, query_sdf
+from vsm_jax.core.model import kinematic_features, query_sdf
+from vsm_jax.resilience import damage as D
+from vsm_jax.resilience import parts as A
+from vsm_jax.robot import description as R
+from vsm_jax.training import checkpoint as ckpt
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +131,7 @@ def test_attached_params_roundtrip_and_fused_refuses(tmp_path, model, head):
     got = np.asarray(f(p, x, a))
     assert np.all(got <= base + 1e-7)  # a union can only add body
     assert A.with_part(p, None).keys() == model.keys()
-    from vsm_jax import fused
+    from vsm_jax.kernels import fused as fused
 
     with pytest.raises(NotImplementedError, match="attached part"):
         fused.fold(p, a[None])

@@ -11,9 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from vsm_jax import damage as D
-from vsm_jax import robot as R
-from vsm_jax.model import ModelConfig, init_params
+from vsm_jax.core.model import ModelConfig, init_params
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 # Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
 SMALL = D.IdentifyConfig(
@@ -136,7 +136,7 @@ def _tiny_params():
 
 def test_clamp_params_is_the_clamp_repair():
     """The stuck angle folded into the weights answers as the model fed that angle."""
-    from vsm_jax.model import query_sdf
+    from vsm_jax.core.model import query_sdf
 
     params = _tiny_params()
     j, theta = 3, 1.2
@@ -212,7 +212,7 @@ def test_recovery_freezes_selects_on_validation_and_never_reads_the_heldout(robo
 def test_start_fields_match_query_sdf():
     """The starting model's field at the new observations (the change-focused targets), in
     padded chunks of poses, is query_sdf pose by pose (11 poses: a partial last chunk)."""
-    from vsm_jax.model import query_sdf
+    from vsm_jax.core.model import query_sdf
 
     p = _tiny_params()
     rng = np.random.default_rng(0)

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from vsm_jax import data
-from vsm_jax.robot import gt_sdf_numpy
+from vsm_jax.data import pipeline as data
+from vsm_jax.robot.description import gt_sdf_numpy
 
 TINY = dict(
     poses=20,

@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax import model as M
-from vsm_jax.fieldgrad import fast_sincos, field_and_grad
-from vsm_jax.losses import LossConfig, batch_loss
+from vsm_jax.core import model as M
+from vsm_jax.core.fieldgrad import fast_sincos, field_and_grad
+from vsm_jax.core.losses import LossConfig, batch_loss
 
 SMALL = M.ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=48, head_layers=3)
 
@@ -149,21 +149,22 @@ def test_bad_input(setup):
     ],
     ids=["one-k-row-first-xla-sums", "k-loop-col-first-sums"],
 )
-def test_pallas_epilogue_kernels_match_autodiff(setup, tile, monkeypatch):
-    """gemm="pallas" (each GEMM and its elementwise neighbours in one Pallas kernel; run by
+def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
+    """gemm=PallasGemm (each GEMM and its elementwise neighbours in one Pallas kernel; run by
     the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile;
     with the K dimension in one block, row tiles first and the bias sums left to XLA, and as
     a loop over 16-wide K tiles with 16-column tiles launched column-first and the bias
     gradient's sums taken in the zbar kernel."""
-    from vsm_jax import fused as F
+    from vsm_jax.kernels.config import KernelConfig
+    from vsm_jax.kernels.fused import PallasGemm
 
-    monkeypatch.setattr(F, "MM_TILE", {**F.MM_TILE, **tile})
+    gemm = PallasGemm(KernelConfig(**tile))
     p, x, a, _ = setup
     wf = jax.random.normal(jax.random.PRNGKey(3), x.shape[:2])
     wg = jax.random.normal(jax.random.PRNGKey(4), x.shape)
 
     def pallas(p, x, k):
-        return field_and_grad(p, x, k, gemm="pallas")
+        return field_and_grad(p, x, k, gemm=gemm)
 
     got = jax.value_and_grad(lambda net: _loss(pallas, {**p, "net": net}, x, a, wf, wg))(p["net"])
     ref = jax.value_and_grad(lambda net: _loss(_autodiff, {**p, "net": net}, x, a, wf, wg))(
@@ -178,7 +179,7 @@ def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
     """ "auto" picks the Pallas step only on GPUs with bf16 matmuls: on this CPU (where Pallas
     would run in its interpreter) it is the XLA hand-written backward, and jax.grad of jax.grad
     for a network that backward does not cover; explicit choices stay."""
-    from vsm_jax.train import resolve_grad_impl
+    from vsm_jax.training.loop import resolve_grad_impl
 
     bf16 = M.ModelConfig(matmul_dtype="bfloat16")
     assert jax.default_backend() == "cpu"

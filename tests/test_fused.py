@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax import fused
-from vsm_jax.model import ModelConfig, init_params, query_sdf
+from vsm_jax.core.model import ModelConfig, init_params, query_sdf
+from vsm_jax.kernels import fused as fused
 
 
 def _reference(params, x, a):
@@ -72,7 +72,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`fused_wgmma.rows`, chunks in `_plan`'s order): x f32[P, N, 3] -> field before the
     output bias."""
-    from vsm_jax.fused_wgmma import _CH, rows
+    from vsm_jax.kernels.wgmma import _CH, rows
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
     kc, kh = C // _CH, H // _CH
@@ -98,7 +98,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden):
 
 
 def test_wgmma_operands_reproduce_the_model(trained):
-    from vsm_jax import fused_wgmma
+    from vsm_jax.kernels import wgmma as fused_wgmma
 
     rng = np.random.default_rng(5)
     x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 300, 3)).astype(np.float32)
@@ -119,7 +119,7 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
     drift between jax versions and shape errors, though not ptxas or runtime ones."""
     from jax import export
 
-    from vsm_jax import fused_wgmma
+    from vsm_jax.kernels import wgmma as fused_wgmma
 
     folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
     f = jax.jit(lambda fo, x: fused_wgmma.wgmma_forward(fo, x, num_sms=132))
@@ -140,7 +140,7 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
 
 
 def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
-    from vsm_jax import fused_wgmma
+    from vsm_jax.kernels import wgmma as fused_wgmma
 
     assert fused_wgmma.supports(trained)  # the paper's widths: 128 and 256
     narrow = init_params(jax.random.PRNGKey(0), ModelConfig(head_width=64))

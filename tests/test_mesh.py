@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax import mesh as M
-from vsm_jax.model import init_params
+from vsm_jax.core.model import init_params
+from vsm_jax.evaluation import mesh as M
 
 CENTRE = np.array([0.05, -0.02, 0.4], np.float32)
 
@@ -85,7 +85,7 @@ def test_model_field_plumbing():
     a = jnp.array([0.1, -0.2, 0.3, 0.0])
     f = M.model_field(params, a)
     pts = np.random.default_rng(0).uniform(-0.4, 0.4, (100, 3)).astype(np.float32)
-    from vsm_jax.model import query_sdf
+    from vsm_jax.core.model import query_sdf
 
     want = jax.vmap(query_sdf, in_axes=(None, 0, None))(params, jnp.asarray(pts), a)
     np.testing.assert_allclose(M._eval_points(f, pts, 64), want, atol=1e-5)

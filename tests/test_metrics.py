@@ -5,13 +5,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from vsm_jax import mesh as M
-from vsm_jax import metrics as Mt
+from vsm_jax.evaluation import mesh as M
+from vsm_jax.evaluation import metrics as Mt
 
 
 @pytest.fixture(scope="module")
 def robot():
-    from vsm_jax.robot import load_robot
+    from vsm_jax.robot.description import load_robot
 
     return load_robot("widowx200")
 
@@ -73,7 +73,7 @@ def test_split_indices_maps_ids_to_rows():
 
 
 def test_gt_sdf_through_mesh_pipeline(robot):
-    from vsm_jax.robot import sample_qpos
+    from vsm_jax.robot.description import sample_qpos
 
     q = sample_qpos(robot, 1, 3)[0]
     m = M.extract_mesh(M.gt_field(robot, q), resolution=128, min_component=0.01, chunk=Mt._CHUNK)
@@ -85,7 +85,7 @@ def test_gt_sdf_through_mesh_pipeline(robot):
 
 
 def test_per_link_sdf_gt_and_wrong_pose(robot):
-    from vsm_jax.robot import sample_qpos
+    from vsm_jax.robot.description import sample_qpos
 
     q, q_wrong = sample_qpos(robot, 2, 11)
     out = Mt.per_link_sdf(

@@ -10,15 +10,15 @@ try:
 except ImportError:  # older jax
     from jax.experimental import enable_x64
 
-from vsm_jax import checkpoint as ckpt
-from vsm_jax.losses import LossConfig, sdf_loss_terms
-from vsm_jax.model import (
+from vsm_jax.core.losses import LossConfig, sdf_loss_terms
+from vsm_jax.core.model import (
     ModelConfig,
     check_query,
     init_params,
     num_params,
     query_sdf,
 )
+from vsm_jax.training import checkpoint as ckpt
 
 TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
 
@@ -194,7 +194,7 @@ def test_missing_and_corrupt_checkpoints(tmp_path):
 
 
 def test_fast_sine_matches_sine_and_model_outputs(params):
-    from vsm_jax.model import fast_sin
+    from vsm_jax.core.model import fast_sin
 
     x = np.linspace(-300, 300, 200_001).astype(np.float32)
     assert (

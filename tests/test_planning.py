@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vsm_jax import planning as pl
-from vsm_jax.robot import (
+from vsm_jax.robot.description import (
     ee_position,
     forward,
     gt_sdf_numpy,
@@ -336,7 +336,7 @@ def test_shipped_ee_heads_against_mujoco(robot):
     from pathlib import Path
 
     import vsm_jax
-    from vsm_jax.model import kinematic_features
+    from vsm_jax.core.model import kinematic_features
 
     d = Path(vsm_jax.__file__).resolve().parents[1] / "assets" / "pretrained" / "widowx200"
     if not (d / "ee_head.npz").is_file():

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import vsm_jax
-from vsm_jax import metrics
-from vsm_jax.checkpoint import PRETRAINED
-from vsm_jax.robot import load_robot
+from vsm_jax.evaluation import metrics as metrics
+from vsm_jax.robot.description import load_robot
+from vsm_jax.training.checkpoint import PRETRAINED
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +19,7 @@ def params():
 
 
 def test_pretrained_loads_with_paper_architecture(params):
-    from vsm_jax.model import num_params
+    from vsm_jax.core.model import num_params
 
     assert num_params(params) == 248_321
     cfg = json.loads((PRETRAINED / "widowx200" / "config.json").read_text())

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax.robot import (
+from vsm_jax.robot.description import (
     forward,
     load_robot,
     make_geom_poser,

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from tests._synth import make_synth
-from vsm_jax import checkpoint as ckpt
-from vsm_jax import robot as R
-from vsm_jax import train as T
-from vsm_jax.losses import LossConfig
-from vsm_jax.model import ModelConfig
+from vsm_jax.core.losses import LossConfig
+from vsm_jax.core.model import ModelConfig
+from vsm_jax.robot import description as R
+from vsm_jax.training import checkpoint as ckpt
+from vsm_jax.training import loop as T
 
 TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
 CFG = T.TrainConfig(
@@ -73,7 +73,7 @@ def test_resume_continues_the_same_run(synth, tmp_path):
 
 def test_checkpoint_roundtrip_identical_outputs(synth, tmp_path):
     params, _ = T.train(synth, tmp_path, dataclasses.replace(CFG, steps=20), TINY, progress=False)
-    from vsm_jax.model import query_sdf
+    from vsm_jax.core.model import query_sdf
 
     x, a = np.array([0.1, 0.0, 0.3], np.float32), synth.qpos[0]
     for loaded in (
@@ -113,8 +113,9 @@ SHARDED = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     import jax, numpy as np
     from tests._synth import make_synth
-    from vsm_jax import robot as R, train as T
-    from vsm_jax.losses import LossConfig
+    from vsm_jax.robot import description as R
+    from vsm_jax.training import loop as T
+    from vsm_jax.core.losses import LossConfig
     from tests.test_train import TINY, CFG
     assert len(jax.devices()) == 2, jax.devices()
     ds = make_synth(R.load_robot(), n_poses=5, n_points=256, n_off=256)
@@ -137,13 +138,14 @@ SHARDED = textwrap.dedent("""
     # and the parameter gradient itself (Adam's updates hide its scale): the Pallas loss's
     # on two devices against one
     from jax.sharding import NamedSharding, PartitionSpec as P
-    from vsm_jax.losses import batch_loss
+    from vsm_jax.core.losses import batch_loss
+    from vsm_jax.kernels.fused import PallasGemm
     m1, m2 = T.data_mesh(jax.devices()[:1]), T.data_mesh()
     params = T.init_state(jax.random.PRNGKey(0), TINY, opt, ds.scene_box, m1).params
     batch = T.draw_batch(jax.random.PRNGKey(5), T.device_data(ds, m1), CFG, True)
     def grad(mesh, b):
         p = jax.device_put(params, NamedSharding(mesh, P()))
-        loss = lambda net: batch_loss({{**p, "net": net}}, LossConfig(), b, (None, None), "fused", mesh)[0]
+        loss = lambda net: batch_loss({{**p, "net": net}}, LossConfig(), b, (None, None), "manual", mesh, PallasGemm())[0]
         return jax.jit(jax.grad(loss))(p["net"])
     g1 = grad(m1, batch)
     g2 = grad(m2, jax.device_put(batch, NamedSharding(m2, P("data"))))

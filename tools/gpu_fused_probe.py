@@ -43,7 +43,7 @@ def trivial(row):
 
 
 def xla(md, sn):
-    from vsm_jax import model as M
+    from vsm_jax.core import model as M
 
     @jax.jit
     def f(params, x, a):
@@ -76,8 +76,8 @@ def wgmma_probe(row, what, params, x, a):
     """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also
     checks several poses and a point count that is not a multiple of the tile against the
     XLA model; returns the compiled kernel and its operands for the timing."""
-    from vsm_jax import fused as F
-    from vsm_jax import fused_wgmma as W
+    from vsm_jax.kernels import fused as F
+    from vsm_jax.kernels import wgmma as W
 
     parts = what.split(":")
     nums = [int(t) for t in parts[1:] if t.isdigit()]
@@ -103,7 +103,7 @@ def main():
         trivial(row)
     else:
         import vsm_jax as V
-        from vsm_jax import fused as F
+        from vsm_jax.kernels import fused as F
 
         params = V.load_pretrained()
         rng = np.random.default_rng(0)

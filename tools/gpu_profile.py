@@ -50,9 +50,9 @@ def top_kernels(fn, label, n=14):
 
 def main():
     from experiments.bench_train import fake_dataset
-    from vsm_jax import train as T
-    from vsm_jax.losses import LossConfig
-    from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+    from vsm_jax.core.losses import LossConfig
+    from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+    from vsm_jax.training import loop as T
 
     what = sys.argv[1:] or ["train", "query", "collect"]
     if "train" in what:
@@ -60,11 +60,13 @@ def main():
         mesh = T.data_mesh()
         opt = T.make_optimizer(cfg)
         ds = fake_dataset()
-        # MM_TILE: a JSON dict of vsm_jax.fused.MM_TILE entries for the Pallas step's kernels
-        if os.environ.get("MM_TILE"):
-            from vsm_jax import fused as F
+        # KERNEL_CONFIG: a JSON dict of vsm_jax.kernels.config.KernelConfig fields for the
+        # Pallas step's kernels
+        if os.environ.get("KERNEL_CONFIG"):
+            from vsm_jax.kernels.config import KernelConfig
 
-            F.MM_TILE.update(json.loads(os.environ["MM_TILE"]))
+            kcfg = KernelConfig(**json.loads(os.environ["KERNEL_CONFIG"]))
+            cfg = T.TrainConfig(**{**cfg.__dict__, "kernel": kcfg})
         # TRAIN_VARIANTS: comma list of matmul_dtype:sine:grad_impl
         variants = os.environ.get(
             "TRAIN_VARIANTS", "float32:exact:manual,bfloat16:fast:manual,float32:exact:autodiff"
@@ -90,7 +92,7 @@ def main():
             f = jax.jit(lambda x, md=md: jax.vmap(lambda p: sdf_from_features(params, p, kinematic_features(params, q, md), md))(x).sum())
             top_kernels(lambda f=f: f(x), f"query_{md}")
     if "collect" in what:
-        from vsm_jax.data import get_observer
+        from vsm_jax.data.pipeline import get_observer
 
         for (W, H, B) in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
             obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)

@@ -17,7 +17,7 @@ from jax._src.pallas.triton import lowering as TL
 from jax._src.pallas.triton import pallas_call_registration as R
 
 import vsm_jax
-from vsm_jax import fused as F
+from vsm_jax.kernels import fused as F
 
 COMPILE = r"""
 import glob, os, re, subprocess, sys, triton

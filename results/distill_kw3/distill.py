@@ -29,11 +29,11 @@ import numpy as np
 import optax
 
 import vsm_jax
-from vsm_jax import metrics
-from vsm_jax import robot as R
-from vsm_jax.checkpoint import export_model
-from vsm_jax.mesh import model_field
-from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+from vsm_jax.evaluation import metrics as metrics
+from vsm_jax.robot import description as R
+from vsm_jax.training.checkpoint import export_model
+from vsm_jax.evaluation.mesh import model_field
+from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
 
 out = sys.argv[1]
 P1 = int(sys.argv[2]) if len(sys.argv) > 2 else 4000

@@ -13,10 +13,10 @@ import types
 import numpy as np
 
 import vsm_jax
-from vsm_jax import data
-from vsm_jax import robot as R
-from vsm_jax.heldout import travelling_report
-from vsm_jax.model import PAPER_SCENE_BOX
+from vsm_jax.data import pipeline as data
+from vsm_jax.robot import description as R
+from vsm_jax.evaluation.heldout import travelling_report
+from vsm_jax.core.model import PAPER_SCENE_BOX
 
 robot = R.load_robot()
 N, SEED, POSES = 10000, 0, 20

@@ -25,10 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from vsm_jax.robot import Robot, ee_position, sample_qpos
+from vsm_jax.core.heads import ACTIVATIONS, apply_head
+from vsm_jax.core.heads import hidden as _hidden
+from vsm_jax.core.model import ModelConfig, init_params, kinematic_features
+from vsm_jax.robot.description import Robot, ee_position, sample_qpos
 
 HEAD_FILES = ("ee_head.npz", "ee_head.json")
-ACTIVATIONS = {"sin": jnp.sin, "tanh": jnp.tanh}
 WEIGHTS = ("w1", "b1", "w2", "b2")
 
 
@@ -64,18 +66,6 @@ def init_head(
         "omega": jnp.float32(omega),
         "activation": activation,  # a string: heads are closed over, not traced arguments
     }
-
-
-def _hidden(head: dict, x_std):
-    act = ACTIVATIONS[head.get("activation", "tanh")]
-    return act(head.get("omega", 1.0) * (x_std @ head["w1"] + head["b1"]))
-
-
-def apply_head(head: dict, k):
-    """Features f32[F] -> end-effector position f32[3] metres (smooth: the planners take its
-    gradient). Heads saved before `activation`/`omega` existed are tanh with omega 1."""
-    h = _hidden(head, (k - head["x_mean"]) / head["x_std"])
-    return (h @ head["w2"] + head["b2"]) * head["y_std"] + head["y_mean"]
 
 
 def head_ee_fn(head: dict, features_fn):
@@ -204,8 +194,6 @@ def train_scratch_network(
     on standardised positions). Returns (features_fn, head, info) with features_fn(q) -> (128,)
     the trained branch, so `head_errors(head, features_fn, ...)` scores it like the K head."""
     import dataclasses
-
-    from vsm_jax.model import ModelConfig, init_params, kinematic_features
 
     q_train = jnp.asarray(q_train, jnp.float32)
     y = jnp.asarray(ee_train, jnp.float32)

@@ -17,16 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from vsm_jax.core.safemath import safe_norm
 from vsm_jax.planning.targets import sphere_surface_points
 
 SdfFn = Callable[[jax.Array, jax.Array], jax.Array]
-
-
-def safe_norm(x, axis=-1):
-    """Norm that is safe for gradients at 0 (its gradient there is 0, not NaN)."""
-    sq = jnp.sum(x * x, axis=axis)
-    ok = sq > 1e-20
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def project(q, lower, upper):

@@ -6,7 +6,7 @@ planners run millions of times under grad); the end-effector oracle sits on the 
 
 from __future__ import annotations
 
-from vsm_jax.robot import Robot, make_chain_fk, make_gt_sdf
+from vsm_jax.robot.description import Robot, make_chain_fk, make_gt_sdf
 
 
 def make_fast_gt_sdf(robot: Robot):

@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vsm_jax.planning.targets import Cube, mujoco_box_distance
-from vsm_jax.robot import Robot, _is_descendant, forward, sample_qpos
+from vsm_jax.planning.targets import Cube, cube_surface_points, mujoco_box_distance
+from vsm_jax.robot.description import Robot, _is_descendant, forward, sample_qpos
 
 
 def make_clearance_fn(sdf_fn, obstacle_points):
@@ -433,7 +433,6 @@ def build_checker(
     coarse 3-per-edge subset for the two-level bound, the robot's lever arms, and tau tuned on
     n_tune held-out poses against MuJoCo (`tune_tau`) unless given. Compiled; returns
     (checker, report)."""
-    from vsm_jax.planning.targets import cube_surface_points
 
     fine = cube_surface_points(cube, per_edge)
     coarse = cube_surface_points(cube, coarse_per_edge)

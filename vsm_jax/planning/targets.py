@@ -12,7 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from vsm_jax.robot import (
+from vsm_jax.robot.description import (
     Robot,
     ee_position,
     forward,

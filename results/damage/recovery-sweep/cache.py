@@ -3,8 +3,8 @@ import time
 
 import numpy as np
 
-from vsm_jax import damage as D
-from vsm_jax import robot as R
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 robot = D.scene_robot("widowx200")
 seeds = np.random.SeedSequence(0).generate_state(5)

@@ -3,7 +3,7 @@ import pickle
 import numpy as np
 
 import vsm_jax
-from vsm_jax import damage as D
+from vsm_jax.resilience import damage as D
 
 obs = pickle.load(open("/tmp/dmg/obs.pkl", "rb"))
 model = vsm_jax.load_pretrained()

@@ -1,7 +1,7 @@
 import pickle
 
-from vsm_jax import damage as D
-from vsm_jax import robot as R
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 obs = pickle.load(open("/tmp/dmg/obs.pkl", "rb"))
 dcfg = D.DetectConfig(points=1024)

@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 import vsm_jax
-from vsm_jax import damage as D
+from vsm_jax.resilience import damage as D
 
 obs = pickle.load(open("/tmp/dmg/obs.pkl", "rb"))
 robot = D.scene_robot("widowx200")

@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 import vsm_jax
-from vsm_jax import damage as D
+from vsm_jax.resilience import damage as D
 
 STEPS = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
 REG = float(sys.argv[2]) if len(sys.argv) > 2 else 1e-2

@@ -13,7 +13,9 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
 
-from vsm_jax.model import kinematic_features, sdf_from_features
+from vsm_jax.core.fieldgrad import XlaGemm, field_and_grad
+from vsm_jax.core.model import kinematic_features, sdf_from_features
+from vsm_jax.core.safemath import safe_norm as _safe_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,13 +39,6 @@ class LossConfig:
             "eikonal": self.w_eikonal,
             "observed": 0.0 if paper else self.w_observed,
         }
-
-
-def _safe_norm(x):
-    """Norm that is safe for gradients at 0."""
-    sq = jnp.sum(x * x, -1)
-    ok = sq > 1e-20
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def sdf_loss_terms(f, cfg: LossConfig, surf_x, surf_n, free_x, obs_x, obs_d, scale, surf_t=None):
@@ -103,16 +98,23 @@ def pose_loss_terms(
 
 
 def batch_loss(
-    params, cfg: LossConfig, batch: dict, compute=(None, None), grad_impl="autodiff", mesh=None
+    params,
+    cfg: LossConfig,
+    batch: dict,
+    compute=(None, None),
+    grad_impl="autodiff",
+    mesh=None,
+    gemm=XlaGemm(),
 ):
     """Weighted total over a batch of poses and its terms. grad_impl "autodiff": jax.grad of
     the per-pose field (vmap over poses); "manual": `fieldgrad.field_and_grad`, the same values
-    with a hand-written backward pass (the fast path for training, README Speed); "fused": the
-    same with each GEMM and its elementwise neighbours in one Pallas kernel (GPU; bf16). mesh:
-    the 1-D "data" mesh the batch's pose axis is sharded over; with "fused" on several devices
-    each runs the kernels on its own poses (XLA cannot partition a Pallas call itself)."""
-    if grad_impl in ("manual", "fused"):
-        terms = _batch_terms_manual(params, cfg, batch, compute, grad_impl == "fused", mesh)
+    with a hand-written backward pass (the fast path for training, docs/speed.md), its GEMM
+    steps done by `gemm` (`fieldgrad.XlaGemm`, or the Pallas kernels' `PallasGemm`: each GEMM
+    and its elementwise neighbours in one kernel). mesh: the 1-D "data" mesh the batch's pose
+    axis is sharded over; with kernels other than XLA's on several devices each device runs
+    them on its own poses (XLA cannot partition a Pallas call itself)."""
+    if grad_impl == "manual":
+        terms = _batch_terms_manual(params, cfg, batch, compute, gemm, mesh)
     elif grad_impl == "autodiff":
         terms = jax.vmap(pose_loss_terms, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))(
             params,
@@ -126,16 +128,14 @@ def batch_loss(
             compute,
         )
     else:
-        raise ValueError(f"grad_impl must be 'autodiff', 'manual' or 'fused'; got {grad_impl!r}")
+        raise ValueError(f"grad_impl must be 'autodiff' or 'manual'; got {grad_impl!r}")
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     w = cfg.weights()
     total = sum(w[k] * terms[k] for k in terms)
     return total, terms
 
 
-def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=False, mesh=None):
-    from vsm_jax.fieldgrad import field_and_grad
-
+def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, gemm, mesh=None):
     md, sine = compute
     md = md or "float32"
     # the kinematic branch (P x ~50 kFLOP) in f32 and through autodiff; its features enter
@@ -148,9 +148,9 @@ def _batch_terms_manual(params, cfg: LossConfig, batch: dict, compute, pallas=Fa
         matmul_dtype=md,
         residual_dtype=md,
         sine=sine or "exact",
-        gemm="pallas" if pallas else "xla",
+        gemm=gemm,
     )
-    if pallas and mesh is not None and mesh.size > 1:
+    if not isinstance(gemm, XlaGemm) and mesh is not None and mesh.size > 1:
         # each device runs the kernels on its poses; params replicated, and shard_map's
         # transpose sums their gradients over the devices (check_vma off: the custom VJP's
         # per-device parameter cotangents are summed by that transpose, as the test checks)

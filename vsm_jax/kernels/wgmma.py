@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from vsm_jax.core.fieldgrad import body_config
+
 _BM = 64  # points per compute warpgroup (the wgmma M)
 _CH = 128  # chunk width: weights stream as _CH x _CH tiles, outputs form in _CH columns
 _WGS = 2  # compute warpgroups per CTA
@@ -70,8 +72,6 @@ def supports(params: dict) -> bool:
     attached part) with coordinate and head widths of 128 or 256 (wider layers hold more
     activation blocks in registers than the compute warpgroups have) and a weight ring that
     fits (`default_slots`)."""
-    from .fieldgrad import body_config
-
     try:
         cfg = body_config(params)
     except NotImplementedError:

@@ -25,9 +25,12 @@ import optax
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from vsm_jax import checkpoint as ckpt
-from vsm_jax.losses import LossConfig, batch_loss
-from vsm_jax.model import ModelConfig, init_params
+from vsm_jax.core.fieldgrad import XlaGemm
+from vsm_jax.core.losses import LossConfig, batch_loss
+from vsm_jax.core.model import ModelConfig, config_from_params, init_params
+from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.kernels.fused import PallasGemm, pallas_width
+from vsm_jax.training import checkpoint as ckpt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +51,13 @@ class TrainConfig:
     # kernels (GPU); "autodiff": jax.grad of jax.grad; "auto": fused on GPUs with bf16
     # matmuls and power-of-two widths (the fastest measured step), else manual.
     grad_impl: str = "auto"
+    kernel: KernelConfig = KernelConfig()  # the Pallas kernels' tiles (grad_impl "fused")
+    gemm_out_f32: bool = False  # "manual": the backward GEMMs write f32 (fieldgrad.XlaGemm)
+
+
+def gemm_step(cfg: TrainConfig, grad_impl: str):
+    """The GEMM + elementwise step of the hand-written backward for a resolved grad_impl."""
+    return PallasGemm(cfg.kernel) if grad_impl == "fused" else XlaGemm(cfg.gemm_out_f32)
 
 
 def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
@@ -64,8 +74,6 @@ def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
     m = model_cfg or ModelConfig()
     if m.coord_layers != 1:  # the hand-written backward covers the paper's one coordinate layer
         return "autodiff"
-    from vsm_jax.fused import pallas_width
-
     fused = (
         jax.default_backend() == "gpu"
         and m.matmul_dtype == "bfloat16"
@@ -187,9 +195,12 @@ def make_train_step(
     compute = (model_cfg.matmul_dtype, model_cfg.sine) if model_cfg is not None else (None, None)
     shard = NamedSharding(mesh, P("data")) if mesh is not None else None
     grad_impl = resolve_grad_impl(cfg.grad_impl, model_cfg)
+    gemm = gemm_step(cfg, grad_impl)
+    impl = "autodiff" if grad_impl == "autodiff" else "manual"
 
     def loss_fn(net, norm, batch):
-        return batch_loss({"net": net, "norm": norm}, loss_cfg, batch, compute, grad_impl, mesh)
+        params = {"net": net, "norm": norm}
+        return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
 
     def one_step(state: TrainState, data):
         rng, key = jax.random.split(state.rng)
@@ -308,8 +319,6 @@ def train(
             f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper"
         )
     if init_from is not None:
-        from vsm_jax.model import config_from_params
-
         model_cfg = config_from_params(init_from, (model_cfg or ModelConfig()).matmul_dtype)
     model_cfg = model_cfg or ModelConfig(num_joints=dataset.qpos.shape[1])
     if model_cfg.num_joints != dataset.qpos.shape[1]:

@@ -36,9 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax import robot as R
-from vsm_jax.losses import sdf_loss_terms
-from vsm_jax.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.core.losses import LossConfig, sdf_loss_terms
+from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.data import pipeline as data
+from vsm_jax.robot import description as R
+from vsm_jax.training import checkpoint as ckpt
 
 KINDS = ("broken-motor", "topology-change", "none")
 
@@ -159,8 +161,7 @@ class Observation:
 def _render_cameras(
     robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed: int, **render_kw
 ):
-    from vsm_jax import data  # the dataset's own five-camera pipeline
-
+    # the dataset's own five-camera pipeline
     obs = data.render_observation(
         robot, q, points=n_points, off_points=n_off, seed=seed, return_depth=False, **render_kw
     )
@@ -203,10 +204,6 @@ def _cached_grad(robot, gt):
 
 
 def cameras_available() -> bool:
-    try:
-        from vsm_jax import data
-    except ImportError:
-        return False
     return hasattr(data, "render_observation")
 
 
@@ -1074,8 +1071,6 @@ def recover(
     None) receives the recovered model. Returns {"params", "curve", "time_s", "steps", ...}."""
     import optax
 
-    from vsm_jax.losses import LossConfig
-
     if not (isinstance(params, dict) and "net" in params):
         raise ValueError("recover needs self-model params to fine-tune (not a fixed SDF function)")
     if len(train_obs) == 0 or len(heldout) == 0:
@@ -1190,8 +1185,6 @@ def recover(
         best = (None, step, jax.device_get(net))
     chosen = {"net": best[2], "norm": jax.device_get(norm)}
     if out_dir is not None:
-        from vsm_jax import checkpoint as ckpt
-
         ckpt.export_model(chosen, Path(out_dir) / "model", {"recover": dataclasses.asdict(cfg)})
     at = next(c for c in reversed(curve) if c["step"] == best[1])
     return {

@@ -10,7 +10,7 @@ Here the forward computes f and g in one reverse sweep and keeps, per layer, sin
 the sweep's pre-product e and its product d = cos z * e (optionally in bf16); the VJP is
 written out below. Per layer that is 4 GEMMs of the point batch (forward, x-sweep, and the
 two adjoint sweeps) plus 2 for the weight gradient, and a handful of elementwise passes
-that XLA fuses around them (or, with gemm="pallas", that run inside the GEMM kernels).
+that XLA fuses around them (or, with the Pallas GEMM step, that run inside the GEMM kernels).
 
 Layers in folded form (omega0 in the weights, x normalised): layer 0 is the coordinate layer
 z0 = x W0 + b0 (3 -> C); head layers i = 1..L: z_i = h_{i-1} W_i + b_i with b_1 the pose's
@@ -21,55 +21,15 @@ f = h_L w + b_out. The x-sweep: d_L = cos z_L * w, e_{i-1} = d_i W_i^T, d_{i-1} 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
 
-from vsm_jax import model as M
-from vsm_jax.attach import PART_KEY
-
-
-def fast_sincos(x):
-    """(sin x, cos x) sharing one range reduction: x = n pi/2 + r, |r| <= pi/4 (three-part
-    Cody-Waite pi/2), Taylor polynomials to r^9 / r^10: |error| < 3e-7 for |x| < 300, plain
-    multiply/add/round/select that XLA fuses into the neighbouring elementwise work."""
-    n = jnp.round(x * (2.0 / math.pi))
-    r = x - n * 1.5703125
-    r = r - n * 4.837512969970703125e-4
-    r = r - n * 7.549789948768648e-8
-    r2 = r * r
-    s = 2.7557319e-06
-    s = s * r2 - 1.9841270e-04
-    s = s * r2 + 8.3333333e-03
-    s = s * r2 - 1.6666667e-01
-    s = r + r * r2 * s
-    c = -2.7557319e-07
-    c = c * r2 + 2.4801587e-05
-    c = c * r2 - 1.3888889e-03
-    c = c * r2 + 4.1666667e-02
-    c = c * r2 - 0.5
-    c = 1.0 + r2 * c
-    q = n.astype(jnp.int32) & 3
-    sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
-    cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
-    return sin, cos
-
-
-def _sincos(z, sine):
-    return fast_sincos(z) if sine == "fast" else (jnp.sin(z), jnp.cos(z))
-
-
-# The backward GEMMs (x-sweep e, adjoints d̄ and h̄) write their outputs in the residual dtype:
-# f32 accumulation inside the GEMM, half the HBM bytes out and back in for bf16. Only the
-# forward pre-activations z stay f32 (|z| of several rad: bf16 would cost ~1e-2 rad of
-# phase). Benchmarks flip this to compare (`experiments.bench train`, variant "f32out").
-GEMM_OUT_F32 = False
-
-
-def _out(rdt):
-    return jnp.float32 if GEMM_OUT_F32 else rdt
+from vsm_jax.core.model import config_from_params
+from vsm_jax.core.parts import PART_KEY
+from vsm_jax.core.sine import fast_sincos, sincos
 
 
 def _mm(a, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
@@ -86,8 +46,8 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 #   "mul2"    first adjoint      d̄ = ē W           -> (c̄ = d̄ e, ē' = d̄ cos z)
 #   "zbar"    second adjoint     h̄ = z̄ W^T         -> z̄' = h̄ cos z - c̄ sin z
 # In XLA each is a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with
-# gemm="pallas" each is one Pallas kernel that applies `epilogue` to the accumulator on chip
-# (vsm_jax.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
+# gemm=PallasGemm() each is one Pallas kernel that applies `epilogue` to the accumulator on
+# chip (vsm_jax.kernels.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
 N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1}
 
 
@@ -107,21 +67,33 @@ def epilogue(kind, acc, ins, sincos=None):
     raise ValueError(f"unknown step {kind!r}")
 
 
-def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
-    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype. With
-    fused.MM_TILE["col_sums"] the Pallas "zbar" kernel also returns z̄'s sums over each pose's
-    points (P, M) for the bias gradient, which otherwise the backward pass takes itself."""
-    if gemm == "pallas":
-        from vsm_jax import fused as F
+@dataclasses.dataclass(frozen=True)
+class XlaGemm:
+    """The sweeps' GEMM + elementwise steps in XLA: a GEMM and a fusion around it. A frozen
+    (hashable) value, passed to `field_and_grad` as `gemm`; the Pallas version with the same
+    call is `vsm_jax.kernels.fused.PallasGemm`.
 
-        sums = kind == "zbar" and F.MM_TILE["col_sums"]
-        return F.mm_epilogue(kind, a.astype(dt), w.astype(dt), b, ins, rdt, col_sums=sums)
-    # the forward pre-activations stay f32 (see GEMM_OUT_F32)
-    acc = _mm(a, w, dt, jnp.float32 if kind == "sincos" else _out(rdt)).astype(jnp.float32)
-    if b is not None:
-        acc = acc + (b[:, None, :] if b.ndim == 2 else b)
-    outs = epilogue(kind, acc, ins, lambda z: _sincos(z, sine))
-    return tuple(t.astype(rdt) for t in outs)
+    out_f32: the backward GEMMs (x-sweep e, adjoints d̄ and h̄) write their outputs in f32
+    rather than the residual dtype. Off by default: f32 accumulation inside the GEMM and half
+    the HBM bytes out and back in for bf16; only the forward pre-activations z stay f32 (|z| of
+    several rad: bf16 would cost ~1e-2 rad of phase)."""
+
+    out_f32: bool = False
+
+    def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
+        out = jnp.float32 if (kind == "sincos" or self.out_f32) else rdt
+        acc = _mm(a, w, dt, out).astype(jnp.float32)
+        if b is not None:
+            acc = acc + (b[:, None, :] if b.ndim == 2 else b)
+        outs = epilogue(kind, acc, ins, lambda z: sincos(z, sine))
+        return tuple(t.astype(rdt) for t in outs)
+
+
+def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
+    """One step: epilogue(a @ w (+ b), *ins), outputs in the residual dtype. A gemm may return
+    z̄'s sums over each pose's points (P, M) after the "zbar" output, for the bias gradient,
+    which otherwise the backward pass takes itself."""
+    return gemm(kind, a, w, b, ins, dt, rdt, sine)
 
 
 def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
@@ -129,7 +101,7 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     first head layer, (P, M_1)."""
     f32 = jnp.float32
     # the coordinate layer (K = 3) in f32 on the vector units: x's phase needs the precision
-    s, c = _sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)
+    s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)
     hs, cs = [s.astype(rdt)], [c.astype(rdt)]
     for w, b in zip(ws[1:], bs[1:]):
         s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
@@ -218,7 +190,7 @@ _field_grad.defvjp(_field_grad_fwd, _field_grad_bwd)
 def body_config(params: dict):
     """The network's config, with a clear error where the hand-written field (field_and_grad
     and the fused kernels) does not apply."""
-    cfg = M.config_from_params(params)
+    cfg = config_from_params(params)
     if PART_KEY in params:
         raise NotImplementedError(
             "the hand-written field and the fused kernels cover the body's network, not an "
@@ -256,25 +228,28 @@ def field_and_grad(
     matmul_dtype: str = "float32",
     residual_dtype: str = "float32",
     sine: str = "exact",
-    gemm: str = "xla",
+    gemm=XlaGemm(),
 ):
     """The self-model's field in normalised units, f (P, N), and its x-gradient g (P, N, 3)
     (dimensionless: the scale is isotropic, so it is also the metric gradient) at x (P, N, 3)
     metres for poses with kinematic features k (P, kin_width). Differentiable in params, x
     and k by the hand-written VJP above; the same values as `jax.value_and_grad` of
     `model.sdf_from_features` (times the scale). matmul_dtype / residual_dtype: "float32" or
-    "bfloat16" for the point-batch GEMMs' inputs and the kept activations."""
+    "bfloat16" for the point-batch GEMMs' inputs and the kept activations. gemm: the sweeps'
+    GEMM + elementwise step, a frozen callable (`XlaGemm`, or the Pallas kernels'
+    `vsm_jax.kernels.fused.PallasGemm`)."""
     cfg = body_config(params)
     dts = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
     if (
         matmul_dtype not in dts
         or residual_dtype not in dts
         or sine not in ("exact", "fast")
-        or gemm not in ("xla", "pallas")
+        or not callable(gemm)
     ):
         raise ValueError(
             f"matmul_dtype/residual_dtype must be float32 or bfloat16, sine exact or fast and "
-            f"gemm xla or pallas; got {matmul_dtype!r}, {residual_dtype!r}, {sine!r}, {gemm!r}"
+            f"gemm a GEMM step (XlaGemm() or kernels.fused.PallasGemm()); got {matmul_dtype!r}, "
+            f"{residual_dtype!r}, {sine!r}, {gemm!r}"
         )
     if x.ndim != 3 or x.shape[-1] != 3 or k.shape != (x.shape[0], cfg.kin_width):
         raise ValueError(
@@ -289,4 +264,4 @@ def field_and_grad(
     )
 
 
-__all__ = ["fast_sincos", "field_and_grad"]
+__all__ = ["XlaGemm", "fast_sincos", "field_and_grad"]

@@ -17,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax.attach import PART_KEY, check_part
-from vsm_jax.model import config_from_params
+from vsm_jax.core.model import config_from_params
+from vsm_jax.core.parts import PART_KEY, check_part
 
-PRETRAINED = Path(__file__).resolve().parent.parent / "assets" / "pretrained"
+PRETRAINED = Path(__file__).resolve().parents[2] / "assets" / "pretrained"
 
 
 def _flatten(tree, prefix=""):

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from vsm_jax import metrics
-from vsm_jax import robot as R
-from vsm_jax.mesh import model_field
+from vsm_jax.evaluation import metrics as metrics
+from vsm_jax.evaluation.mesh import model_field
+from vsm_jax.robot import description as R
+from vsm_jax.training.loop import split_rows
 
 
 def travelling_report(
@@ -22,7 +23,6 @@ def travelling_report(
     n_points: int = 4000,
 ) -> dict:
     """Medians in mm over up to `max_poses` poses of `split` (wrong pose: a random one)."""
-    from vsm_jax.train import split_rows
 
     idx = split_rows(dataset, split)[:max_poses]
     if len(idx) == 0:

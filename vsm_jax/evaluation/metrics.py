@@ -14,7 +14,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vsm_jax import mesh as mesh_mod
+from vsm_jax.data.pipeline import make_split, pose_qpos
+from vsm_jax.evaluation import mesh as mesh_mod
+from vsm_jax.robot.description import check_qpos, sample_qpos, sample_surface
 
 FLOOR_Z = 1e-3  # metres
 N_SAMPLES = 100_000  # the paper's surface samples per mesh
@@ -112,7 +114,6 @@ def sample_gt_surface(
 ):
     """n points on the exact posed robot surface above the floor (and inside `box`), and
     their body ids (fewer if almost none of the body is inside)."""
-    from vsm_jax.robot import sample_surface
 
     pts, body = sample_surface(robot, q, int(n * 1.15) + 16, seed=seed)
     keep = above_floor(pts, floor_z, box)
@@ -325,7 +326,6 @@ def evaluate_field(
     travelling-links Chamfer, per-link SDF metrics with a wrong-pose control (on the first
     `n_sdf_poses` poses), and the same Chamfers for the nearest-neighbour and random
     baselines. Returns a JSON-ready dict (metres)."""
-    from vsm_jax.robot import check_qpos
 
     qpos = check_qpos(robot, np.asarray(dataset.qpos, np.float32), "dataset.qpos")
     train, test = split_indices(dataset, "train"), split_indices(dataset, "test")
@@ -450,8 +450,6 @@ def poses_only_dataset(robot, num_poses: int, seed: int):
     depends only on (seed, i)): exact-geometry evaluation of a model whose data is not on disk."""
     from types import SimpleNamespace
 
-    from vsm_jax.data import make_split, pose_qpos
-
     split = make_split(num_poses, seed)
     q = pose_qpos(robot, seed, np.arange(num_poses))
     return SimpleNamespace(
@@ -463,8 +461,6 @@ def synthetic_dataset(robot, n_train: int = 9000, n_test: int = 50, seed: int = 
     """Poses only (no fused clouds), split train/test: for evaluating against the exact
     geometry when no dataset is on disk."""
     from types import SimpleNamespace
-
-    from vsm_jax.robot import sample_qpos
 
     q = sample_qpos(robot, n_train + n_test, seed)
     split = {

@@ -23,7 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.kernels.fused import fold, fused_forward
+from vsm_jax.robot import description as robot_mod
 
 # --------------------------------------------------------------------------- fields
 
@@ -61,7 +63,6 @@ _MODEL_FNS = {
 
 @jax.jit
 def _fused_points(p, folded):
-    from vsm_jax.fused import fused_forward
 
     return fused_forward(folded, p[None])[0]
 
@@ -78,8 +79,6 @@ def model_field(params: dict, a, matmul_dtype: str = "float32") -> Field:
     if a.shape != (J,):
         raise ValueError(f"joint angles must have shape ({J},) radians; got {a.shape}")
     if matmul_dtype == "fused":
-        from vsm_jax.fused import fold
-
         if jax.default_backend() != "gpu":
             raise ValueError("matmul_dtype='fused' runs the Pallas GPU kernel; no GPU here")
         return Field(_fused_points, (fold(params, a[None]),))
@@ -101,7 +100,6 @@ def sdf_field(sdf_fn: Callable, a) -> Field:
 
 def gt_field(robot, a) -> Field:
     """The exact ground-truth SDF of the posed robot (the oracle "model")."""
-    from vsm_jax import robot as robot_mod
 
     q = robot_mod.check_qpos(robot, a)
     if q.ndim != 1:

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax.attach import PART_KEY, part_sdf
+from vsm_jax.core.parts import PART_KEY, part_sdf
+from vsm_jax.core.sine import sin as _sin
 
 # The paper's scene box (metres): x, y in +-0.45, z in 0..0.84.
 PAPER_SCENE_BOX = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
@@ -57,27 +58,6 @@ def _bias_init(fan_in: int):
         return jax.random.uniform(key, shape, dtype, -bound, bound)
 
     return init
-
-
-def fast_sin(x):
-    """sin(x) from x = k pi + r, |r| <= pi/2 (three-part Cody-Waite pi), odd Taylor series to
-    r^11: |error| < 2e-7 for |x| < 300, built of plain multiply/add/round/select."""
-    k = jnp.round(x * (1.0 / math.pi))
-    r = x - k * 3.140625
-    r = r - k * 9.67502593994140625e-4
-    r = r - k * 1.509957990978376432e-7
-    r2 = r * r
-    p = -2.5052108e-08
-    p = p * r2 + 2.7557319e-06
-    p = p * r2 - 1.9841270e-04
-    p = p * r2 + 8.3333333e-03
-    p = p * r2 - 1.6666667e-01
-    s = r + r * r2 * p
-    return jnp.where((k.astype(jnp.int32) & 1) == 1, -s, s)
-
-
-def _sin(x, sine: str):
-    return fast_sin(x) if sine == "fast" else jnp.sin(x)
 
 
 class SineLayer(nn.Module):

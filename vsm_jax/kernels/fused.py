@@ -13,6 +13,7 @@ kernel (1.8x this one); on a machine without a GPU, this kernel through Pallas' 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -20,8 +21,10 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from . import fieldgrad as FG
-from . import model as M
+from vsm_jax.core import fieldgrad as FG
+from vsm_jax.core import model as M
+from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.kernels.wgmma import supports, wgmma_forward
 
 _TWO_PI = 2.0 * math.pi
 
@@ -217,8 +220,6 @@ def fused_sdf(
     if backend not in ("auto", "triton", "wgmma"):
         raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
     if backend == "auto":
-        from .fused_wgmma import supports
-
         ok = not interpret and matmul_dtype == "bfloat16" and not kw and _hopper()
         backend = "wgmma" if ok and supports(params) else "triton"
     x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
@@ -236,8 +237,6 @@ def fused_sdf(
     except jax.errors.TracerArrayConversionError:
         pass
     if backend == "wgmma":
-        from .fused_wgmma import wgmma_forward
-
         if not _hopper() or interpret:
             raise ValueError("fused_sdf: the wgmma backend runs on a Hopper GPU only")
         if matmul_dtype != "bfloat16":
@@ -366,35 +365,18 @@ def pallas_width(n: int) -> bool:
     return n >= 16 and n & (n - 1) == 0
 
 
-# The training kernels' tiles: `block` points x `block_n` columns (None: block), `num_warps`
-# warps, a K loop over `block_k` (None: one block) pipelined over `stages` buffers; col_first:
-# the column tiles of a row tile run next to each other (its second read comes from L2);
-# col_sums: the zbar kernel also sums z̄ over the points for the bias gradient
-# (fieldgrad._step). 64 x 128 tiles at 4 warps, K loop 64 x 3 stages, col_first and col_sums
-# was the fastest train step on an H100 (ninth session, `tools/gpu_step5.sh` and the calls
-# after it, one process: 4.97 ms against 5.83 ms for 128 x 128 at 8 warps without them and
-# 11.58 ms for autodiff; `experiments.bench train` variants "-k64s3w4b64n128-cf-cs" etc.).
-MM_TILE = {
-    "block": 64,
-    "num_warps": 4,
-    "block_n": 128,
-    "block_k": 64,
-    "stages": 3,
-    "col_first": True,
-    "col_sums": True,
-}
-
-
-def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=False, **tile):
+def mm_epilogue(
+    kind: str, a, w, b, ins, out_dtype, *, cfg: KernelConfig = KernelConfig(), interpret=None
+):
     """One Pallas kernel for `epilogue(a @ w + b, *ins)` over (P, N, .) activations: the GEMM
     tile's accumulator stays on chip for the elementwise step, which XLA would run as a second
     kernel over the GEMM's output in HBM. a (P, N, K) bf16, w (K, M), b None, (M,) or one row
     per pose (P, M); ins: (P, N, M) tiles the epilogue reads. Points are padded to the tile
-    (zero rows, which add nothing to col_sums); `tile` overrides MM_TILE's entries. col_sums:
-    also return the first output's sums over each pose's points, (P, M) f32, taken in the
+    (zero rows, which add nothing to col_sums); cfg: the tiles. With cfg.col_sums the "zbar"
+    kernel also returns its output's sums over each pose's points, (P, M) f32, taken in the
     kernel from the f32 values (saves XLA a pass over the output for a bias gradient)."""
-    t = {**MM_TILE, **tile}
-    block = t["block"]
+    block = cfg.block
+    col_sums = cfg.col_sums and kind == "zbar"
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
@@ -407,7 +389,7 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=
     if pad:
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad), (0, 0)))  # noqa: E731
         a, ins = padn(a), tuple(padn(t) for t in ins)
-    bk = t["block_k"] if t["block_k"] and K % t["block_k"] == 0 and K > t["block_k"] else None
+    bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
     outs = _mm_epilogue(
         kind,
         a,
@@ -416,12 +398,12 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=
         tuple(ins),
         out_dtype,
         block,
-        t["num_warps"],
+        cfg.num_warps,
         interpret,
-        t["block_n"],
+        cfg.block_n,
         bk,
-        t["stages"] if bk else 1,
-        t["col_first"],
+        cfg.stages if bk else 1,
+        cfg.col_first,
         col_sums,
     )
     if pad:
@@ -429,4 +411,20 @@ def mm_epilogue(kind: str, a, w, b, ins, out_dtype, *, interpret=None, col_sums=
     return outs
 
 
-__all__ = ["fold", "fused_forward", "fused_sdf", "mm_epilogue"]
+@dataclasses.dataclass(frozen=True)
+class PallasGemm:
+    """The sweeps' GEMM + elementwise steps of `core.fieldgrad.field_and_grad` as Pallas
+    kernels (`mm_epilogue`): the accumulator stays on chip for the elementwise step. GPU (on
+    the CPU, Pallas' interpreter); a frozen value, so jit's cache sees the tiles."""
+
+    cfg: KernelConfig = KernelConfig()
+    interpret: bool | None = None
+
+    def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
+        del sine  # the kernels use the GPU's hardware sine
+        return mm_epilogue(
+            kind, a.astype(dt), w.astype(dt), b, ins, rdt, cfg=self.cfg, interpret=self.interpret
+        )
+
+
+__all__ = ["KernelConfig", "PallasGemm", "fold", "fused_forward", "fused_sdf", "mm_epilogue"]

@@ -32,8 +32,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vsm_jax.core.model import config_from_params, kinematic_features, sdf_from_features
+from vsm_jax.core.parts import (
+    capsules_sdf,
+    check_frame_head,
+    frames_from_points,
+    head_frames,
+    with_part,
+)
+from vsm_jax.planning.ee_head import _features, apply_head, train_head
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot.description import forward, sample_qpos
+from vsm_jax.training import checkpoint as ckpt
+
 FRAME_SPAN = 0.1  # metres between a frame's origin and its two axis points (head targets)
-PART_KEY = "attached"  # params[PART_KEY]: {"head": frame head of the link, "a", "b", "r"}
 
 
 # --------------------------------------------------------------------------- frames
@@ -50,8 +62,6 @@ def frame_targets(robot, q, bodies=None, span: float = FRAME_SPAN) -> np.ndarray
     from MuJoCo's kinematics at joint angles q (N, J)."""
     import mujoco
 
-    from vsm_jax.robot import forward
-
     bodies = link_bodies(robot) if bodies is None else bodies
     d = mujoco.MjData(robot.model)
     out = []
@@ -63,52 +73,6 @@ def frame_targets(robot, q, bodies=None, span: float = FRAME_SPAN) -> np.ndarray
             rows += [o, o + span * r[:, 0], o + span * r[:, 1]]
         out.append(np.concatenate(rows))
     return np.asarray(out, np.float32)
-
-
-def frames_from_points(pts):
-    """Frames (R (L, 3, 3) with columns x, y, z; o (L, 3)) from per-link points (L, 3, 3):
-    origin, a point along x, a point along y (Gram-Schmidt)."""
-    o = pts[:, 0]
-    ex = pts[:, 1] - o
-    ex = ex / jnp.linalg.norm(ex, axis=-1, keepdims=True)
-    ey = pts[:, 2] - o
-    ey = ey - jnp.sum(ey * ex, -1, keepdims=True) * ex
-    ey = ey / jnp.linalg.norm(ey, axis=-1, keepdims=True)
-    return jnp.stack([ex, ey, jnp.cross(ex, ey)], axis=-1), o
-
-
-def head_frames(head: dict, k):
-    """Frames (R (L, 3, 3), o (L, 3)) of the links a frame head predicts from kinematic
-    features k."""
-    from vsm_jax.planning.ee_head import apply_head
-
-    return frames_from_points(apply_head({**head, "activation": "sin"}, k).reshape(-1, 3, 3))
-
-
-HEAD_KEYS = ("w1", "b1", "w2", "b2", "x_mean", "x_std", "y_mean", "y_std", "omega")
-
-
-def check_frame_head(head: dict, kin_width: int, where: str = "frame head") -> None:
-    """A clear error for a frame head that does not fit the model's kinematic features."""
-    missing = [k for k in HEAD_KEYS if k not in head]
-    if missing:
-        raise ValueError(f"{where} lacks {missing}")
-    n_in, n_out = int(head["w1"].shape[0]), int(head["w2"].shape[1])
-    if n_in != kin_width or n_out % 9:
-        raise ValueError(
-            f"{where} maps {n_in} features to {n_out} outputs; the model has {kin_width} "
-            "kinematic features and a frame head gives 9 numbers per link"
-        )
-
-
-def check_part(part: dict, kin_width: int, where: str = "attached part") -> None:
-    missing = [k for k in ("head", "a", "b", "r") if k not in part]
-    if missing:
-        raise ValueError(f"{where} lacks {missing}")
-    check_frame_head(part["head"], kin_width, where + " head")
-    K = int(part["r"].shape[0])
-    if part["a"].shape != (K, 3) or part["b"].shape != (K, 3) or part["head"]["w2"].shape[1] != 9:
-        raise ValueError(f"{where}: need a, b (K, 3), r (K,) and one link's head (9 outputs)")
 
 
 def link_head(head: dict, link: int) -> dict:
@@ -127,8 +91,6 @@ def train_frame_head(
     """A frame head for every moved link on frozen features: (head, report). Sin hidden layer
     of 128 (36 outputs for 4 links), variable projection + L-BFGS as the end-effector head.
     The report gives the test error of the frame points and the implied rotation error."""
-    from vsm_jax.planning.ee_head import _features, apply_head, train_head
-    from vsm_jax.robot import sample_qpos
 
     q = sample_qpos(robot, n + n_test, seed)
     y = frame_targets(robot, q)
@@ -156,29 +118,6 @@ def train_frame_head(
 
 
 # --------------------------------------------------------------------------- the part
-
-
-def capsules_sdf(a, b, r, p):
-    """Signed distance (metres) of the union of K capsules (segments a-b (K, 3), radii (K,))
-    at local points p (..., 3)."""
-    ab = b - a
-    ap = p[..., None, :] - a
-    t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    d = ap - t[..., None] * ab
-    return jnp.min(jnp.sqrt(jnp.sum(d * d, -1) + 1e-12) - r, axis=-1)
-
-
-def part_sdf(part: dict, x, k):
-    """The attached part's signed distance at x (metres, base frame) for kinematic features k."""
-    R, o = head_frames(part["head"], k)
-    p = (x - o[0]) @ R[0]  # R^T (x - o): the point in the link's frame
-    return capsules_sdf(part["a"], part["b"], part["r"], p)
-
-
-def with_part(params: dict, part: dict | None) -> dict:
-    """Self-model params with a fitted part attached (None: the params without any)."""
-    base = {k: v for k, v in params.items() if k != PART_KEY}
-    return base if part is None else {**base, PART_KEY: part}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -236,7 +175,6 @@ def _seed_capsules(p, k, seed):
 
 @functools.cache
 def _field_fns():
-    from vsm_jax.model import kinematic_features, sdf_from_features
 
     feats = jax.jit(jax.vmap(kinematic_features, in_axes=(None, 0)))
     field = jax.jit(
@@ -318,7 +256,6 @@ def fit_part(params: dict, frame_head: dict, train_obs, val_obs, cfg: PartConfig
     "part" (for `with_part`; None when no part lowers the validation error) and the scores."""
     if train_obs.off_points is None or val_obs.off_points is None:
         raise ValueError("fit_part needs observed free-space samples (off_points, off_sdf)")
-    from vsm_jax.model import config_from_params
 
     check_frame_head(frame_head, config_from_params(params).kin_width)
     t0 = time.perf_counter()
@@ -402,7 +339,6 @@ def recover_with_part(
     split as `damage.recover` (`val_poses` of the new observations, seeded permutation), the
     held-out changed poses only logged. Returns the keys `damage.recover` returns; the curve
     holds the held-out error of the best model so far after each link's fits."""
-    from vsm_jax import damage as D
 
     dcfg = detect_cfg or D.DetectConfig()
     n = len(train_obs)
@@ -424,8 +360,6 @@ def recover_with_part(
     chosen = with_part(params, rep["part"])
     if out_dir is not None:
         from pathlib import Path
-
-        from vsm_jax import checkpoint as ckpt
 
         meta = {k: v for k, v in rep.items() if k not in ("part", "candidates")}
         ckpt.export_model(chosen, Path(out_dir) / "model", {"attach": meta})

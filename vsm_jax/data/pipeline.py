@@ -26,9 +26,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vsm_jax import cameras as camlib
-from vsm_jax.cameras import Camera
-from vsm_jax.robot import Robot, check_qpos, full_qpos, load_robot
+from vsm_jax.robot import cameras as camlib
+from vsm_jax.robot.cameras import Camera
+from vsm_jax.robot.description import Robot, check_qpos, full_qpos, load_robot
 
 SCENE_BOX = {"min": [-0.45, -0.45, 0.0], "max": [0.45, 0.45, 0.84]}  # the original code's clip box
 UNITS = {"length": "m", "angle": "rad"}

@@ -16,7 +16,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
+from vsm_jax.core.safemath import safe_norm as _safe_norm
+
+ASSETS = Path(__file__).resolve().parents[2] / "assets"
 MOVED_JOINTS = ("waist", "shoulder", "elbow", "wrist_angle")
 # Short names for the shipped scenes; any other value is taken as a path to an MJCF file.
 SCENES = {
@@ -283,13 +285,6 @@ def _sample_mesh(mesh, count: int, rng: np.random.Generator):
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     t = tri[f]
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), f
-
-
-def _safe_norm(x, axis=-1):
-    """Norm that is safe for gradients at 0 (its gradient there is 0, not NaN)."""
-    sq = jnp.sum(x * x, axis=axis)
-    ok = sq > 1e-20
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def primitive_sdf(gtype: int, size, p):

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vsm_jax.robot.description import posed_mesh
+
 PRED_RGBA = (0.85, 0.45, 0.2, 1.0)
 GT_RGBA = (0.35, 0.55, 0.85, 1.0)
 # A view of the paper's scene box from the front-left, a little above the base.
@@ -80,7 +82,6 @@ def render_meshes(
 
 def render_robot(robot, q, rgba=GT_RGBA, **kw) -> np.ndarray:
     """The exact posed robot (its primitives) in the same look as a predicted mesh."""
-    from vsm_jax.robot import posed_mesh
 
     return render_meshes([posed_mesh(robot, q)], [rgba], **kw)
 

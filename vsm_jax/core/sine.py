@@ -1,0 +1,62 @@
+"""The sine of the SIREN layers: XLA's, or a polynomial one built of multiply/add/round/select
+that XLA fuses into neighbouring elementwise work (`sine="fast"`). The Pallas kernels use the
+GPU's hardware sine instead (vsm_jax.kernels)."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+SINES = ("exact", "fast")
+
+
+def fast_sin(x):
+    """sin(x) from x = k pi + r, |r| <= pi/2 (three-part Cody-Waite pi), odd Taylor series to
+    r^11: |error| < 2e-7 for |x| < 300, built of plain multiply/add/round/select."""
+    k = jnp.round(x * (1.0 / math.pi))
+    r = x - k * 3.140625
+    r = r - k * 9.67502593994140625e-4
+    r = r - k * 1.509957990978376432e-7
+    r2 = r * r
+    p = -2.5052108e-08
+    p = p * r2 + 2.7557319e-06
+    p = p * r2 - 1.9841270e-04
+    p = p * r2 + 8.3333333e-03
+    p = p * r2 - 1.6666667e-01
+    s = r + r * r2 * p
+    return jnp.where((k.astype(jnp.int32) & 1) == 1, -s, s)
+
+
+def fast_sincos(x):
+    """(sin x, cos x) sharing one range reduction: x = n pi/2 + r, |r| <= pi/4 (three-part
+    Cody-Waite pi/2), Taylor polynomials to r^9 / r^10: |error| < 3e-7 for |x| < 300, plain
+    multiply/add/round/select that XLA fuses into the neighbouring elementwise work."""
+    n = jnp.round(x * (2.0 / math.pi))
+    r = x - n * 1.5703125
+    r = r - n * 4.837512969970703125e-4
+    r = r - n * 7.549789948768648e-8
+    r2 = r * r
+    s = 2.7557319e-06
+    s = s * r2 - 1.9841270e-04
+    s = s * r2 + 8.3333333e-03
+    s = s * r2 - 1.6666667e-01
+    s = r + r * r2 * s
+    c = -2.7557319e-07
+    c = c * r2 + 2.4801587e-05
+    c = c * r2 - 1.3888889e-03
+    c = c * r2 + 4.1666667e-02
+    c = c * r2 - 0.5
+    c = 1.0 + r2 * c
+    q = n.astype(jnp.int32) & 3
+    sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
+    cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
+    return sin, cos
+
+
+def sin(x, sine: str):
+    return fast_sin(x) if sine == "fast" else jnp.sin(x)
+
+
+def sincos(z, sine: str):
+    return fast_sincos(z) if sine == "fast" else (jnp.sin(z), jnp.cos(z))

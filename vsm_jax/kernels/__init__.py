@@ -1,0 +1,1 @@
+"""Pallas (Triton) and Mosaic GPU kernels of the field, configured by a frozen KernelConfig."""

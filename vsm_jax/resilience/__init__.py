@@ -1,0 +1,2 @@
+"""Damage: scenarios, detection, identification and recovery, and parts attached after a
+topology change."""
