@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from experiments._benchutil import machine_name, write_json
-from vsm_jax.data import pipeline as data
+from vsm_jax import data
 
 
 def _is_oom(e: Exception) -> bool:

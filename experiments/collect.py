@@ -54,7 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> None:
     a = parse_args(argv)
-    from vsm_jax.data.pipeline import collect
+    from vsm_jax.data import collect
 
     try:
         out = collect(

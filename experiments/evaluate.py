@@ -120,7 +120,7 @@ def main(argv=None) -> None:
     if data_dir is not None:
         if not Path(data_dir).exists():
             sys.exit(f"dataset {data_dir} not found (pass --data)")
-        from vsm_jax.data.pipeline import load_dataset
+        from vsm_jax.data import load_dataset
 
         dataset = load_dataset(data_dir)
         _log(f"dataset {data_dir}: {len(dataset.qpos)} poses")

@@ -33,6 +33,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from vsm_jax.robot.geometry import geom_local_mesh, geom_sdf
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MJCF = REPO / "assets" / "widowx200" / "robot.xml"
 MOVED_JOINTS = ("waist", "shoulder", "elbow", "wrist_angle")
@@ -119,17 +121,8 @@ def urdf_link_meshes(m: mujoco.MjModel) -> list[tuple[int, np.ndarray, np.ndarra
 
 
 def primitive_mesh(m: mujoco.MjModel, g: int) -> trimesh.Trimesh:
-    """Local-frame triangle mesh of a box / capsule / sphere geom."""
-    t, size = m.geom_type[g], m.geom_size[g]
-    if t == mujoco.mjtGeom.mjGEOM_BOX:
-        return trimesh.creation.box(extents=2.0 * size[:3])
-    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        # MuJoCo capsule: size = (radius, half-length of the cylinder part) along local z.
-        return trimesh.creation.capsule(height=2.0 * size[1], radius=size[0], count=[48, 48])
-    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return trimesh.creation.icosphere(subdivisions=4, radius=size[0])
-    name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
-    raise ValueError(f"geom {name!r} has unsupported type {int(t)} (only box/capsule/sphere)")
+    """Local-frame triangle mesh of a primitive geom (the robot module's)."""
+    return geom_local_mesh(m, g)
 
 
 def _triangles_world(parts, d):
@@ -159,17 +152,8 @@ def _sample_triangles(tris, areas, n, rng):
 
 def primitive_sdf(m: mujoco.MjModel, d: mujoco.MjData, g: int, p: np.ndarray) -> np.ndarray:
     """Exact signed distance of world points ``p`` (n, 3) to posed primitive geom ``g``."""
-    q = (p - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)  # world -> geom frame
-    t, size = m.geom_type[g], m.geom_size[g]
-    if t == mujoco.mjtGeom.mjGEOM_BOX:
-        e = np.abs(q) - size[:3]
-        return np.linalg.norm(np.maximum(e, 0.0), axis=1) + np.minimum(e.max(axis=1), 0.0)
-    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        z = np.clip(q[:, 2], -size[1], size[1])
-        return np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2 + (q[:, 2] - z) ** 2) - size[0]
-    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return np.linalg.norm(q, axis=1) - size[0]
-    raise ValueError(f"unsupported geom type {int(t)}")
+    local = (p - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)  # world -> geom frame
+    return np.asarray(geom_sdf(int(m.geom_type[g]), np.asarray(m.geom_size[g]), local))
 
 
 def world_points(

@@ -167,7 +167,7 @@ def build_configs(args):
 
 
 def ensure_data(args) -> Path:
-    from vsm_jax.data import pipeline as D
+    from vsm_jax import data as D
 
     if args.data:
         return Path(args.data)
@@ -192,7 +192,7 @@ def ensure_data(args) -> Path:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    from vsm_jax.data import pipeline as D
+    from vsm_jax import data as D
     from vsm_jax.evaluation.heldout import travelling_report
     from vsm_jax.robot import description as R
     from vsm_jax.training import loop as T

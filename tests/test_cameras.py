@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax.data import pipeline as data
+from vsm_jax import data
 from vsm_jax.robot import cameras as camlib
 
 BOX = '<geom type="box" pos="0.05 -0.03 0.2" size="0.1 0.08 0.2" material="m"/>'  # top face at z = 0.4

@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from vsm_jax.data import pipeline as data
+from vsm_jax import data
+from vsm_jax.core.box import PAPER_SCENE_BOX
 from vsm_jax.robot.description import gt_sdf_numpy
 
 TINY = dict(
@@ -54,7 +55,7 @@ def test_points_lie_on_the_true_surface(robot, observed, backend):
     o = obs[backend]
     assert o["points"].shape == (3, 2048, 3) and o["off_sdf"].shape == (3, 2048)
     assert np.allclose(np.linalg.norm(o["normals"], axis=-1), 1, atol=1e-4)
-    lo, hi = np.array(data.SCENE_BOX["min"]), np.array(data.SCENE_BOX["max"])
+    lo, hi = np.array(PAPER_SCENE_BOX.lo), np.array(PAPER_SCENE_BOX.hi)
     assert np.all((o["points"] >= lo) & (o["points"] <= hi)) and o["points"][..., 2].min() >= 0.005
     for i in range(len(q)):
         s = gt_sdf_numpy(robot, o["points"][i], q[i])

@@ -92,7 +92,7 @@ def main():
             f = jax.jit(lambda x, md=md: jax.vmap(lambda p: sdf_from_features(params, p, kinematic_features(params, q, md), md))(x).sum())
             top_kernels(lambda f=f: f(x), f"query_{md}")
     if "collect" in what:
-        from vsm_jax.data.pipeline import get_observer
+        from vsm_jax.data import get_observer
 
         for (W, H, B) in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
             obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)

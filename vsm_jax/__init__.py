@@ -4,17 +4,18 @@ params = vsm_jax.load_checkpoint("runs/cpu")          # or vsm_jax.load_pretrain
 d = vsm_jax.query_sdf(params, x, a)                     # metres, radians
 """
 
+from vsm_jax.core.box import SceneBox as SceneBox
 from vsm_jax.core.fieldgrad import field_and_grad as field_and_grad
 from vsm_jax.core.model import ModelConfig as ModelConfig
 from vsm_jax.core.model import init_params as init_params
 from vsm_jax.core.model import kinematic_features as kinematic_features
 from vsm_jax.core.model import query_sdf as query_sdf
-from vsm_jax.data.pipeline import Dataset as Dataset
-from vsm_jax.data.pipeline import collect as collect
-from vsm_jax.data.pipeline import load_dataset as load_dataset
-from vsm_jax.data.pipeline import observe_depth as observe_depth
-from vsm_jax.data.pipeline import render_observation as render_observation
-from vsm_jax.data.pipeline import write_dataset as write_dataset
+from vsm_jax.data.collect import collect as collect
+from vsm_jax.data.collect import render_observation as render_observation
+from vsm_jax.data.observe import observe_depth as observe_depth
+from vsm_jax.data.store import Dataset as Dataset
+from vsm_jax.data.store import load_dataset as load_dataset
+from vsm_jax.data.store import write_dataset as write_dataset
 from vsm_jax.kernels.fused import fused_sdf as fused_sdf
 from vsm_jax.robot.cameras import Camera as Camera
 from vsm_jax.robot.cameras import backproject as backproject

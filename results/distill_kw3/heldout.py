@@ -13,7 +13,7 @@ import types
 import numpy as np
 
 import vsm_jax
-from vsm_jax.data import pipeline as data
+from vsm_jax import data
 from vsm_jax.robot import description as R
 from vsm_jax.evaluation.heldout import travelling_report
 from vsm_jax.core.model import PAPER_SCENE_BOX

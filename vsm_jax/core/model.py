@@ -15,11 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vsm_jax.core.box import PAPER_SCENE_BOX as PAPER_SCENE_BOX
+from vsm_jax.core.box import SceneBox
 from vsm_jax.core.parts import PART_KEY, part_sdf
 from vsm_jax.core.sine import sin as _sin
-
-# The paper's scene box (metres): x, y in +-0.45, z in 0..0.84.
-PAPER_SCENE_BOX = ((-0.45, -0.45, 0.0), (0.45, 0.45, 0.84))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,11 +140,13 @@ class SelfModel(nn.Module):
 def make_normalization(scene_box=PAPER_SCENE_BOX) -> dict:
     """Positions to [-1, 1] with ONE isotropic scale (so the output stays a true distance);
     joint angles divided by pi."""
-    lo, hi = np.asarray(scene_box[0], np.float32), np.asarray(scene_box[1], np.float32)
-    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+    try:
+        box = SceneBox.of(scene_box)
+    except ValueError as e:
         raise ValueError(
             f"scene_box must be ((x,y,z)_min, (x,y,z)_max) with max > min; got {scene_box}"
-        )
+        ) from e
+    lo, hi = np.asarray(box.lo, np.float32), np.asarray(box.hi, np.float32)
     return {
         "center": jnp.asarray((lo + hi) / 2),
         "scale": jnp.asarray(2.0 / np.max(hi - lo), jnp.float32),  # 1 / largest half-extent

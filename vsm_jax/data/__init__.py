@@ -1,2 +1,26 @@
-"""Observations: rendering depth, back-projecting it to points and normals, the dataset on
-disk, and collection."""
+"""Observations: render depth, observe it (points, normals, off-surface targets), store the
+dataset on disk, and the collection job that chains them."""
+
+from vsm_jax.data.collect import Observer as Observer
+from vsm_jax.data.collect import collect as collect
+from vsm_jax.data.collect import default_batch as default_batch
+from vsm_jax.data.collect import get_observer as get_observer
+from vsm_jax.data.collect import pose_qpos as pose_qpos
+from vsm_jax.data.collect import render_observation as render_observation
+from vsm_jax.data.collect import timed_collect as timed_collect
+from vsm_jax.data.observe import NoiseConfig as NoiseConfig
+from vsm_jax.data.observe import ObserveConfig as ObserveConfig
+from vsm_jax.data.observe import add_depth_noise as add_depth_noise
+from vsm_jax.data.observe import carve_outside as carve_outside
+from vsm_jax.data.observe import nearest_distance as nearest_distance
+from vsm_jax.data.observe import observe_depth as observe_depth
+from vsm_jax.data.render import GLDepth as GLDepth
+from vsm_jax.data.render import make_mjx_depth as make_mjx_depth
+from vsm_jax.data.render import stack_cameras as stack_cameras
+from vsm_jax.data.store import FORMAT_VERSION as FORMAT_VERSION
+from vsm_jax.data.store import UNITS as UNITS
+from vsm_jax.data.store import Dataset as Dataset
+from vsm_jax.data.store import load_dataset as load_dataset
+from vsm_jax.data.store import make_split as make_split
+from vsm_jax.data.store import split_rows as split_rows
+from vsm_jax.data.store import write_dataset as write_dataset

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from vsm_jax.data.store import split_rows
 from vsm_jax.evaluation import metrics as metrics
 from vsm_jax.evaluation.mesh import model_field
 from vsm_jax.robot import description as R
-from vsm_jax.training.loop import split_rows
 
 
 def travelling_report(

@@ -14,7 +14,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vsm_jax.data.pipeline import make_split, pose_qpos
+from vsm_jax.core.box import SceneBox
+from vsm_jax.data.collect import pose_qpos
+from vsm_jax.data.store import make_split, split_rows
 from vsm_jax.evaluation import mesh as mesh_mod
 from vsm_jax.robot.description import check_qpos, sample_qpos, sample_surface
 
@@ -259,26 +261,8 @@ def baseline_indices(
 # --------------------------------------------------------------------------- evaluation
 
 
-def split_indices(dataset, name: str) -> np.ndarray:
-    """Row indices (into dataset.qpos) of a split ("train", "val", "test"), from
-    `dataset.split` or `dataset.meta["split"]`. Splits name pose ids; where the dataset
-    holds `index` (the pose id of each loaded row) they are mapped to rows."""
-    split = getattr(dataset, "split", None)
-    if not isinstance(split, dict):
-        meta = getattr(dataset, "meta", None) or {}
-        split = meta.get("split") if isinstance(meta, dict) else None
-    if not isinstance(split, dict) or name not in split:
-        raise ValueError(
-            f"dataset has no {name!r} split (dataset.split or meta['split'] with train/val/test ids)"
-        )
-    ids = np.asarray(split[name], np.int64)
-    index = getattr(dataset, "index", None)
-    if index is None:
-        return ids
-    index = np.asarray(index)
-    rows = np.searchsorted(index, ids)
-    ok = (rows < len(index)) & (index[np.minimum(rows, len(index) - 1)] == ids)
-    return rows[ok]
+# Row indices (into dataset.qpos) of a split: the dataset store's one lookup.
+split_indices = split_rows
 
 
 def dataset_scene_box(dataset):
@@ -287,9 +271,7 @@ def dataset_scene_box(dataset):
     if box is None:
         meta = getattr(dataset, "meta", None) or {}
         box = meta.get("scene_box") if isinstance(meta, dict) else None
-    if isinstance(box, dict):
-        box = (box["min"], box["max"])
-    return mesh_mod.PAPER_SCENE_BOX if box is None else tuple(tuple(map(float, b)) for b in box)
+    return SceneBox.of(mesh_mod.PAPER_SCENE_BOX if box is None else box)
 
 
 def _cloud(dataset, i) -> np.ndarray | None:

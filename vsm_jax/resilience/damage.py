@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import vsm_jax.data as data
 from vsm_jax.core.losses import LossConfig, sdf_loss_terms
 from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
-from vsm_jax.data import pipeline as data
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt
 

@@ -28,6 +28,7 @@ from jax.sharding import PartitionSpec as P
 from vsm_jax.core.fieldgrad import XlaGemm
 from vsm_jax.core.losses import LossConfig, batch_loss
 from vsm_jax.core.model import ModelConfig, config_from_params, init_params
+from vsm_jax.data.store import split_rows
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels.fused import PallasGemm, pallas_width
 from vsm_jax.training import checkpoint as ckpt
@@ -128,17 +129,6 @@ def _replicate(x, mesh):
     """A replicated global array, built the same way on one host or many."""
     x = np.asarray(x)
     return jax.make_array_from_callback(x.shape, NamedSharding(mesh, P()), lambda idx: x[idx])
-
-
-def split_rows(dataset, split: str) -> np.ndarray:
-    """Row numbers (into the dataset's arrays) of the poses of a split (split lists pose ids)."""
-    if split not in dataset.split:
-        raise ValueError(f"split {split!r} not in {sorted(dataset.split)} of {dataset.path}")
-    ids = np.asarray(dataset.split[split], np.int64)
-    rows = np.searchsorted(dataset.index, ids)
-    if len(ids) and (rows.max() >= len(dataset.index) or np.any(dataset.index[rows] != ids)):
-        raise ValueError(f"split {split!r} of {dataset.path} names poses not in the loaded data")
-    return rows
 
 
 def device_data(dataset, mesh, split: str = "train") -> dict:

@@ -1,0 +1,416 @@
+"""Collect: the collection job. Joint angles -> rendered depth -> observed samples -> shards.
+
+`Observer` composes the stages (render, then observe) into one compiled batch function per
+robot and settings; `collect` runs it over a pose schedule that depends only on (seed, pose
+id), so an interrupted run resumes bit for bit.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import time
+from collections import deque
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsm_jax.data import store
+from vsm_jax.data.observe import NoiseConfig, ObserveConfig, add_depth_noise, observe_depth
+from vsm_jax.data.render import GLDepth, make_mjx_depth, stack_cameras
+from vsm_jax.robot import cameras as camlib
+from vsm_jax.robot.description import Robot, check_qpos, full_qpos, get_robot
+
+
+class Observer:
+    """Joint angles -> observations through one scene's cameras, compiled once per batch size.
+
+    `true_cams` render; `cams` (= true_cams, or a miscalibrated copy under noise) are what the
+    observer believes, and are what a dataset's meta.json records."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        width: int,
+        height: int,
+        backend: str = "mjx",
+        cfg: ObserveConfig = ObserveConfig(),
+        noise: NoiseConfig | None = None,
+        seed: int = 0,
+        include_static: bool = True,
+    ):
+        if backend not in ("mjx", "opengl"):
+            raise ValueError(f"backend must be 'mjx' or 'opengl', got {backend!r}")
+        self.robot, self.backend = robot, backend
+        self.true_cams = camlib.cameras_from_model(robot.model, width, height)
+        self.noise = noise
+        if noise is not None:
+            rng = np.random.default_rng([seed, 0xCA1])
+            self.cams = tuple(
+                camlib.perturb_camera(c, rng, noise.ext_rot_deg, noise.ext_trans)
+                for c in self.true_cams
+            )
+            # Noisy, miscalibrated views lift the floor by a few mm (0.2 deg at 1.4 m ~ 5 mm):
+            # clip it higher, as one must with a real camera.
+            cfg = dataclasses.replace(
+                cfg, depth_noise=noise.depth_noise, floor_clip=max(cfg.floor_clip, noise.floor_clip)
+            )
+        else:
+            self.cams = self.true_cams
+        self.cfg, self.seed = cfg, int(seed)
+        rig_true, rig_obs = stack_cameras(self.true_cams), stack_cameras(self.cams)
+        qpos0 = jnp.asarray(robot.model.qpos0, jnp.float32)
+        adr = jnp.asarray(robot.qpos_adr)
+
+        def from_depth(depth, index, seed):
+            # a pure function of (seed, pose index); the seed is an argument, not a constant,
+            # so one compiled observer serves every sampling seed
+            key = jax.random.fold_in(jax.random.key(seed), index)
+            k_noise, k_obs = jax.random.split(key)
+            if cfg.depth_noise > 0:
+                depth = add_depth_noise(depth, k_noise, cfg.depth_noise)
+            out = observe_depth(depth, rig_obs, k_obs, cfg)
+            out["depth"] = depth
+            return out
+
+        if backend == "mjx":
+            render = make_mjx_depth(robot.model, rig_true, include_static)
+
+            def full(q, index, seed):
+                return from_depth(render(qpos0.at[adr].set(q)), index, seed)
+
+            self._fn = jax.jit(_over_poses_seeded(full))
+        else:
+            self._gl = GLDepth(robot.model, self.true_cams)
+            self._fn = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
+
+    def __call__(self, qpos, index, seed: int):
+        """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids and seed (the noise and
+        sampling: a new seed does not recompile) -> dict of device arrays with a leading B
+        axis (dispatched asynchronously). The seed is required: `get_observer` shares one
+        observer between seeds, so the one it was built with means nothing here."""
+        q = jnp.asarray(qpos, jnp.float32)
+        idx = jnp.asarray(index, jnp.int32)
+        s = _seed_array(seed)
+        if self.backend == "mjx":
+            return self._fn(q, idx, s)
+        full = full_qpos(self.robot, np.asarray(qpos))
+        depth = np.stack([self._gl(f) for f in full])
+        return self._fn(jnp.asarray(depth), idx, s)
+
+    def lower(self, batch: int):
+        """The compiled batch function (for benchmarks that time compilation apart)."""
+        J = self.robot.num_joints
+        if self.backend == "mjx":
+            return self._fn.lower(
+                jax.ShapeDtypeStruct((batch, J), jnp.float32),
+                jax.ShapeDtypeStruct((batch,), jnp.int32),
+                jax.ShapeDtypeStruct((), jnp.uint32),
+            ).compile()
+        C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
+        return self._fn.lower(
+            jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
+            jax.ShapeDtypeStruct((batch,), jnp.int32),
+            jax.ShapeDtypeStruct((), jnp.uint32),
+        ).compile()
+
+
+def _seed_array(seed) -> jax.Array:
+    s = int(seed)
+    if not 0 <= s < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32); got {seed}")
+    return jnp.asarray(s, jnp.uint32)
+
+
+def _over_poses_seeded(fn):
+    """`_over_poses` over (q or depth, index) with one seed shared by the batch."""
+    return lambda xs, index, seed: _over_poses(lambda x, i: fn(x, i, seed))(xs, index)
+
+
+def _over_poses(fn):
+    """Batches fn over a leading pose axis: vmap on accelerators; a sequential lax.map on CPU,
+    where XLA runs vmapped batched matmuls and gathers several times slower than one at a time."""
+    if jax.default_backend() != "cpu":
+        return jax.vmap(fn)
+    return lambda *xs: jax.lax.map(lambda a: fn(*a), xs)
+
+
+_OBSERVERS: dict = {}
+
+
+def get_observer(
+    robot_or_scene,
+    width=160,
+    height=120,
+    backend="mjx",
+    points=8192,
+    off_points=4096,
+    noise: bool | NoiseConfig = False,
+    seed=0,
+    **cfg_kw,
+) -> Observer:
+    """A cached Observer (compiles once per robot and settings). Without noise the seed is
+    only the sampling seed, passed at call time, so observers of different seeds are one;
+    with noise it also draws the camera miscalibration, fixed at construction."""
+    robot = get_robot(robot_or_scene)
+    noise_cfg = NoiseConfig() if noise is True else (noise or None)
+    cfg = ObserveConfig(points=int(points), off_points=int(off_points), **cfg_kw)
+    key = (id(robot), width, height, backend, cfg, noise_cfg, seed if noise_cfg else None)
+    hit = _OBSERVERS.get(key)
+    if hit is None or hit.robot is not robot:
+        hit = _OBSERVERS[key] = Observer(robot, width, height, backend, cfg, noise_cfg, seed)
+    return hit
+
+
+def render_observation(
+    robot_or_scene,
+    qpos_batch,
+    width=160,
+    height=120,
+    backend="mjx",
+    points=8192,
+    off_points=4096,
+    noise=False,
+    seed=0,
+    index=None,
+    batch=16,
+    return_depth=True,
+    **cfg_kw,
+) -> dict:
+    """Observes the robot at actual joint angles qpos_batch (B, J) radians through the scene's
+    cameras and the same pipeline as `collect`. Returns numpy arrays: points (B, P, 3),
+    normals (B, P, 3), off_points (B, M, 3), off_sdf (B, M), depth (B, C, H, W), num_observed (B,).
+    Pass a changed scene (e.g. "widowx200_extended") or angles a broken motor really
+    reached to see what the robot would see."""
+    obs = get_observer(
+        robot_or_scene, width, height, backend, points, off_points, noise, seed, **cfg_kw
+    )
+    q = check_qpos(obs.robot, np.asarray(qpos_batch, np.float32).reshape(-1, obs.robot.num_joints))
+    idx = np.arange(len(q)) if index is None else np.asarray(index).reshape(-1)
+    if len(idx) != len(q):
+        raise ValueError(f"index has {len(idx)} entries for {len(q)} poses")
+    outs = []
+    for s in range(0, len(q), batch):
+        qb, ib = _pad(q[s : s + batch], batch), _pad(idx[s : s + batch], batch)
+        o = obs(qb, ib, seed)
+        n = min(batch, len(q) - s)
+        outs.append({k: np.asarray(v)[:n] for k, v in o.items() if return_depth or k != "depth"})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def _pad(a, n):
+    """a padded to n rows by repeating its last row (the padding's results are discarded)."""
+    a = np.asarray(a)
+    return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)])
+
+
+def pose_qpos(robot: Robot, seed: int, indices) -> np.ndarray:
+    """Uniform random joint angles within the limits for pose ids `indices`, (n, J) f32.
+    Pose i's angles depend only on (seed, i), so a resumed run recomputes the same poses."""
+    idx = np.asarray(indices, np.int64).reshape(-1)
+    u = (
+        np.stack([np.random.default_rng([int(seed), int(i)]).random(robot.num_joints) for i in idx])
+        if len(idx)
+        else np.zeros((0, robot.num_joints))
+    )
+    return (robot.lower + u * (robot.upper - robot.lower)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- collection
+
+
+_CONFIG_KEYS = (
+    "robot",
+    "joint_names",
+    "num_poses",
+    "seed",
+    "backend",
+    "noise",
+    "points_per_pose",
+    "off_points_per_pose",
+    "shard_size",
+    "width",
+    "height",
+)
+
+
+def collect(
+    out,
+    robot="widowx200",
+    poses: int = 10000,
+    width: int = 640,
+    height: int = 480,
+    backend: str = "mjx",
+    seed: int = 0,
+    points: int = 8192,
+    off_points: int = 4096,
+    shard_size: int = 500,
+    batch: int | None = None,
+    noise: bool = False,
+    progress: bool = True,
+    max_shards: int | None = None,
+    **cfg_kw,
+) -> Path:
+    """Collects (or resumes) a dataset in `out`; returns the directory.
+
+    Shards cover fixed pose-id ranges and pose i depends only on (seed, i), so a resumed run
+    validates and keeps complete shards, deletes stray `.tmp` files and recomputes the rest
+    bit-for-bit the same. `max_shards` stops after that many new shards (tests, chunked jobs).
+    """
+    if poses < 1 or shard_size < 1:
+        raise ValueError(f"poses and shard_size must be >= 1, got {poses}, {shard_size}")
+    rob = get_robot(robot)
+    out = store.prepare_out(out)
+    if batch is None:
+        batch = default_batch(
+            width, height, len(camlib.cameras_from_model(rob.model, width, height))
+        )
+    batch = max(1, min(int(batch), shard_size))
+    obs = get_observer(rob, width, height, backend, points, off_points, noise, seed, **cfg_kw)
+    meta = {
+        "format_version": store.FORMAT_VERSION,
+        "robot": rob.path,
+        "joint_names": list(rob.joint_names),
+        "units": dict(store.UNITS),
+        "cameras": [c.to_dict() for c in obs.cams],
+        "scene_box": {"min": list(obs.cfg.box_min), "max": list(obs.cfg.box_max)},
+        "split": store.make_split(poses, seed),
+        "points_per_pose": int(points),
+        "off_points_per_pose": int(off_points),
+        "num_poses": int(poses),
+        "seed": int(seed),
+        "backend": backend,
+        "noise": dataclasses.asdict(obs.noise) if obs.noise else False,
+        "shard_size": int(shard_size),
+        "width": int(width),
+        "height": int(height),
+        "observe": {k: v for k, v in dataclasses.asdict(obs.cfg).items()},
+    }
+    if obs.noise:
+        meta["cameras_true"] = [c.to_dict() for c in obs.true_cams]
+    meta_path = out / "meta.json"
+    if meta_path.exists():
+        try:
+            old = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(
+                f"{meta_path} is unreadable ({e}); remove it or use another --out"
+            ) from e
+        diff = [k for k in _CONFIG_KEYS if old.get(k) != json.loads(json.dumps(meta[k]))]
+        if diff:
+            k = diff[0]
+            raise ValueError(
+                f"{out} holds a dataset collected with other settings ({k}: {old.get(k)!r}, "
+                f"now {meta[k]!r}); use another --out"
+            )
+    store.write_meta(out, meta)
+    for tmp in out.glob("*.tmp"):
+        tmp.unlink()  # a killed run's half-written shard
+
+    n_shards = -(-poses // shard_size)
+    todo = []
+    for k in range(n_shards):
+        idx = np.arange(k * shard_size, min((k + 1) * shard_size, poses), dtype=np.int64)
+        path = out / store.shard_name(k)
+        if path.exists():
+            try:
+                store.read_shard(path, rob.num_joints, points, off_points, expect_index=idx)
+                continue
+            except ValueError as e:
+                print(f"redoing {path.name}: {e}")
+                path.unlink()
+        todo.append((k, idx))
+    if max_shards is not None:
+        todo = todo[:max_shards]
+    total = sum(len(i) for _, i in todo)
+    if total == 0:
+        return out
+
+    bar = _progress(total, progress)
+    writer = concurrent.futures.ThreadPoolExecutor(1)  # shard writes overlap device work
+    writes: deque = deque()
+    pending: deque = deque()
+    buffers: dict = {}
+
+    def consume(item):
+        k, idx, s, n, res = item
+        res = {
+            key: np.asarray(v)[:n] for key, v in res.items() if key != "depth"
+        }  # blocks on the device
+        bad = np.nonzero(res["num_observed"] == 0)[0]
+        if len(bad):
+            raise RuntimeError(f"pose {int(idx[s + bad[0]])} produced no observed surface points")
+        for key in ("points", "normals", "off_points", "off_sdf"):
+            if not np.all(np.isfinite(res[key])):
+                raise RuntimeError(
+                    f"non-finite {key} in poses {int(idx[s])}..{int(idx[s + n - 1])}"
+                )
+        buf = buffers.setdefault(k, {"parts": [], "have": 0})
+        buf["parts"].append((s, res))
+        buf["have"] += n
+        if buf["have"] == len(idx):
+            parts = [r for _, r in sorted(buf.pop("parts"), key=lambda p: p[0])]
+            del buffers[k]
+            arrays = {
+                "qpos": pose_qpos(rob, seed, idx),
+                "index": idx,
+                **{
+                    key: np.concatenate([p[key] for p in parts]).astype(np.float32)
+                    for key in ("points", "normals", "off_points", "off_sdf")
+                },
+            }
+            while len(writes) >= 2:
+                writes.popleft().result()
+            writes.append(writer.submit(store.write_shard, out / store.shard_name(k), arrays))
+        bar.update(n)
+
+    try:
+        for k, idx in todo:
+            q = pose_qpos(rob, seed, idx)
+            for s in range(0, len(idx), batch):
+                n = min(batch, len(idx) - s)
+                res = obs(_pad(q[s : s + n], batch), _pad(idx[s : s + n], batch), seed)  # async
+                pending.append((k, idx, s, n, res))
+                if len(pending) > 1:  # keep one batch queued on the device while the host works
+                    consume(pending.popleft())
+        while pending:
+            consume(pending.popleft())
+        while writes:
+            writes.popleft().result()
+    finally:
+        writer.shutdown(wait=True)
+        bar.close()
+    return out
+
+
+def default_batch(width: int, height: int, n_cams: int = 5) -> int:
+    """Poses per device call: ~48M rays a call on a GPU (32 poses at 640x480), ~1M on a CPU."""
+    rays = width * height * n_cams
+    budget = 48e6 if jax.default_backend() == "gpu" else 1e6
+    return int(max(1, min(256, budget // rays)))
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total, enabled):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="pose", desc="collect", smoothing=0.1)
+
+
+def timed_collect(**kw) -> tuple[Path, float]:
+    """collect(**kw) and its wall time in seconds (for benchmarks)."""
+    t0 = time.perf_counter()
+    out = collect(**kw)
+    return out, time.perf_counter() - t0

@@ -1,0 +1,208 @@
+"""A robot's kinematics: the Robot record, joint angles, and forward kinematics in MuJoCo
+and in pure JAX.
+
+Angles are radians, lengths metres, points in the robot base frame (the MJCF world frame,
+whose origin is the base).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Robot:
+    """A loaded robot scene. Hashable by identity so it can be a static jit argument."""
+
+    model: mujoco.MjModel
+    path: str  # the MJCF file it came from
+    joint_names: tuple[str, ...]  # the moved joints, in qpos-vector order
+    qpos_adr: np.ndarray  # int (J,) address of each moved joint in MuJoCo's qpos
+    lower: np.ndarray  # f32 (J,) radians
+    upper: np.ndarray  # f32 (J,) radians
+    geom_ids: np.ndarray  # int (G,) the robot's own geoms (not on the world body)
+    geom_body: np.ndarray  # int (G,) body of each robot geom
+    travelling: np.ndarray  # bool (G,) geom belongs to the elbow's body or below
+    ee_site: int  # site id of the end effector
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    def body_name(self, body_id: int) -> str:
+        return self.model.body(int(body_id)).name
+
+
+def is_descendant(m: mujoco.MjModel, body: int, root: int) -> bool:
+    while body > 0:
+        if body == root:
+            return True
+        body = m.body_parentid[body]
+    return root == 0
+
+
+_is_descendant = is_descendant
+
+
+# --------------------------------------------------------------------------- joint angles
+
+
+def check_qpos(robot: Robot, q, name: str = "qpos", tol: float = 1e-5) -> np.ndarray:
+    """Validates joint angles (..., J) in radians; returns them as float32."""
+    q = np.asarray(q)
+    if q.ndim == 0 or q.shape[-1] != robot.num_joints:
+        raise ValueError(
+            f"{name} must have shape (..., {robot.num_joints}) for joints "
+            f"{robot.joint_names}; got {q.shape}"
+        )
+    if not np.issubdtype(q.dtype, np.floating):
+        raise ValueError(f"{name} must be floating point radians; got dtype {q.dtype}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{name} contains NaN or infinite joint angles")
+    below, above = q < robot.lower - tol, q > robot.upper + tol
+    if below.any() or above.any():
+        j = int(np.argwhere(below | above)[0][-1])
+        raise ValueError(
+            f"{name}: joint {robot.joint_names[j]!r} outside its limits "
+            f"[{robot.lower[j]:.4f}, {robot.upper[j]:.4f}] rad"
+        )
+    return q.astype(np.float32)
+
+
+def sample_qpos(robot: Robot, n: int, seed: int | np.random.Generator = 0) -> np.ndarray:
+    """Uniform random joint angles within the limits, (n, J) float32 radians."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    u = rng.random((n, robot.num_joints))
+    return (robot.lower + u * (robot.upper - robot.lower)).astype(np.float32)
+
+
+def full_qpos(robot: Robot, q) -> np.ndarray:
+    """Moved-joint angles (..., J) -> MuJoCo's full qpos (..., nq); others at qpos0."""
+    q = np.asarray(q, dtype=np.float64)
+    out = np.broadcast_to(robot.model.qpos0, q.shape[:-1] + (robot.model.nq,)).copy()
+    out[..., robot.qpos_adr] = q
+    return out
+
+
+def forward(robot: Robot, q, data: mujoco.MjData | None = None) -> mujoco.MjData:
+    """Poses the robot (one pose) with MuJoCo's kinematics."""
+    d = data if data is not None else mujoco.MjData(robot.model)
+    d.qpos[:] = full_qpos(robot, q)
+    mujoco.mj_kinematics(robot.model, d)
+    mujoco.mj_camlight(robot.model, d)  # camera poses too (cam_xpos / cam_xmat)
+    return d
+
+
+def ee_position(robot: Robot, q) -> np.ndarray:
+    """End-effector site position(s) (..., 3) in metres for joint angles (..., J)."""
+    q = np.asarray(q)
+    flat = q.reshape(-1, robot.num_joints)
+    d = mujoco.MjData(robot.model)
+    out = np.stack([forward(robot, qi, d).site_xpos[robot.ee_site].copy() for qi in flat])
+    return out.reshape(q.shape[:-1] + (3,)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- kinematics in JAX
+
+
+def _quat_mat(q) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(q, np.float64))
+    return m.reshape(3, 3)
+
+
+def _axis_angle(axis, angle):
+    """Rotation matrix about a unit axis (Rodrigues), differentiable in angle."""
+    x, y, z = axis
+    K = jnp.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], jnp.float32)
+    return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
+
+
+def make_chain_fk(robot: Robot):
+    """Returns fk(q f32[J]) -> (geom pos (G, 3), geom rot (G, 3, 3), ee site pos (3,)).
+    Supports the bodies of a tree with at most one hinge joint each (the arm's case)."""
+    m = robot.model
+    adr_to_index = {int(a): i for i, a in enumerate(robot.qpos_adr)}
+    bodies = []  # (body, parent, pos, rot, joint: (axis, anchor, index or None, qpos0) or None)
+    for b in range(1, m.nbody):
+        jnts = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]
+        if len(jnts) > 1 or any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in jnts):
+            raise ValueError(f"body {m.body(b).name!r}: the chain FK handles one hinge per body")
+        joint = None
+        if jnts:
+            j = jnts[0]
+            a = int(m.jnt_qposadr[j])
+            joint = (
+                tuple(m.jnt_axis[j]),
+                m.jnt_pos[j].astype(np.float32),
+                adr_to_index.get(a),
+                float(m.qpos0[a]),
+            )
+        bodies.append(
+            (
+                b,
+                int(m.body_parentid[b]),
+                m.body_pos[b].astype(np.float32),
+                _quat_mat(m.body_quat[b]).astype(np.float32),
+                joint,
+            )
+        )
+    g = robot.geom_ids
+    g_body = m.geom_bodyid[g]
+    g_pos = jnp.asarray(m.geom_pos[g], jnp.float32)
+    g_rot = jnp.asarray(np.stack([_quat_mat(m.geom_quat[i]) for i in g]), jnp.float32)
+    s_body = int(m.site_bodyid[robot.ee_site])
+    s_pos = jnp.asarray(m.site_pos[robot.ee_site], jnp.float32)
+
+    def fk(q):
+        pos = {0: jnp.zeros(3)}
+        rot = {0: jnp.eye(3)}
+        for b, p, bpos, brot, joint in bodies:
+            P = pos[p] + rot[p] @ bpos
+            R = rot[p] @ brot
+            if joint is not None:
+                axis, anchor, idx, q0 = joint
+                angle = q[idx] if idx is not None else q0
+                Rj = _axis_angle(axis, angle)
+                P = P + R @ (anchor - Rj @ anchor)  # rotate about the joint's anchor
+                R = R @ Rj
+            pos[b], rot[b] = P, R
+        GP = jnp.stack([pos[int(b)] for b in g_body])
+        GR = jnp.stack([rot[int(b)] for b in g_body])
+        geom_pos = GP + jnp.einsum("gij,gj->gi", GR, g_pos)
+        geom_rot = jnp.einsum("gij,gjk->gik", GR, g_rot)
+        return geom_pos, geom_rot, pos[s_body] + rot[s_body] @ s_pos
+
+    return fk
+
+
+def make_geom_poser(robot: Robot, backend: str = "auto"):
+    """Returns pose(q f32[J]) -> (pos (G,3), rot (G,3,3)) of the robot geoms, pure JAX.
+    "chain": the hinge chain above (a few 3x3 products per body: fast, and quick to compile
+    under grad/scan, which the planners need); "mjx": MJX's kinematics (any joint tree);
+    "auto": the chain where the robot allows it."""
+    if backend not in ("auto", "chain", "mjx"):
+        raise ValueError(f"backend must be 'auto', 'chain' or 'mjx'; got {backend!r}")
+    if backend in ("auto", "chain"):
+        try:
+            fk = make_chain_fk(robot)
+            return lambda q: fk(q)[:2]
+        except ValueError:
+            if backend == "chain":
+                raise
+    mx = mjx.put_model(robot.model)
+    qpos0 = jnp.asarray(robot.model.qpos0, jnp.float32)
+    adr = jnp.asarray(robot.qpos_adr)
+    gid = jnp.asarray(robot.geom_ids)
+
+    def pose(q):
+        d = mjx.make_data(mx).replace(qpos=qpos0.at[adr].set(q))
+        d = mjx.kinematics(mx, d)
+        return d.geom_xpos[gid], d.geom_xmat[gid]
+
+    return pose
