@@ -13,6 +13,10 @@
     <geom contype="0" conaffinity="0" material="robot"/>
     <joint damping="1" armature="0.01"/>
   </default>
+  <custom>
+    <!-- the joints the paper moves (wrist_rotate is held at 0); vsm-jax reads this default -->
+    <text name="vsm_joints" data="waist shoulder elbow wrist_angle"/>
+  </custom>
   <asset>
     <material name="robot" rgba="0.15 0.15 0.17 1"/>
     <material name="accent" rgba="0.75 0.2 0.15 1"/>

@@ -7,6 +7,10 @@
     <global offwidth="640" offheight="480"/>
     <map znear="0.01" zfar="10"/>
   </visual>
+  <custom>
+    <!-- the original code's clip box (x0 y0 z0 x1 y1 z1, metres); vsm-jax reads this default -->
+    <numeric name="vsm_scene_box" data="-0.45 -0.45 0 0.45 0.45 0.84"/>
+  </custom>
   <asset>
     <material name="floor" rgba="0.8 0.8 0.8 1"/>
   </asset>

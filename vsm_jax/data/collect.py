@@ -20,9 +20,39 @@ import numpy as np
 
 from vsm_jax.data import store
 from vsm_jax.data.observe import NoiseConfig, ObserveConfig, add_depth_noise, observe_depth
-from vsm_jax.data.render import GLDepth, make_mjx_depth, stack_cameras
+from vsm_jax.data.render import GLDepth, choose_backend, make_mjx_depth, stack_cameras
 from vsm_jax.robot import cameras as camlib
-from vsm_jax.robot.description import Robot, check_qpos, full_qpos, get_robot
+from vsm_jax.robot.description import (
+    Robot,
+    check_qpos,
+    full_qpos,
+    get_robot,
+    robot_cameras,
+    robot_record,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """One collection run: how many poses, what the cameras see, what each pose keeps."""
+
+    poses: int = 10000  # number of poses (paper: 10,000)
+    width: int = 640  # depth image width (D435i: 640)
+    height: int = 480  # depth image height (D435i: 480)
+    backend: str = "auto"  # auto | mjx (JAX ray casting) | opengl (MuJoCo's renderer)
+    seed: int = 0  # fixes the poses, the sampling and the 90/5/5 split
+    points: int = 8192  # surface points per pose (P)
+    off_points: int = 4096  # off-surface samples per pose (M)
+    shard_size: int = 500  # poses per shard file
+    batch: int | None = None  # poses per device call (default: by resolution and device)
+    noise: bool = False  # simulate depth noise and per-camera extrinsic error
+
+
+PRESETS = {
+    "cpu": CollectConfig(poses=1000, width=160, height=120, points=2048, off_points=2048),
+    "paper": CollectConfig(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+    "gpu": CollectConfig(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+}
 
 
 class Observer:
@@ -36,16 +66,15 @@ class Observer:
         robot: Robot,
         width: int,
         height: int,
-        backend: str = "mjx",
+        backend: str = "auto",
         cfg: ObserveConfig = ObserveConfig(),
         noise: NoiseConfig | None = None,
         seed: int = 0,
         include_static: bool = True,
     ):
-        if backend not in ("mjx", "opengl"):
-            raise ValueError(f"backend must be 'mjx' or 'opengl', got {backend!r}")
+        backend = choose_backend(robot.model, backend)
         self.robot, self.backend = robot, backend
-        self.true_cams = camlib.cameras_from_model(robot.model, width, height)
+        self.true_cams = robot_cameras(robot, width, height)
         self.noise = noise
         if noise is not None:
             rng = np.random.default_rng([seed, 0xCA1])
@@ -145,7 +174,7 @@ def get_observer(
     robot_or_scene,
     width=160,
     height=120,
-    backend="mjx",
+    backend="auto",
     points=8192,
     off_points=4096,
     noise: bool | NoiseConfig = False,
@@ -156,7 +185,12 @@ def get_observer(
     only the sampling seed, passed at call time, so observers of different seeds are one;
     with noise it also draws the camera miscalibration, fixed at construction."""
     robot = get_robot(robot_or_scene)
+    backend = choose_backend(robot.model, backend)
     noise_cfg = NoiseConfig() if noise is True else (noise or None)
+    scene = {"floor_z": float(robot.floor_z)}
+    if robot.scene_box is not None:
+        scene.update(box_min=tuple(robot.scene_box.lo), box_max=tuple(robot.scene_box.hi))
+    cfg_kw = {**scene, **cfg_kw}  # the robot's box and floor unless asked otherwise
     cfg = ObserveConfig(points=int(points), off_points=int(off_points), **cfg_kw)
     key = (id(robot), width, height, backend, cfg, noise_cfg, seed if noise_cfg else None)
     hit = _OBSERVERS.get(key)
@@ -170,7 +204,7 @@ def render_observation(
     qpos_batch,
     width=160,
     height=120,
-    backend="mjx",
+    backend="auto",
     points=8192,
     off_points=4096,
     noise=False,
@@ -243,7 +277,7 @@ def collect(
     poses: int = 10000,
     width: int = 640,
     height: int = 480,
-    backend: str = "mjx",
+    backend: str = "auto",
     seed: int = 0,
     points: int = 8192,
     off_points: int = 4096,
@@ -265,14 +299,12 @@ def collect(
     rob = get_robot(robot)
     out = store.prepare_out(out)
     if batch is None:
-        batch = default_batch(
-            width, height, len(camlib.cameras_from_model(rob.model, width, height))
-        )
+        batch = default_batch(width, height, len(rob.camera_names))
     batch = max(1, min(int(batch), shard_size))
     obs = get_observer(rob, width, height, backend, points, off_points, noise, seed, **cfg_kw)
     meta = {
         "format_version": store.FORMAT_VERSION,
-        "robot": rob.path,
+        "robot": robot_record(rob),
         "joint_names": list(rob.joint_names),
         "units": dict(store.UNITS),
         "cameras": [c.to_dict() for c in obs.cams],
@@ -282,7 +314,7 @@ def collect(
         "off_points_per_pose": int(off_points),
         "num_poses": int(poses),
         "seed": int(seed),
-        "backend": backend,
+        "backend": obs.backend,
         "noise": dataclasses.asdict(obs.noise) if obs.noise else False,
         "shard_size": int(shard_size),
         "width": int(width),

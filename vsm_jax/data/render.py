@@ -38,13 +38,85 @@ def stack_cameras(cams) -> Camera:
     )
 
 
+_T = mujoco.mjtGeom
+_MJX_RAY_TYPES = {int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE)}
+_MJX_RAY_TYPES |= {int(_T.mjGEOM_ELLIPSOID), int(_T.mjGEOM_BOX), int(_T.mjGEOM_MESH)}
+_CYLINDER = int(_T.mjGEOM_CYLINDER)
+GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # what MuJoCo's renderer draws by default; both backends see it
+BACKENDS = ("auto", "mjx", "opengl")
+
+
+def _visible_geoms(model: mujoco.MjModel) -> np.ndarray:
+    mat = model.geom_matid
+    alpha = np.where(mat >= 0, model.mat_rgba[np.maximum(mat, 0), 3], model.geom_rgba[:, 3])
+    return np.nonzero((model.geom_group < 3) & (alpha > 0))[0]
+
+
+def choose_backend(
+    model: mujoco.MjModel, backend: str = "auto", platform: str | None = None
+) -> str:
+    """The depth backend for a scene. "auto": MJX unless the scene holds geometry MJX cannot
+    ray-cast (height fields, SDF geoms) or meshes on a CPU, where MJX tests every ray
+    against every triangle (minutes per pose) and OpenGL takes milliseconds."""
+    if backend not in BACKENDS:
+        raise ValueError(f"depth backend must be one of {BACKENDS}; got {backend!r}")
+    vis = _visible_geoms(model)
+    types = model.geom_type[vis]
+    unsupported = [
+        f"{model.geom(g).name or g}"
+        for g, t in zip(vis, types)
+        if t not in _MJX_RAY_TYPES | {_CYLINDER}
+    ]
+    if backend == "mjx" and unsupported:
+        raise ValueError(
+            f"MJX ray casting cannot see geoms {unsupported} (height field or SDF); use backend 'opengl'"
+        )
+    if backend != "auto":
+        return backend
+    platform = platform or jax.default_backend()
+    if unsupported or (platform == "cpu" and np.any(types == int(_T.mjGEOM_MESH))):
+        return "opengl"
+    return "mjx"
+
+
+def _ray_cylinders(size, pnt, vec):
+    """Distance along local rays (G, 3) to cylinders of (radius, half-length) size (G, 3),
+    inf where missed; MJX's ray casting has no cylinder, so the robot's are cast here."""
+    r, h = size[:, 0], size[:, 1]
+    a = vec[:, 0] ** 2 + vec[:, 1] ** 2
+    b = 2.0 * (pnt[:, 0] * vec[:, 0] + pnt[:, 1] * vec[:, 1])
+    c = pnt[:, 0] ** 2 + pnt[:, 1] ** 2 - r**2
+    disc = b * b - 4.0 * a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    a_safe = jnp.where(a > 1e-12, a, 1.0)
+    best = jnp.full(r.shape, jnp.inf)
+    for t in ((-b - sq) / (2 * a_safe), (-b + sq) / (2 * a_safe)):
+        ok = (disc >= 0) & (a > 1e-12) & (t >= 0) & (jnp.abs(pnt[:, 2] + t * vec[:, 2]) <= h)
+        best = jnp.minimum(best, jnp.where(ok, t, jnp.inf))
+    vz = jnp.where(jnp.abs(vec[:, 2]) > 1e-12, vec[:, 2], 1.0)
+    for cap in (h, -h):
+        t = (cap - pnt[:, 2]) / vz
+        x, y = pnt[:, 0] + t * vec[:, 0], pnt[:, 1] + t * vec[:, 1]
+        ok = (jnp.abs(vec[:, 2]) > 1e-12) & (t >= 0) & (x * x + y * y <= r * r)
+        best = jnp.minimum(best, jnp.where(ok, t, jnp.inf))
+    return jnp.min(best) if best.shape[0] else jnp.inf
+
+
 def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = True):
     """depth(qpos f32[nq]) -> (C, H, W) z-depth by MJX ray casting, pure JAX.
 
     Rays are scaled to z = 1 in the camera frame, so mjx.ray's distance is the z-depth.
-    `include_static=False` skips world-body geoms (the floor): faster, and the fused cloud
-    and the carving are the same inside the scene box (the floor is clipped anyway)."""
+    Cylinders, which mjx.ray skips, are cast here. Geoms MuJoCo's renderer does not draw
+    (groups 3-5, transparent) are not seen. `include_static=False` skips world-body geoms
+    (the floor): faster, and the fused cloud and the carving are the same inside the scene
+    box (the floor is clipped anyway)."""
+    choose_backend(model, "mjx")  # a clear error for geometry MJX cannot see
     mx = mjx.put_model(model)
+    vis = _visible_geoms(model)
+    cyl = vis[model.geom_type[vis] == _CYLINDER]
+    if not include_static:
+        cyl = cyl[model.body_weldid[model.geom_bodyid[cyl]] != 0]
+    cyl_size = jnp.asarray(model.geom_size[cyl], jnp.float32)
     R, t = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
     rays = jax.vmap(camlib.pixel_rays)(rig).reshape(R.shape[0], -1, 3)
     dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
@@ -59,11 +131,21 @@ def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = Tr
 
         def one_camera(args):  # lax.map over cameras bounds the memory to one view at a time
             origin, vecs = args
-            ray = lambda v: mjx.ray(mx, d, origin, v, flg_static=include_static)[0]  # noqa: E731
+
+            def ray(v):
+                dist = mjx.ray(mx, d, origin, v, GEOM_GROUPS, flg_static=include_static)[0]
+                dist = jnp.where(dist >= 0, dist, jnp.inf)
+                if len(cyl):
+                    R, P = d.geom_xmat[cyl], d.geom_xpos[cyl]
+                    pnt = jnp.einsum("gji,gj->gi", R, origin[None] - P)
+                    vec = jnp.einsum("gji,j->gi", R, v)
+                    dist = jnp.minimum(dist, _ray_cylinders(cyl_size, pnt, vec))
+                return dist
+
             return jax.vmap(ray)(vecs)
 
         dist = jax.lax.map(one_camera, (t, dirs))
-        return jnp.where(dist >= 0, dist, jnp.inf).reshape(C, H, W)
+        return dist.reshape(C, H, W)
 
     return depth
 
@@ -82,6 +164,12 @@ class GLDepth:
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, H, W)
         self.renderer.enable_depth_rendering()
+        # what MJX and the exact geometry see too: geoms of groups 0-2, no sites, tendons, skins
+        self.option = mujoco.MjvOption()
+        self.option.geomgroup[:] = GEOM_GROUPS
+        self.option.sitegroup[:] = 0
+        self.option.flags[mujoco.mjtVisFlag.mjVIS_TENDON] = 0
+        self.option.flags[mujoco.mjtVisFlag.mjVIS_SKIN] = 0
         # The renderer returns the far plane where nothing is hit.
         self.far = 0.99 * self.model.vis.map.zfar * self.model.stat.extent
 
@@ -91,7 +179,7 @@ class GLDepth:
         mujoco.mj_camlight(self.model, self.data)
         out = []
         for c in self.cams:
-            self.renderer.update_scene(self.data, camera=c.name)
+            self.renderer.update_scene(self.data, camera=c.name, scene_option=self.option)
             d = np.array(self.renderer.render(), np.float32)
             out.append(np.where(d < self.far, d, np.inf))
         return np.stack(out)

@@ -17,6 +17,8 @@ Everything below the `Camera` class is pure JAX on one image; jit/vmap at the ca
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -115,7 +117,8 @@ def cameras_from_model(
 ) -> tuple[Camera, ...]:
     """Reads the MJCF's cameras (all, or `names`) at the given resolution. The default
     640x480 is a RealSense D435i's full depth resolution; intrinsics follow each camera's
-    fovy, as MuJoCo's renderer does. Cameras must be fixed in the world (the base frame)."""
+    fovy, or its sensor size, focal length and principal point, as MuJoCo's renderer does.
+    Cameras must be fixed in the world (the base frame)."""
     if width < 3 or height < 3:
         raise ValueError(f"resolution {width}x{height} too small")
     d = mujoco.MjData(model)
@@ -125,28 +128,145 @@ def cameras_from_model(
     cams = []
     for c in ids:
         name = model.cam(c).name or f"cam{c}"
-        if model.cam_bodyid[c] != 0:
+        if not _fixed(model, c):
             raise ValueError(
                 f"camera {name!r} is attached to a moving body; only world-fixed cameras are supported"
-            )
-        if np.any(model.cam_sensorsize[c] > 0):
-            raise ValueError(
-                f"camera {name!r} uses sensorsize/focal intrinsics; give it a fovy instead"
             )
         T = np.eye(4)
         T[:3, :3] = d.cam_xmat[c].reshape(3, 3) @ _MJ_TO_CV
         T[:3, 3] = d.cam_xpos[c]
-        cams.append(
-            Camera(
-                name,
-                int(width),
-                int(height),
-                *intrinsics_from_fovy(model.cam_fovy[c], width, height),
-                T,
-            )
-        )
+        cams.append(Camera(name, int(width), int(height), *_intrinsics(model, c, width, height), T))
     if not cams:
         raise ValueError("the model has no cameras")
+    return tuple(cams)
+
+
+def _intrinsics(model: mujoco.MjModel, c: int, width: int, height: int) -> tuple[float, ...]:
+    """(fx, fy, cx, cy) at width x height of camera c: from its fovy, or, where it has a
+    sensor size, from its focal length and principal point (MuJoCo's renderer takes the
+    principal offset from the sensor centre with the opposite sign of the pixel axes)."""
+    sensor = model.cam_sensorsize[c]
+    if not np.any(sensor > 0):
+        return intrinsics_from_fovy(model.cam_fovy[c], width, height)
+    f_x, f_y, p_x, p_y = (float(v) for v in model.cam_intrinsic[c])
+    sx, sy = width / float(sensor[0]), height / float(sensor[1])  # pixels per length unit
+    return f_x * sx, f_y * sy, (width - 1) / 2.0 - p_x * sx, (height - 1) / 2.0 - p_y * sy
+
+
+def _fixed(model: mujoco.MjModel, c: int) -> bool:
+    """Camera c cannot move: on a body welded to the world, in MuJoCo's fixed mode."""
+    return model.body_weldid[model.cam_bodyid[c]] == 0 and model.cam_mode[c] == 0
+
+
+def world_fixed_cameras(model: mujoco.MjModel) -> tuple[list[str], list[str]]:
+    """(names of the cameras fixed in the world, names of those on moving bodies)."""
+    fixed, moving = [], []
+    for c in range(model.ncam):
+        name = model.cam(c).name or f"cam{c}"
+        (fixed if _fixed(model, c) else moving).append(name)
+    return fixed, moving
+
+
+def add_camera(spec: mujoco.MjSpec, cam: Camera) -> None:
+    """Adds a Camera (any pinhole intrinsics) to a model spec as a world-fixed MuJoCo camera
+    that MuJoCo's renderer draws with the same projection."""
+    T = np.asarray(cam.T_base_cam, np.float64)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, (T[:3, :3] @ _MJ_TO_CV).reshape(-1))
+    mc = spec.worldbody.add_camera(name=cam.name, pos=T[:3, 3].tolist(), quat=quat.tolist())
+    W, H = int(cam.width), int(cam.height)
+    centred = abs(cam.cx - (W - 1) / 2) < 1e-9 and abs(cam.cy - (H - 1) / 2) < 1e-9
+    if centred and abs(cam.fx - cam.fy) < 1e-9:
+        mc.fovy = float(np.degrees(2 * np.arctan((H / 2.0) / cam.fy)))
+        return
+    mc.resolution = [W, H]
+    mc.sensor_size = [float(W), float(H)]  # one length unit per pixel
+    mc.focal_length = [float(cam.fx), float(cam.fy)]
+    mc.principal_length = [(W - 1) / 2.0 - float(cam.cx), (H - 1) / 2.0 - float(cam.cy)]
+
+
+def load_cameras_json(path) -> tuple[Camera, ...]:
+    """A rig from JSON: a list of cameras (or {"cameras": [...]}), each {"name", "width",
+    "height", "fx", "fy", "cx", "cy", "T_base_cam"} (pixels; a 4x4 camera -> base transform,
+    OpenCV axes, metres), as meta.json records them."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"cameras file {p} not found")
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    return cameras_from_dicts(data.get("cameras") if isinstance(data, dict) else data, str(p))
+
+
+def cameras_from_dicts(entries, where: str = "cameras") -> tuple[Camera, ...]:
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{where}: expected a non-empty list of cameras")
+    cams = tuple(c if isinstance(c, Camera) else Camera.from_dict(c) for c in entries)
+    names = [c.name for c in cams]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{where}: camera names must be unique, got {names}")
+    return cams
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_base_cam (OpenCV axes: x right, y down, z forward) of a camera at `eye` looking at
+    `target`; `up` is the world direction that appears up in the image."""
+    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: the view direction is parallel to `up`")
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+# The paper's D435i: 69.4 deg horizontal field of view at 4:3; fovy is what that gives.
+PAPER_FOVY_DEG = 54.8879
+PAPER_RIG = ("cam_pp", "cam_np", "cam_nn", "cam_pn", "cam_top")
+
+
+def paper_rig(box, width: int = 640, height: int = 480, margin: float = 0.05):
+    """The paper's five cameras for any scene box: four around it at 45 deg azimuths, level
+    with its centre and aimed at it, and one above looking down, each as close as it can be
+    while the whole box stays inside its image with `margin` of the half field of view to
+    spare. Returns Cameras (square pixels, the paper's vertical field of view)."""
+    lo, hi = (np.asarray(v, np.float64) for v in (box[0], box[1]))
+    c = (lo + hi) / 2
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    fx, fy, cx, cy = intrinsics_from_fovy(PAPER_FOVY_DEG, width, height)
+    tx, ty = (1 - margin) * (width / 2) / fx, (1 - margin) * (height / 2) / fy
+
+    def place(direction, up):
+        direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+        R = look_at(c + direction, c, up)[:3, :3]
+
+        def fits(dist):
+            p = (corners - (c + dist * direction)) @ R  # camera frame
+            z = p[:, 2]
+            return bool(
+                np.all(z > 1e-3)
+                and np.all(np.abs(p[:, 0]) <= tx * z)
+                and np.all(np.abs(p[:, 1]) <= ty * z)
+            )
+
+        a, b = 0.0, 1.0
+        while not fits(b):
+            a, b = b, 2 * b
+        for _ in range(50):
+            mid = (a + b) / 2
+            a, b = (a, mid) if fits(mid) else (mid, b)
+        return look_at(c + b * direction, c, up)
+
+    dirs = {"cam_pp": (1, 1, 0), "cam_np": (-1, 1, 0), "cam_nn": (-1, -1, 0), "cam_pn": (1, -1, 0)}
+    cams = [Camera(n, width, height, fx, fy, cx, cy, place(v, (0, 0, 1))) for n, v in dirs.items()]
+    cams.append(Camera("cam_top", width, height, fx, fy, cx, cy, place((0, 0, 1), (0, 1, 0))))
     return tuple(cams)
 
 

@@ -17,18 +17,29 @@ from mujoco import mjx
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
-    """A loaded robot scene. Hashable by identity so it can be a static jit argument."""
+    """A loaded robot scene. Hashable by identity so it can be a static jit argument.
+
+    `model` is the observation scene: the robot's kinematic tree, the floor and the cameras
+    (props and other world geometry removed); `spec` is the MjSpec it was compiled from, for
+    variants (a probe, an attached part)."""
 
     model: mujoco.MjModel
-    path: str  # the MJCF file it came from
-    joint_names: tuple[str, ...]  # the moved joints, in qpos-vector order
+    path: str  # the file it came from (or a shipped scene's short name)
+    joint_names: tuple[str, ...]  # the moved joints, in the order of the joint vector
     qpos_adr: np.ndarray  # int (J,) address of each moved joint in MuJoCo's qpos
-    lower: np.ndarray  # f32 (J,) radians
-    upper: np.ndarray  # f32 (J,) radians
-    geom_ids: np.ndarray  # int (G,) the robot's own geoms (not on the world body)
+    lower: np.ndarray  # f32 (J,) radians (metres for a slide joint)
+    upper: np.ndarray  # f32 (J,)
+    geom_ids: np.ndarray  # int (G,) the robot's own geoms (its kinematic tree, visible ones)
     geom_body: np.ndarray  # int (G,) body of each robot geom
-    travelling: np.ndarray  # bool (G,) geom belongs to the elbow's body or below
+    travelling: np.ndarray  # bool (G,) geom belongs to the travelling links
     ee_site: int  # site id of the end effector
+    spec: mujoco.MjSpec | None = None  # what `model` was compiled from
+    root_body: int = 1  # body id of the robot's tree root
+    travelling_body: int = 1  # body whose subtree is the travelling links
+    scene_box: tuple | None = None  # core.box.SceneBox: what observations are clipped to
+    floor_z: float = 0.0  # height of the floor (metres)
+    camera_names: tuple[str, ...] = ()  # the fixed cameras of the rig, in model order
+    source: dict = dataclasses.field(default_factory=dict)  # how it was loaded (meta.json)
 
     @property
     def num_joints(self) -> int:
@@ -36,6 +47,15 @@ class Robot:
 
     def body_name(self, body_id: int) -> str:
         return self.model.body(int(body_id)).name
+
+    @property
+    def ee_name(self) -> str:
+        return self.model.site(self.ee_site).name
+
+    @property
+    def travelling_bodies(self) -> np.ndarray:
+        """Body ids (sorted) of the travelling links that carry geoms."""
+        return np.unique(self.geom_body[self.travelling])
 
 
 def is_descendant(m: mujoco.MjModel, body: int, root: int) -> bool:
@@ -123,25 +143,45 @@ def _axis_angle(axis, angle):
     return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
 
 
+def _needed_bodies(m: mujoco.MjModel, leaves) -> list[int]:
+    """The bodies on the paths from the world to `leaves`, parents first."""
+    need = set()
+    for b in leaves:
+        b = int(b)
+        while b > 0 and b not in need:
+            need.add(b)
+            b = int(m.body_parentid[b])
+    return sorted(need)  # MuJoCo numbers parents before children
+
+
 def make_chain_fk(robot: Robot):
-    """Returns fk(q f32[J]) -> (geom pos (G, 3), geom rot (G, 3, 3), ee site pos (3,)).
-    Supports the bodies of a tree with at most one hinge joint each (the arm's case)."""
+    """Returns fk(q f32[J]) -> (geom pos (G, 3), geom rot (G, 3, 3), ee site pos (3,)), MuJoCo's
+    kinematics written out for trees of hinge and slide joints (any number per body; joints
+    not moved stay at qpos0). A few 3x3 products per body: fast, and quick to compile under
+    grad and scan, which the planners need. Ball and free joints raise ValueError."""
     m = robot.model
     adr_to_index = {int(a): i for i, a in enumerate(robot.qpos_adr)}
-    bodies = []  # (body, parent, pos, rot, joint: (axis, anchor, index or None, qpos0) or None)
-    for b in range(1, m.nbody):
-        jnts = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]
-        if len(jnts) > 1 or any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in jnts):
-            raise ValueError(f"body {m.body(b).name!r}: the chain FK handles one hinge per body")
-        joint = None
-        if jnts:
-            j = jnts[0]
+    hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+    s_body = int(m.site_bodyid[robot.ee_site])
+    bodies = []  # (body, parent, pos, rot, joints: [(type, axis, anchor, index or None, qpos0)])
+    for b in _needed_bodies(m, list(m.geom_bodyid[robot.geom_ids]) + [s_body]):
+        joints = []
+        for j in range(m.jnt_bodyid.shape[0]):
+            if m.jnt_bodyid[j] != b:
+                continue
+            if m.jnt_type[j] not in (hinge, slide):
+                raise ValueError(
+                    f"body {m.body(b).name!r}: the chain FK handles hinge and slide joints only"
+                )
             a = int(m.jnt_qposadr[j])
-            joint = (
-                tuple(m.jnt_axis[j]),
-                m.jnt_pos[j].astype(np.float32),
-                adr_to_index.get(a),
-                float(m.qpos0[a]),
+            joints.append(
+                (
+                    int(m.jnt_type[j]),
+                    tuple(float(v) for v in m.jnt_axis[j]),
+                    m.jnt_pos[j].astype(np.float32),
+                    adr_to_index.get(a),
+                    float(m.qpos0[a]),
+                )
             )
         bodies.append(
             (
@@ -149,28 +189,31 @@ def make_chain_fk(robot: Robot):
                 int(m.body_parentid[b]),
                 m.body_pos[b].astype(np.float32),
                 _quat_mat(m.body_quat[b]).astype(np.float32),
-                joint,
+                joints,
             )
         )
     g = robot.geom_ids
     g_body = m.geom_bodyid[g]
     g_pos = jnp.asarray(m.geom_pos[g], jnp.float32)
     g_rot = jnp.asarray(np.stack([_quat_mat(m.geom_quat[i]) for i in g]), jnp.float32)
-    s_body = int(m.site_bodyid[robot.ee_site])
     s_pos = jnp.asarray(m.site_pos[robot.ee_site], jnp.float32)
 
     def fk(q):
         pos = {0: jnp.zeros(3)}
         rot = {0: jnp.eye(3)}
-        for b, p, bpos, brot, joint in bodies:
+        for b, p, bpos, brot, joints in bodies:
             P = pos[p] + rot[p] @ bpos
             R = rot[p] @ brot
-            if joint is not None:
-                axis, anchor, idx, q0 = joint
-                angle = q[idx] if idx is not None else q0
-                Rj = _axis_angle(axis, angle)
-                P = P + R @ (anchor - Rj @ anchor)  # rotate about the joint's anchor
-                R = R @ Rj
+            for jtype, axis, anchor, idx, q0 in joints:
+                if idx is None:  # held at qpos0: no displacement
+                    continue
+                delta = q[idx] - q0  # MuJoCo measures joint displacement from qpos0
+                if jtype == slide:
+                    P = P + R @ (jnp.asarray(axis, jnp.float32) * delta)
+                else:
+                    Rj = _axis_angle(axis, delta)
+                    P = P + R @ (anchor - Rj @ anchor)  # rotate about the joint's anchor
+                    R = R @ Rj
             pos[b], rot[b] = P, R
         GP = jnp.stack([pos[int(b)] for b in g_body])
         GR = jnp.stack([rot[int(b)] for b in g_body])
@@ -183,9 +226,8 @@ def make_chain_fk(robot: Robot):
 
 def make_geom_poser(robot: Robot, backend: str = "auto"):
     """Returns pose(q f32[J]) -> (pos (G,3), rot (G,3,3)) of the robot geoms, pure JAX.
-    "chain": the hinge chain above (a few 3x3 products per body: fast, and quick to compile
-    under grad/scan, which the planners need); "mjx": MJX's kinematics (any joint tree);
-    "auto": the chain where the robot allows it."""
+    "chain": `make_chain_fk` (hinge and slide joints); "mjx": MJX's kinematics (any joint
+    tree); "auto": the chain where the robot allows it."""
     if backend not in ("auto", "chain", "mjx"):
         raise ValueError(f"backend must be 'auto', 'chain' or 'mjx'; got {backend!r}")
     if backend in ("auto", "chain"):
