@@ -16,6 +16,7 @@ import numpy as np
 
 from experiments._benchutil import machine_name, write_json
 from vsm_jax import data
+from vsm_jax.robot.description import get_robot
 
 
 def _is_oom(e: Exception) -> bool:
@@ -122,7 +123,7 @@ def main(argv=None) -> None:
     p.add_argument("--robot", default="widowx200")
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
-    robot = data._robot(a.robot)
+    robot = get_robot(a.robot)
     rows = []
     for size in a.sizes.split(","):
         w, h = (int(v) for v in size.lower().split("x"))

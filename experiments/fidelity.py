@@ -33,7 +33,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from vsm_jax.robot.geometry import geom_local_mesh, geom_sdf
+from vsm_jax.robot.geometry import geom_local_mesh, posed_geoms_sdf
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MJCF = REPO / "assets" / "widowx200" / "robot.xml"
@@ -150,12 +150,6 @@ def _sample_triangles(tris, areas, n, rng):
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), idx
 
 
-def primitive_sdf(m: mujoco.MjModel, d: mujoco.MjData, g: int, p: np.ndarray) -> np.ndarray:
-    """Exact signed distance of world points ``p`` (n, 3) to posed primitive geom ``g``."""
-    local = (p - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)  # world -> geom frame
-    return np.asarray(geom_sdf(int(m.geom_type[g]), np.asarray(m.geom_size[g]), local))
-
-
 def world_points(
     parts: list[tuple[int, int, trimesh.Trimesh]],
     d: mujoco.MjData,
@@ -186,18 +180,14 @@ def world_points(
     while have < n:
         k = int(1.6 * (n - have)) + 1024
         pts, idx = _sample_triangles(tris, areas, k, rng)
-        src = geoms[idx]
-        keep = np.ones(k, dtype=bool)
-        for a, ga in enumerate(gids):  # points sampled on ga ...
-            on_a = np.flatnonzero(src == ga)
-            for b in np.flatnonzero(meet[a]):  # ... hidden inside (or under) gb?
-                gb = gids[b]
-                if gb == ga or len(on_a) == 0:
-                    continue
-                s = primitive_sdf(m_union, d, gb, pts[on_a])
-                hidden = (s < -eps) | ((np.abs(s) <= eps) & (gb < ga))
-                keep[on_a[hidden]] = False
-                on_a = on_a[~hidden]
+        src = np.searchsorted(gids, geoms[idx]) if np.all(np.diff(gids) > 0) else None
+        if src is None:
+            src = np.array([int(np.flatnonzero(gids == g)[0]) for g in geoms[idx]])
+        s = posed_geoms_sdf(m_union, d, gids, pts)  # (k, G): every point against every geom
+        other = meet[src] & (np.arange(len(gids))[None, :] != src[:, None])
+        # hidden inside another primitive, or on a coincident face of an earlier one
+        hidden = other & ((s < -eps) | ((np.abs(s) <= eps) & (gids[None, :] < gids[src][:, None])))
+        keep = ~hidden.any(1)
         got_p.append(pts[keep])
         got_l.append(links[idx][keep])
         have += int(keep.sum())

@@ -1,12 +1,16 @@
 """Camera geometry against analytic scenes: intrinsics, depth of a known box, normals."""
 
+import json
+
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from vsm_jax import data
 from vsm_jax.robot import cameras as camlib
+from vsm_jax.robot import geometry as G
 
 BOX = '<geom type="box" pos="0.05 -0.03 0.2" size="0.1 0.08 0.2" material="m"/>'  # top face at z = 0.4
 
@@ -117,3 +121,83 @@ def test_real_frame_no_return_values():
         camlib.backproject(jnp.zeros((5, 8)), cam)
     with pytest.raises(ValueError, match="rotation"):
         camlib.check_camera(camlib.Camera("bad", 8, 6, 5.0, 5.0, 3.5, 2.5, 2 * T))
+
+
+def test_cylinder_depth_mjx_matches_opengl(analytic_model):
+    """MJX's ray casting has no cylinder; the renderer's own cast must see it exactly (its
+    points lie on the analytic surface) and as OpenGL does (up to OpenGL's tessellation of
+    the curved side)."""
+    geoms = (
+        '<geom type="cylinder" size="0.08 0.1" pos="0.05 0 0.1" material="m"/>'
+        '<geom type="cylinder" size="0.03 0.12" pos="-0.15 0.05 0.15" euler="1.2 0.3 0" material="m"/>'
+    )
+    model = analytic_model(geoms, pos="0.2 -0.9 0.9", xyaxes="1 0.2 0 -0.1 0.6 0.8")
+    (cam,) = camlib.cameras_from_model(model, 160, 120)
+    a, b = _depth(model, (cam,), "mjx")[0], _depth(model, (cam,), "opengl")[0]
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.sum() > 400
+    assert np.mean(np.isfinite(a) != np.isfinite(b)) < 0.005  # silhouette pixels only
+    slices = model.vis.quality.numslices
+    assert np.median(np.abs(a[both] - b[both])) < 0.08 * (1 - np.cos(np.pi / slices)) * 3
+    pts = np.asarray(camlib.backproject(jnp.asarray(a), cam))[np.isfinite(a)]
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    sdf = np.min(
+        [
+            np.asarray(
+                G.geom_sdf(
+                    G.CYLINDER,
+                    model.geom_size[g],
+                    (pts - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3),
+                )
+            )
+            for g in range(2)
+        ],
+        axis=0,
+    )
+    assert np.abs(sdf).max() < 2e-5
+
+
+def test_json_camera_renders_as_its_intrinsics(tmp_path, analytic_model):
+    """A real rig's camera (fx != fy, principal point off centre) from a cameras JSON is
+    added to the scene so that MuJoCo's renderer draws its projection: read back it has the
+    same intrinsics, and OpenGL agrees with MJX, which casts the camera model's own rays."""
+    T = camlib.look_at([0.3, -0.7, 0.8], [0.0, 0.0, 0.15])
+    cam = camlib.Camera("rs", 96, 72, 90.0, 84.0, 44.0, 39.5, T)
+    (tmp_path / "rig.json").write_text(json.dumps({"cameras": [cam.to_dict()]}))
+    (loaded,) = camlib.load_cameras_json(tmp_path / "rig.json")
+    spec = mujoco.MjSpec.from_string(
+        '<mujoco><asset><material name="m"/></asset><worldbody>'
+        '<geom type="box" pos="0.05 -0.03 0.15" size="0.1 0.08 0.15" material="m"/>'
+        '<geom type="sphere" pos="-0.12 0.1 0.3" size="0.06" material="m"/></worldbody></mujoco>'
+    )
+    camlib.add_camera(spec, loaded)
+    model = spec.compile()
+    (back,) = camlib.cameras_from_model(model, 96, 72)
+    np.testing.assert_allclose(
+        [back.fx, back.fy, back.cx, back.cy], [90.0, 84.0, 44.0, 39.5], atol=1e-6
+    )
+    np.testing.assert_allclose(back.T_base_cam, T, atol=1e-6)
+    a, b = _depth(model, (back,), "mjx")[0], _depth(model, (back,), "opengl")[0]
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.sum() > 500 and np.mean(np.isfinite(a) != np.isfinite(b)) < 0.01
+    assert np.median(np.abs(a[both] - b[both])) < 1e-4
+    with pytest.raises(ValueError, match="non-empty list"):
+        (tmp_path / "empty.json").write_text("[]")
+        camlib.load_cameras_json(tmp_path / "empty.json")
+
+
+def test_paper_rig_frames_any_box():
+    box = ((-0.3, -0.8, 0.0), (0.5, 0.2, 1.4))
+    cams = camlib.paper_rig(box, 160, 120)
+    assert [c.name for c in cams] == list(camlib.PAPER_RIG)
+    corners = np.array([[x, y, z] for x in (-0.3, 0.5) for y in (-0.8, 0.2) for z in (0.0, 1.4)])
+    for c in cams:
+        camlib.check_camera(c)
+        uv, z = (np.asarray(v) for v in camlib.project(jnp.asarray(corners, jnp.float32), c))
+        assert np.all(z > 0) and np.all((uv >= 0) & (uv <= [159, 119]))
+        # as close as it can be: some corner sits near the image border
+        margin = np.minimum(uv, np.array([159, 119]) - uv).min()
+        assert margin < 0.1 * 120
+    side = np.array([c.position for c in cams[:4]])
+    assert np.allclose(side[:, 2], 0.7)  # level with the box centre

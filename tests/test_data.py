@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
+from tests import _robots
 from vsm_jax import data
 from vsm_jax.core.box import PAPER_SCENE_BOX
-from vsm_jax.robot.description import gt_sdf_numpy
+from vsm_jax.robot.description import gt_sdf_numpy, load_robot
 
 TINY = dict(
     poses=20,
@@ -236,3 +237,70 @@ def test_sampling_seed_does_not_recompile_the_observer(robot):
         assert np.mean(np.abs(s) <= 3e-3) >= 0.9
     with pytest.raises(ValueError, match="seed"):
         data.render_observation(robot, q, seed=-1, **kw)
+
+
+# --------------------------------------------------------------------------- any robot by path
+
+
+@pytest.fixture(scope="module")
+def arm_dataset(tmp_path_factory):
+    """The six-joint STL arm among props, collected by the CLI from its bare file."""
+    folder = tmp_path_factory.mktemp("arm")
+    f = _robots.write_arm(folder)
+    out = folder / "ds"
+    r = subprocess.run(
+        [sys.executable, "-m", "experiments.collect", "--robot", str(f), "--out", str(out)]
+        + "--poses 4 --width 80 --height 60 --points 512 --off-points 256 --shard-size 4 --no-progress".split(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    return f, out, r.stdout
+
+
+def test_any_robot_collects_from_its_file(arm_dataset):
+    """Meshes, a cylinder and an ellipsoid render (OpenGL on a CPU); the props do not appear
+    in the clouds; meta.json records the robot so that it reloads as collected."""
+    f, out, stdout = arm_dataset
+    assert "6 joints j1,j2,j3,j4,j5,j6" in stdout and "(rig)" in stdout
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["backend"] == "opengl" and meta["joint_names"] == [
+        "j1",
+        "j2",
+        "j3",
+        "j4",
+        "j5",
+        "j6",
+    ]
+    assert meta["robot"]["cameras"] == "rig" and meta["robot"]["scene_box_from"] == "derived"
+    assert meta["scene_box"] == meta["robot"]["scene_box"]
+    robot = load_robot(meta["robot"])
+    ds = data.load_dataset(out, robot=robot)
+    box = robot.scene_box
+    for i in range(len(ds)):
+        assert np.all(box.contains(ds.points[i]))
+        s = gt_sdf_numpy(robot, ds.points[i], ds.qpos[i])
+        assert np.mean(np.abs(s) <= 2e-3) >= 0.95  # on the arm, not on the props
+    assert np.mean(np.abs(ds.qpos[:, 0]) > 1.0) > 0  # the unlimited hinge spans +-pi
+
+
+def test_bad_robot_file_is_a_one_line_cli_error(tmp_path):
+    f = _robots.write_arm(tmp_path)
+    (tmp_path / "meshes" / "l2.stl").unlink()
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.collect",
+            "--robot",
+            str(f),
+            "--out",
+            str(tmp_path / "ds"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "mesh file 'l2.stl'" in r.stderr

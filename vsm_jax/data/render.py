@@ -17,6 +17,7 @@ from mujoco import mjx
 
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.cameras import Camera
+from vsm_jax.robot.kinematics import put_kinematic_model
 
 
 def stack_cameras(cams) -> Camera:
@@ -111,7 +112,7 @@ def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = Tr
     (the floor): faster, and the fused cloud and the carving are the same inside the scene
     box (the floor is clipped anyway)."""
     choose_backend(model, "mjx")  # a clear error for geometry MJX cannot see
-    mx = mjx.put_model(model)
+    mx = put_kinematic_model(model)
     vis = _visible_geoms(model)
     cyl = vis[model.geom_type[vis] == _CYLINDER]
     if not include_static:

@@ -186,6 +186,11 @@ class Dataset:
         return tuple(self.meta["joint_names"])
 
     @property
+    def robot(self):
+        """The robot record (`load_robot` takes it) or, for older data, the scene name."""
+        return self.meta.get("robot")
+
+    @property
     def cameras(self) -> tuple:
         return tuple(Camera.from_dict(c) for c in self.meta.get("cameras", []))
 

@@ -181,7 +181,7 @@ def add_probe_box(robot: Robot, cube: Cube) -> tuple[mujoco.MjModel, int]:
     """A copy of the robot's model with the cube as a static box geom (through MjSpec)."""
     key = (id(robot), cube)
     if key not in _BOX_CACHE:
-        spec = mujoco.MjSpec.from_file(robot.path)
+        spec = robot.spec.copy()  # the observation scene: its geom ids are the robot's
         body = spec.worldbody.add_body(name="_obstacle", pos=list(cube.center))
         body.add_geom(
             name="_obstacle_geom",

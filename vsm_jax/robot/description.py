@@ -382,7 +382,6 @@ def load_robot(
     if joints is None and _custom_text(m0, "vsm_joints"):
         joints = _custom_text(m0, "vsm_joints").split()
     root, jids = _choose_tree(m0, None if joints is None else list(joints), root_body, path)
-    root_name = m0.body(root).name
     joint_names = [m0.joint(j).name for j in jids]
     bad = [
         f"{m0.geom(g).name or g} ({TYPE_NAMES.get(int(m0.geom_type[g]), '?')})"
@@ -396,80 +395,44 @@ def load_robot(
     file_box = _custom_numeric(m0, "vsm_scene_box")
     has_floor = any(_is_floor(m0, g) for g in range(m0.ngeom))
 
+    root_el = next(b for b in spec.bodies if b.id == root)  # tracks the root through edits
     _prune(spec, m0, root, urdf)
     if not len(spec.materials):
         spec.add_material(name="vsm_default")  # MJX's ray casting indexes materials
     m1 = _compile(spec, path)
-    root = _body_id(m1, root_name, "root body", path)
-
-    # end effector: a site; a named or derived body gets one at its origin
-    ee_site, ee_body = None, None
-    if ee is not None:
-        if mujoco.mj_name2id(m1, mujoco.mjtObj.mjOBJ_SITE, ee) >= 0:
-            ee_site = ee
-        else:
-            ee_body = mujoco.mj_name2id(m1, mujoco.mjtObj.mjOBJ_BODY, ee)
-            if ee_body < 0:
-                raise ValueError(f"end effector {ee!r} is neither a site nor a body of {path}")
-    else:
-        ee_body = _default_ee_body(m1, root)
-        sites = [s for s in range(m1.nsite) if m1.site_bodyid[s] == ee_body]
-        if sites and m1.site(sites[0]).name:
-            ee_site, ee_body = m1.site(sites[0]).name, None
-    if ee_body is not None:
-        if not is_descendant(m1, ee_body, root):
-            raise ValueError(f"end effector {m1.body(ee_body).name!r} is not part of the robot")
-        spec.body(m1.body(ee_body).name).add_site(name=EE_SITE, size=[0.005, 0, 0], group=5)
-        ee_site, ee_label = EE_SITE, m1.body(ee_body).name
-        m1 = _compile(spec, path)
-    else:
-        ee_label = ee_site
-    ee = ee_site
-
-    robot = _make_robot(m1, spec, path_or_name, joint_names, root, ee, travelling, path)
+    ee, ee_label, m1 = _end_effector(spec, m1, root_el.id, ee, path)
+    robot = _make_robot(m1, spec, joint_names, root_el.id, ee, travelling, path)
     lower, upper = robot.lower, robot.upper
     poses = _box_poses(robot)
-
-    # the floor: the file's, else one under the base
-    if has_floor:
-        floor_z = max(float(m1.geom_pos[g][2]) for g in range(m1.ngeom) if _is_floor(m1, g))
-    else:
-        floor_z = float(np.floor(_fixed_bottom(robot, poses) * 1e4) / 1e4)  # 0.1 mm below
-
-    # the scene box
+    floor_z = (
+        max(float(m1.geom_pos[g][2]) for g in range(m1.ngeom) if _is_floor(m1, g))
+        if has_floor
+        else float(np.floor(_fixed_bottom(robot, poses) * 1e4) / 1e4)  # 0.1 mm below the base
+    )
     if scene_box is not None:
         box, box_from = SceneBox.of(scene_box), "given"
     elif file_box is not None:
         box, box_from = SceneBox.of(file_box), "file"
     else:
-        lo, hi = geometry_bounds(robot, poses)
-        margin = max(MIN_BOX_MARGIN, BOX_MARGIN * float(np.max(hi - lo)))
-        lo, hi = np.floor((lo - margin) * 1e3) / 1e3, np.ceil((hi + margin) * 1e3) / 1e3  # mm
-        lo[2] = max(lo[2], floor_z)  # nothing below the floor can be seen
-        box, box_from = SceneBox.of((lo, hi)), "derived"
-
+        box, box_from = _derived_box(robot, poses, floor_z), "derived"
     if not has_floor:
         size = 4.0 * box.longest_side
-        c = box.center
         spec.worldbody.add_geom(
             name=FLOOR_NAME,
             type=mujoco.mjtGeom.mjGEOM_PLANE,
             size=[size, size, 0.1],
-            pos=[c[0], c[1], floor_z],
+            pos=[box.center[0], box.center[1], floor_z],
             contype=0,
             conaffinity=0,
             rgba=[0.8, 0.8, 0.8, 1],
         )
-
-    # cameras
     rig, cam_source = _cameras(spec, m1, cameras, box, path)
     model = _compile(spec, path)
     robot = _make_robot(
         model,
         spec,
-        path_or_name,
         joint_names,
-        _body_id(model, root_name, "root body", path),
+        root_el.id,
         ee,
         travelling,
         path,
@@ -483,7 +446,7 @@ def load_robot(
             "joints": list(joint_names),
             "lower": [float(v) for v in lower],
             "upper": [float(v) for v in upper],
-            "root_body": root_name,
+            "root_body": robot.body_name(robot.root_body),
             "ee": ee_label,
             "travelling": robot.body_name(robot.travelling_body),
             "scene_box": box.to_dict(),
@@ -513,7 +476,38 @@ def load_robot(
     return robot
 
 
-def _make_robot(model, spec, name, joint_names, root, ee, travelling, path, **kw) -> Robot:
+def _end_effector(spec, m, root: int, ee, path) -> tuple[str, str, mujoco.MjModel]:
+    """(end-effector site name, what to record, model): a named site; a named or derived
+    body's first site, or a site added at its origin."""
+    if ee is not None and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, ee) >= 0:
+        return ee, ee, m
+    if ee is not None:
+        body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, ee)
+        if body < 0:
+            raise ValueError(f"end effector {ee!r} is neither a site nor a body of {path}")
+        if not is_descendant(m, body, root):
+            raise ValueError(f"end effector {ee!r} is not part of the robot")
+    else:
+        body = _default_ee_body(m, root)
+        sites = [s for s in range(m.nsite) if m.site_bodyid[s] == body and m.site(s).name]
+        if sites:
+            return m.site(sites[0]).name, m.site(sites[0]).name, m
+    el = next(b for b in spec.bodies if b.id == body)
+    el.add_site(name=EE_SITE, size=[0.005, 0, 0], group=5)
+    return EE_SITE, m.body(body).name or EE_SITE, _compile(spec, path)
+
+
+def _derived_box(robot: Robot, poses, floor_z: float) -> SceneBox:
+    """The true geometry's bounds over `poses` plus a margin, rounded out to millimetres,
+    standing on the floor (nothing below it can be seen)."""
+    lo, hi = geometry_bounds(robot, poses)
+    margin = max(MIN_BOX_MARGIN, BOX_MARGIN * float(np.max(hi - lo)))
+    lo, hi = np.floor((lo - margin) * 1e3) / 1e3, np.ceil((hi + margin) * 1e3) / 1e3
+    lo[2] = max(lo[2], floor_z)
+    return SceneBox.of((lo, hi))
+
+
+def _make_robot(model, spec, joint_names, root, ee, travelling, path, **kw) -> Robot:
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in joint_names]
     lower, upper = _limits(model, jids, path)
     geom_ids = np.array(
@@ -553,7 +547,7 @@ def _make_robot(model, spec, name, joint_names, root, ee, travelling, path, **kw
         raise ValueError(f"end-effector site {ee!r} is not part of the robot")
     return Robot(
         model=model,
-        path=str(name),
+        path=str(path),
         joint_names=tuple(joint_names),
         qpos_adr=np.array([model.jnt_qposadr[j] for j in jids], dtype=np.int64),
         lower=lower,

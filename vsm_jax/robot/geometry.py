@@ -369,6 +369,35 @@ def geom_sdf(gtype: int, size, p):
     return primitive_sdf(gtype, jnp.asarray(size, jnp.float32), p)
 
 
+_PRIM_JIT: dict = {}
+
+
+def posed_geoms_sdf(m: mujoco.MjModel, d: mujoco.MjData, geom_ids, points) -> np.ndarray:
+    """Exact signed distance (N, G) from world points (N, 3) to each posed non-mesh geom of
+    a MuJoCo model and data (for tools working on a raw MjModel); compiled per geom type and
+    a power-of-two number of points."""
+    geom_ids = np.asarray(geom_ids, int)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    n = len(p)
+    size = max(256, 1 << int(np.ceil(np.log2(max(n, 1)))))
+    R = d.geom_xmat[geom_ids].reshape(-1, 3, 3)
+    local = np.einsum("gji,ngj->ngi", R, p[:, None, :] - d.geom_xpos[geom_ids][None])
+    local = np.concatenate([local, np.zeros((size - n,) + local.shape[1:])]).astype(np.float32)
+    out = np.zeros((size, len(geom_ids)), np.float32)
+    types = m.geom_type[geom_ids]
+    for t in np.unique(types):
+        k = np.nonzero(types == t)[0]
+        if t == ELLIPSOID:
+            for i in k:
+                out[:, i] = np.asarray(geom_sdf(ELLIPSOID, m.geom_size[geom_ids[i]], local[:, i]))
+            continue
+        if int(t) not in _PRIM_JIT:
+            _PRIM_JIT[int(t)] = jax.jit(lambda sz, q, t=int(t): primitive_sdf(t, sz, q))
+        sz = jnp.asarray(m.geom_size[geom_ids[k]], jnp.float32)
+        out[:, k] = np.asarray(_PRIM_JIT[int(t)](sz, jnp.asarray(local[:, k])))
+    return out[:n]
+
+
 def make_gt_sdf(
     robot: Robot, per_geom: bool = False, travelling_only: bool = False, backend: str = "auto"
 ):

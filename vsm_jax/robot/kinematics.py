@@ -7,6 +7,7 @@ whose origin is the base).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import jax.numpy as jnp
@@ -24,7 +25,7 @@ class Robot:
     variants (a probe, an attached part)."""
 
     model: mujoco.MjModel
-    path: str  # the file it came from (or a shipped scene's short name)
+    path: str  # the file it came from
     joint_names: tuple[str, ...]  # the moved joints, in the order of the joint vector
     qpos_adr: np.ndarray  # int (J,) address of each moved joint in MuJoCo's qpos
     lower: np.ndarray  # f32 (J,) radians (metres for a slide joint)
@@ -224,6 +225,16 @@ def make_chain_fk(robot: Robot):
     return fk
 
 
+def put_kinematic_model(model: mujoco.MjModel):
+    """The model on the device for kinematics and ray casting only: contacts switched off,
+    so MJX accepts geom pairs it cannot collide (a cylinder against a mesh, say)."""
+    m = copy.copy(model)
+    m.geom_contype[:] = 0
+    m.geom_conaffinity[:] = 0
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    return mjx.put_model(m)
+
+
 def make_geom_poser(robot: Robot, backend: str = "auto"):
     """Returns pose(q f32[J]) -> (pos (G,3), rot (G,3,3)) of the robot geoms, pure JAX.
     "chain": `make_chain_fk` (hinge and slide joints); "mjx": MJX's kinematics (any joint
@@ -237,7 +248,7 @@ def make_geom_poser(robot: Robot, backend: str = "auto"):
         except ValueError:
             if backend == "chain":
                 raise
-    mx = mjx.put_model(robot.model)
+    mx = put_kinematic_model(robot.model)
     qpos0 = jnp.asarray(robot.model.qpos0, jnp.float32)
     adr = jnp.asarray(robot.qpos_adr)
     gid = jnp.asarray(robot.geom_ids)
