@@ -306,9 +306,11 @@ def _prune(spec: mujoco.MjSpec, m: mujoco.MjModel, root: int, urdf: bool) -> Non
     """Removes what is not the robot from the observation scene: other trees (props, free
     bodies), geoms above the robot's root, world geometry except floors, and, in a URDF,
     collision geoms of links that have visual ones. `m` is `spec` compiled."""
-    keep_top = _top(m, root)
+    keep_top = _top(m, root) if root > 0 else None  # root "world": every tree is the robot
     drop_bodies = [
-        b for b in spec.bodies if b.id > 0 and m.body_parentid[b.id] == 0 and b.id != keep_top
+        b
+        for b in spec.bodies
+        if keep_top is not None and b.id > 0 and m.body_parentid[b.id] == 0 and b.id != keep_top
     ]
     dropped = {b.id for b in drop_bodies}
     visual_bodies = {
@@ -386,7 +388,8 @@ def load_robot(
     bad = [
         f"{m0.geom(g).name or g} ({TYPE_NAMES.get(int(m0.geom_type[g]), '?')})"
         for g in range(m0.ngeom)
-        if is_descendant(m0, int(m0.geom_bodyid[g]), root)
+        if m0.geom_bodyid[g] != 0
+        and is_descendant(m0, int(m0.geom_bodyid[g]), root)
         and _visible(m0, g)
         and int(m0.geom_type[g]) not in SUPPORTED_TYPES
     ]
