@@ -89,17 +89,24 @@ class Jobs:
             self._stop = True
             self._cv.notify_all()
 
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+
 
 def _error_line(e: BaseException) -> str:
     msg = str(e).splitlines()[0] if str(e) else type(e).__name__
     return f"**error**: {msg}"
 
 
-def default_target(robot: R.Robot, seed: int = 0) -> np.ndarray:
-    """A sphere centre every task can reach (sampled clear of the cube), the one of a few
-    farthest from the base's axis, where the arm has to stretch for it."""
-    c, _ = targets.sample_targets(robot, 6, seed=seed, cube=targets.Cube())
-    return c[int(np.argmax(np.linalg.norm(c[:, :2], axis=1)))]
+def default_target(robot: R.Robot, scene_box, seed: int = 0) -> np.ndarray:
+    """A sphere centre every task can reach (sampled clear of the cube): of a few, the one
+    farthest from the base's axis while 15 cm inside the scene box, where the model was
+    trained (near the box's walls the cameras' clouds were clipped)."""
+    c, _ = targets.sample_targets(robot, 16, seed=seed, cube=targets.Cube())
+    lo, hi = np.asarray(scene_box[0]) + 0.15, np.asarray(scene_box[1]) - 0.15
+    inside = np.all((c >= lo) & (c <= hi), axis=1)
+    reach = np.where(inside, np.linalg.norm(c[:, :2], axis=1), -1.0)
+    return c[int(np.argmax(reach))]
 
 
 class Viewer:
@@ -122,6 +129,7 @@ class Viewer:
         self.last: dict = {}
         self._status: dict = {}
         self._nodes: dict = {}  # scene handles by name, for the visibility checkboxes
+        self._closed = False
         self.body_jobs = Jobs(self._job_error)
         self.task_jobs = Jobs(self._job_error)
         self._planner = T.make_planner(model, plan, log=self._log_plan)
@@ -156,8 +164,11 @@ class Viewer:
         self.look(cam.position, cam.look_at)
 
     def stop(self) -> None:
+        self._closed = True  # an animation in flight stops drawing
         self.body_jobs.close()
         self.task_jobs.close()
+        self.body_jobs.join(5.0)
+        self.task_jobs.join(5.0)
         self.server.stop()
 
     def _job_error(self, key: str, e: BaseException) -> None:
@@ -197,7 +208,6 @@ class Viewer:
         )
 
     def _draw_body(self, bv: V.BodyView, prefix: str = "/body") -> None:
-        s = self.server.scene
         g = self._gui
         if len(bv.mesh.faces):
             if g["colour"].value:
@@ -306,7 +316,7 @@ class Viewer:
             self._status["cameras"] = gui.add_markdown("")
 
         with tabs.add_tab("Plan"):
-            default_c = default_target(rob, self.plan_cfg.seed)
+            default_c = default_target(rob, m.scene_box, self.plan_cfg.seed)
             g["task"] = gui.add_dropdown("task", T.TASKS, initial_value="touch-any")
             g["target"] = gui.add_vector3(
                 "sphere centre (m)", tuple(float(v) for v in default_c), step=0.005
@@ -446,7 +456,7 @@ class Viewer:
             )
 
     def _show_cloud(self) -> None:
-        g, s = self._gui, self.server.scene
+        g = self._gui
         ids = self._splits[g["split"].value]
         g["pose"].max = max(len(ids) - 1, 1)
         pid = ids[min(int(g["pose"].value), len(ids) - 1)]
@@ -465,7 +475,7 @@ class Viewer:
             "/cameras/normals",
             seg,
             (30, 30, 30),
-            line_width=1.0,
+            thickness=0.0008,
             visible=bool(g["normals"].value),
         )
         self.last["cloud"] = {"pose_id": pid, **p}
@@ -535,7 +545,7 @@ class Viewer:
         self._status["plan"].content = T.plan_summary(res)
         p = res["ee_path"]
         self._add(
-            "line_segments", "/plan/path", np.stack([p[:-1], p[1:]], 1), TARGET_RGB, line_width=2.0
+            "line_segments", "/plan/path", np.stack([p[:-1], p[1:]], 1), TARGET_RGB, thickness=0.004
         )
         self._request_animation()
 
@@ -550,6 +560,8 @@ class Viewer:
         cfg = dataclasses.replace(self._current_view_cfg(), resolution=48)
         frames = res["frames"]
         for q in frames:
+            if self._closed:
+                return
             t0 = time.perf_counter()
             self._draw_body(V.body_view(self.model, q, cfg))
             time.sleep(max(0.0, 1.0 / fps - (time.perf_counter() - t0)))
@@ -572,7 +584,7 @@ class Viewer:
         self._status["damage"].content = msg
 
     def _run_damage(self) -> None:
-        g, s = self._gui, self.server.scene
+        g = self._gui
         scen = T.make_damage(
             g["scenario"].value, g["joint"].value, math.radians(float(g["angle"].value))
         )

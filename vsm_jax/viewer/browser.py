@@ -62,7 +62,9 @@ def open_page(url: str, viewport=VIEWPORT, timeout_s: float = 60.0):
             page.goto(url)
             page.wait_for_selector("canvas", state="visible")
             page.get_by_text("Connected").first.wait_for()
-            time.sleep(1.0)
+            # viser warns about software WebGL a moment after the first frames: wait for it
+            with contextlib.suppress(Exception):
+                page.wait_for_selector(".mantine-Notification-closeButton", timeout=10000)
             dismiss_notifications(page)
             yield page
         finally:
@@ -72,8 +74,9 @@ def open_page(url: str, viewport=VIEWPORT, timeout_s: float = 60.0):
 def dismiss_notifications(page) -> None:
     """Closes viser's toasts (e.g. its 'software WebGL' notice) so they hide no scene pixels."""
     for button in page.locator(".mantine-Notification-closeButton").all():
+        # a synthetic click: the toast never counts as "stable" for a pointer click
         with contextlib.suppress(Exception):
-            button.click(timeout=2000)
+            button.dispatch_event("click", timeout=2000)
 
 
 def _canvas(page):
