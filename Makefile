@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv train test lint format collect evaluate plan damage clean \
+.PHONY: venv train test lint format collect evaluate plan damage view screenshots clean \
         bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
 
 venv: $(STAMP)
@@ -41,6 +41,16 @@ plan: venv
 
 damage: venv
 	$(VPY) -m experiments.damage $(ARGS)
+
+view: venv
+	$(VPY) -m experiments.view $(ARGS)
+
+# One PNG per viewer panel in docs/img/, through headless chromium (the browser test's code
+# path), over a small dataset for the cameras panel (collected once, resumed after).
+screenshots: venv
+	$(VPY) -m experiments.collect --out runs/data-view --poses 40 --width 160 --height 120 \
+		--shard-size 40 --no-progress
+	$(VPY) -m experiments.view --data runs/data-view --screenshots docs/img $(ARGS)
 
 # Benchmarks write JSON under bench/ (named by the machine they ran on).
 bench-collect: venv
