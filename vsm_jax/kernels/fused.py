@@ -24,7 +24,7 @@ from jax.experimental import pallas as pl
 from vsm_jax.core import fieldgrad as FG
 from vsm_jax.core import model as M
 from vsm_jax.kernels.config import KernelConfig
-from vsm_jax.kernels.wgmma import supports, wgmma_forward
+from vsm_jax.kernels import wgmma
 
 _TWO_PI = 2.0 * math.pi
 
@@ -221,7 +221,7 @@ def fused_sdf(
         raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
     if backend == "auto":
         ok = not interpret and matmul_dtype == "bfloat16" and not kw and _hopper()
-        backend = "wgmma" if ok and supports(params) else "triton"
+        backend = "wgmma" if ok and wgmma.supports(params) else "triton"
     x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
     single = x.ndim == 2
     if single:
@@ -243,7 +243,7 @@ def fused_sdf(
             raise ValueError(
                 f"fused_sdf: the wgmma backend multiplies in bfloat16, not {matmul_dtype}"
             )
-        out = wgmma_forward(fold(params, a, "bfloat16"), x, **kw)
+        out = wgmma.wgmma_forward(fold(params, a, "bfloat16"), x, **kw)
         return out[0] if single else out
     if interpret is None:
         interpret = not _on_gpu()
