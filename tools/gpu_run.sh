@@ -1,0 +1,243 @@
+#!/usr/bin/env bash
+# Runs one named job on a bare GPU machine and writes its logs and JSON to an output folder.
+#
+#   bash tools/gpu_run.sh [--out DIR] [--pack] JOB [ARGS...]
+#   bash tools/gpu_run.sh --list
+#
+# Set-up, once per machine (later jobs skip it): installs the wheels carried in .whl/ (mujoco,
+# mujoco-mjx, trimesh, ompl, ... that a CUDA image of jax lacks) into /tmp/site, unpacks the
+# GL loader packages carried in .gl/ (MuJoCo's EGL renderer) and sets MUJOCO_GL=egl. Without
+# .whl/ the current Python environment is used as is. Every job's folder gets machine.txt:
+# the card, its driver, jax and its devices, the commit.
+#
+# Each job writes to DIR/JOB/ (DIR: $OUT, else ./gpu-out). --pack instead works in
+# /tmp/gpu_run/JOB and packs it into DIR/JOB.tgz after every step, so a job cut off at its
+# time limit keeps what it finished (and a machine that returns few files returns one).
+# ARGS go to the job's main command; environment variables named below tune the others.
+# Several jobs in one command: bash tools/gpu_run.sh bench-train && bash tools/gpu_run.sh bench-query
+#
+# Jobs (the CPU equivalent, where there is one, in brackets):
+#   info                 only machine.txt: the card, driver, jax and its devices
+#   test [PYTEST ARGS]   the test suite on the GPU (default: the kernel and model tests)
+#   collect-10k          the paper's dataset, 10,000 poses x 5 cameras at 640x480, timed end to
+#                        end incl. compile and shard writing -> collect10k.json; the data stays in
+#                        /tmp/data10k for train-gpu in the same command   [make collect]
+#   train-gpu [ARGS]     the shipped model's recipe: collect-10k if needed, then
+#                        `experiments.train --preset gpu --kin-omega0 3 --steps 22000
+#                        --max-minutes 4.3 --eval-poses 20 ARGS` -> model/, history.json,
+#                        heldout_metrics.json, train.log. The shipped model was trained in f32
+#                        through jax.grad of jax.grad: ARGS="--matmul-dtype float32 --grad-impl
+#                        autodiff"; without them the preset trains in bf16 through the Pallas step
+#   losses               the paper's loss against the metric loss on the same data: POSES (2000)
+#                        poses at 640x480, STEPS (9000) steps or MIN (2) minutes each, in
+#                        MD/GI (float32/autodiff) arithmetic -> loss_{paper,metric}{.log,_heldout.json}
+#   precision            accuracy of train-step variants on the same data: RUNS ("autodiff:float32
+#                        fused:bfloat16", grad-impl:matmul-dtype), POSES (1000), STEPS (2000)
+#                        -> precision_<variant>{.log,_heldout.json}
+#   bench-collect [ARGS] `experiments.bench collect --full --backends mjx --sizes 320x240,640x480`
+#                                                                          [make bench-collect]
+#   bench-train [ARGS]   `experiments.bench train --steps-per-call 5 --variants VARIANTS`
+#                        (VARIANTS: autodiff,default,bf16,bf16-pallas)       [make bench-train]
+#   xla-flags [ARGS]     bench-train's VARIANTS (default,bf16-fastsin) under XLA_FLAGS unset,
+#                        --xla_gpu_triton_gemm_any=true and --xla_gpu_enable_triton_gemm=false,
+#                        one process each -> default/, triton-gemm-any/, cublas-only/
+#   bench-query [ARGS]   `experiments.bench query --variants default,bf16-fastsin,fused,fused-triton`
+#                                                                          [make bench-query]
+#   bench-eval [ARGS]    `experiments.bench eval --checkpoint CKPT --grids 128 256 --repeats 3`
+#                        (CKPT: assets/pretrained/widowx200)                  [make bench-eval]
+#   bench-plan [ARGS]    `experiments.bench plan --sdf-source model ARGS`, e.g. ARGS="--skip-touch
+#                        --goals 8 --time-limit 2"                           [make bench-plan]
+#   bench-damage [ARGS]  `experiments.bench damage --size full --repeats 2` [make bench-damage]
+#   bench-scaling [ARGS] `experiments.bench scaling` over every local GPU   [make bench-scaling]
+#   damage SCENARIO [ARGS]  `experiments.damage --scenario SCENARIO --size gpu --width 640 ARGS`,
+#                        e.g. `damage broken-motor --joint wrist_angle --angle 90`   [make damage]
+#   profile [WHAT...]    tools/gpu_profile.py (train, query, collect): top kernels by GPU time;
+#                        TRAIN_VARIANTS and MM_TILE as that script reads them -> profile.txt
+#   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
+#                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
+#                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
+#
+# Every step runs under `timeout` (T seconds, default 540), so a hung compile cannot take the
+# job's other outputs with it.
+set -u -o pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$ROOT"
+DIR=${OUT:-$ROOT/gpu-out}
+PACK=
+T=${T:-540}
+PY=${PY:-python3}
+
+usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
+
+while [ $# -gt 0 ]; do
+  case $1 in
+    --out) DIR=$2; shift 2 ;;
+    --pack) PACK=1; shift ;;
+    --list|-h|--help) usage; exit 0 ;;
+    -*) echo "gpu_run.sh: error: unknown option $1" >&2; exit 2 ;;
+    *) break ;;
+  esac
+done
+[ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
+JOB=$1; shift
+JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe "
+case $JOBS in
+  *" $JOB "*) ;;
+  *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
+esac
+if [ "$JOB" = damage ] && [ $# -lt 1 ]; then
+  echo "gpu_run.sh: error: damage needs a scenario (intact, broken-motor, extended-link)" >&2; exit 2
+fi
+
+setup() {
+  local stamp=/tmp/site/.vsm_jax_setup
+  if [ ! -e $stamp ]; then
+    if compgen -G ".whl/*.whl" >/dev/null; then
+      $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+        --target /tmp/site .whl/*.whl || { echo "gpu_run.sh: error: wheel install failed" >&2; exit 1; }
+    fi
+    if compgen -G ".gl/*.deb" >/dev/null; then
+      for f in .gl/*.deb; do dpkg -x "$f" /; done
+      ldconfig
+    fi
+    mkdir -p /tmp/site && touch $stamp
+  fi
+  export PYTHONPATH=/tmp/site:$ROOT${PYTHONPATH:+:$PYTHONPATH}
+  export PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+  if ! $PY -c "import mujoco" 2>/dev/null; then
+    export __EGL_VENDOR_LIBRARY_FILENAMES=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+  fi
+  if ! $PY -c "import mujoco" 2>/dev/null; then
+    echo "EGL unavailable: MuJoCo rendering disabled"
+    export MUJOCO_GL=disable
+  fi
+}
+
+# Where this job writes: W (the packed copy goes to DIR/JOB.tgz).
+if [ -n "$PACK" ]; then W=/tmp/gpu_run/$JOB; else W=$DIR/$JOB; fi
+mkdir -p "$W" "$DIR"
+pack() { [ -z "$PACK" ] || tar czf "$DIR/$JOB.tgz" -C "$W" . ; }
+
+# step LOG CMD...: runs CMD under the time limit, output to the terminal and W/LOG (appended),
+# without the mujoco-mjx import notices about warp; then packs.
+step() {
+  local log=$W/$1; shift
+  echo "+ $*" | tee -a "$log"
+  timeout "$T" "$@" 2>&1 | grep --line-buffered -v "Failed to import .*warp" | tee -a "$log"
+  local rc=${PIPESTATUS[0]}
+  [ "$rc" = 0 ] || echo "gpu_run.sh: step exited $rc: $*" | tee -a "$log"
+  pack
+  return 0
+}
+
+collect_10k() {  # skipped when an earlier job of the same command has collected it
+  [ -e /tmp/data10k/.complete ] && return 0
+  step collect.log "$PY" - "$W/collect10k.json" <<'EOF'
+import json, pathlib, sys, time
+from vsm_jax.data import collect
+t = time.perf_counter()
+collect("/tmp/data10k", poses=10000, width=640, height=480, points=8192, off_points=4096,
+        progress=False, batch=32)
+dt = time.perf_counter() - t
+print(f"collected 10000 poses at 640x480 in {dt:.1f} s incl. compile and shard writing")
+json.dump({"poses": 10000, "width": 640, "height": 480, "points": 8192, "off_points": 4096,
+           "seconds_incl_compile_and_write": dt}, open(sys.argv[1], "w"))
+pathlib.Path("/tmp/data10k/.complete").touch()
+EOF
+}
+
+collect_small() {  # collect_small DIR POSES: a 640x480 dataset for the accuracy comparisons
+  [ -e "$1/.complete" ] && return 0
+  step collect.log "$PY" -m experiments.collect --out "$1" --poses "$2" --batch 32 --no-progress \
+    && [ -e "$1/meta.json" ] && touch "$1/.complete"
+}
+
+machine() {
+  { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null \
+      || echo "no NVIDIA GPU"
+    $PY -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | grep -v "warp"
+    echo "commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  } > "$W/machine.txt"
+  cat "$W/machine.txt"
+}
+
+setup
+machine
+case $JOB in
+  info) ;;
+  test)
+    [ $# -gt 0 ] || set -- tests/test_fused.py tests/test_fieldgrad.py tests/test_model.py -x -q
+    step test.log "$PY" -m pytest "$@" ;;
+  collect-10k)
+    collect_10k ;;
+  train-gpu)
+    collect_10k
+    step train.log "$PY" -m experiments.train --preset gpu --kin-omega0 3 --data /tmp/data10k \
+      --out /tmp/run_gpu --steps 22000 --max-minutes 4.3 --eval-poses 20 --no-progress "$@"
+    mkdir -p "$W/model"
+    cp /tmp/run_gpu/history.json /tmp/run_gpu/heldout_metrics.json "$W"/ 2>/dev/null
+    cp /tmp/run_gpu/model/* "$W/model/" 2>/dev/null
+    pack ;;
+  losses)
+    collect_small /tmp/data${POSES:-2000} "${POSES:-2000}"
+    for loss in paper metric; do
+      step "loss_$loss.log" "$PY" -m experiments.train --preset gpu --matmul-dtype "${MD:-float32}" \
+        --grad-impl "${GI:-autodiff}" --loss $loss --data /tmp/data${POSES:-2000} --out /tmp/run_$loss \
+        --steps "${STEPS:-9000}" --max-minutes "${MIN:-2}" --eval-poses 20 --no-progress
+      cp /tmp/run_$loss/heldout_metrics.json "$W/loss_${loss}_heldout.json" 2>/dev/null
+    done
+    pack ;;
+  precision)
+    collect_small /tmp/data${POSES:-1000} "${POSES:-1000}"
+    for v in ${RUNS:-autodiff:float32 fused:bfloat16}; do
+      gi=${v%%:*}; md=${v##*:}; tag=${gi}_${md}
+      step "precision_$tag.log" "$PY" -m experiments.train --preset gpu --kin-omega0 3 \
+        --data /tmp/data${POSES:-1000} --out /tmp/run_$tag --grad-impl "$gi" --matmul-dtype "$md" \
+        --steps "${STEPS:-2000}" --eval-poses 20 --no-progress
+      cp /tmp/run_$tag/heldout_metrics.json "$W/precision_${tag}_heldout.json" 2>/dev/null
+    done
+    pack ;;
+  bench-collect)
+    step bench.log "$PY" -m experiments.bench collect --full --backends mjx --sizes 320x240,640x480 \
+      --poses 64 --out "$W" "$@" ;;
+  bench-train)
+    step bench.log "$PY" -m experiments.bench train --steps-per-call 5 \
+      --variants "${VARIANTS:-autodiff,default,bf16,bf16-pallas}" --out "$W" "$@" ;;
+  xla-flags)
+    for fl in "" "--xla_gpu_triton_gemm_any=true" "--xla_gpu_enable_triton_gemm=false"; do
+      case $fl in "") tag=default ;; *any*) tag=triton-gemm-any ;; *) tag=cublas-only ;; esac
+      mkdir -p "$W/$tag"
+      step bench.log env XLA_FLAGS="$fl" "$PY" -m experiments.bench train --steps-per-call 5 \
+        --variants "${VARIANTS:-default,bf16-fastsin}" --out "$W/$tag" "$@"
+    done ;;
+  bench-query)
+    step bench.log "$PY" -m experiments.bench query \
+      --variants "${VARIANTS:-default,bf16-fastsin,fused,fused-triton}" --out "$W" "$@" ;;
+  bench-eval)
+    step bench.log "$PY" -m experiments.bench eval --checkpoint "${CKPT:-assets/pretrained/widowx200}" \
+      --grids 128 256 --repeats 3 --out "$W" "$@" ;;
+  bench-plan)
+    step bench.log "$PY" -m experiments.bench plan --sdf-source model --out "$W" "$@" ;;
+  bench-damage)
+    step bench.log "$PY" -m experiments.bench damage --size full --repeats 2 --out "$W" "$@" ;;
+  bench-scaling)
+    step bench.log "$PY" -m experiments.bench scaling --out "$W" "$@" ;;
+  damage)
+    scen=$1; shift
+    step run.log "$PY" -m experiments.damage --scenario "$scen" --size gpu --width 640 --out "$W" "$@" ;;
+  profile)
+    [ $# -gt 0 ] || set -- train
+    step profile.txt "$PY" tools/gpu_profile.py "$@" ;;
+  probe)
+    [ $# -gt 0 ] || set -- wgmma:5 128:2:8:1:raw xla
+    for c in "$@"; do
+      if [ -n "${PTXAS:-}" ]; then
+        step probe.log env MOSAIC_GPU_DUMP_PTXAS=1 "$PY" tools/gpu_fused_probe.py "$W" "$c"
+      else
+        step probe.log "$PY" tools/gpu_fused_probe.py "$W" "$c"
+      fi
+    done ;;
+esac
+pack
+ls -la "$W"
