@@ -22,13 +22,15 @@ train: venv
 test: venv
 	$(VPY) -m pytest tests $(ARGS)
 
+# ruff, then the words that narrate the project's making instead of describing it
 lint: venv
-	$(VPY) -m ruff check vsm_jax experiments tests
-	$(VPY) -m ruff format --check vsm_jax experiments tests
+	$(VPY) -m ruff check vsm_jax experiments tests tools
+	$(VPY) -m ruff format --check vsm_jax experiments tests tools
+	$(VPY) tools/check_words.py
 
 format: venv
-	$(VPY) -m ruff format vsm_jax experiments tests
-	$(VPY) -m ruff check --fix vsm_jax experiments tests
+	$(VPY) -m ruff format vsm_jax experiments tests tools
+	$(VPY) -m ruff check --fix vsm_jax experiments tests tools
 
 collect: venv
 	$(VPY) -m experiments.collect $(ARGS)

@@ -4,10 +4,11 @@ The observation sets are those `experiments.damage --size cpu` uses (160x120 cam
 intact calibration poses; per scenario 50 new observations = 42 train + 8 validation and 4
 held-out changed poses), rendered once and pickled so every variant sees the same data.
 
-    python -m experiments.analysis_recovery_sweep observe            # -> runs/recovery-sweep/obs.pkl
-    python -m experiments.analysis_recovery_sweep run ext "<RecoverConfig args>" TAG
-    python -m experiments.analysis_recovery_sweep floor              # the exact-SDF floor
-    python -m experiments.analysis_recovery_sweep errors             # per-set model errors
+    python -m experiments.analysis_recovery_sweep observe          # -> runs/recovery-sweep/obs.pkl
+    python -m experiments.analysis_recovery_sweep --checkpoint results/pretrained-kw30 \
+        run ext "<RecoverConfig args>" TAG
+    python -m experiments.analysis_recovery_sweep floor            # the exact-SDF floor
+    python -m experiments.analysis_recovery_sweep --checkpoint results/pretrained-kw30 errors
 
 `run` prints the RecoverConfig arguments first, the learning curve, then a RESULT line with
 the validation-selected and the last held-out error (logs in results/damage/recovery-sweep/).
@@ -88,8 +89,7 @@ def floor(obs):
         report(name, D.observation_errors(m, o, dcfg))
 
 
-def errors(obs):
-    model = vsm_jax.load_pretrained()
+def errors(obs, model):
     dcfg = D.DetectConfig(points=1024)
     for name, o in [
         ("intact16", obs["intact"]),
@@ -102,9 +102,8 @@ def errors(obs):
         report(name, D.observation_errors(model, o, dcfg), per_pose=True)
 
 
-def run(obs, scen, cfg_args, tag):
+def run(obs, model, scen, cfg_args, tag):
     robot = D.scene_robot("widowx200")
-    model = vsm_jax.load_pretrained()
     dcfg = D.DetectConfig(points=1024)
     intact_err = D.summary_error(D.observation_errors(model, obs["intact"], dcfg))
     cfg = eval("D.RecoverConfig(" + cfg_args + ")")  # the sweep's variants, as written in logs
@@ -144,23 +143,31 @@ def run(obs, scen, cfg_args, tag):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.analysis_recovery_sweep")
     p.add_argument("--obs", default=OBS, help=f"pickled observation sets (default {OBS})")
+    p.add_argument(
+        "--checkpoint",
+        help="the self-model (default: the shipped one; the logs used results/pretrained-kw30)",
+    )
     sub = p.add_subparsers(dest="what", required=True)
     sub.add_parser("observe", help="render the observation sets")
     sub.add_parser("floor", help="the exact SDF's error on the sets")
-    sub.add_parser("errors", help="the pretrained model's error on the sets")
+    sub.add_parser("errors", help="the model's error on the sets")
     r = sub.add_parser("run", help="one fine-tuning variant")
     r.add_argument("scenario", choices=("ext", "wrist"))
     r.add_argument("config", help='RecoverConfig keyword arguments, e.g. "lr=3e-6, steps=300"')
     r.add_argument("tag", nargs="?", default="")
     a = p.parse_args(argv)
+
+    def model():
+        return vsm_jax.load_checkpoint(a.checkpoint) if a.checkpoint else vsm_jax.load_pretrained()
+
     if a.what == "observe":
         observe(a.obs)
     elif a.what == "floor":
         floor(load(a.obs))
     elif a.what == "errors":
-        errors(load(a.obs))
+        errors(load(a.obs), model())
     else:
-        run(load(a.obs), a.scenario, a.config, a.tag)
+        run(load(a.obs), model(), a.scenario, a.config, a.tag)
 
 
 if __name__ == "__main__":

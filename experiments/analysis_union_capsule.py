@@ -10,6 +10,7 @@ forgotten), on the observations' surface points the frozen model cannot explain 
 their free-space samples.
 
     python -m experiments.analysis_union_capsule [STEPS [RIDGE [ORDER]]] [--obs PATH]
+        [--checkpoint DIR]      # the logs: --checkpoint results/pretrained-kw30
 
 Reads the observation sets of `python -m experiments.analysis_recovery_sweep observe` (the
 same sets experiments.damage uses at --size cpu, 160x120). ORDER caps how many joints'
@@ -52,12 +53,14 @@ def main(argv=None):
     p.add_argument("ridge", nargs="?", type=float, default=1e-2)
     p.add_argument("order", nargs="?", type=int, default=4)
     p.add_argument("--obs", default=OBS)
+    p.add_argument("--checkpoint", help="the frozen self-model (default: the shipped one)")
     args = p.parse_args(argv)
     steps, reg = args.steps, args.ridge
     basis, nb = make_basis(args.order)
     with open(args.obs, "rb") as f:
         obs = pickle.load(f)
-    model = vsm_jax.load_pretrained()
+    ck = args.checkpoint
+    model = vsm_jax.load_checkpoint(ck) if ck else vsm_jax.load_pretrained()
     dcfg = D.DetectConfig(points=1024)
     frozen = jax.jit(jax.vmap(vsm_jax.query_sdf, in_axes=(None, 0, None)))
 

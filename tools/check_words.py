@@ -26,10 +26,14 @@ PERIOD = r"sessions?|periods?"
 PATTERNS = [
     # a numbered work period: "the seventh session", "ninth call", "before the eighth"
     (rf"\b(?:{ORDINALS})\s+(?:{PERIOD})\b", "numbered work period"),
-    (r"\b(?:third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth) calls?\b",
-     "numbered call"),
-    (r"\bbefore the (?:first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth)\b",
-     "numbered work period"),
+    (
+        r"\b(?:third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth) calls?\b",
+        "numbered call",
+    ),
+    (
+        r"\bbefore the (?:first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth)\b",
+        "numbered work period",
+    ),
     # pytest's scope="session" is an API word, not a work period
     (r'(?<!scope=")(?<!scope=\')\bsessions?\b', "session"),
     (r"\b(?:earlier|previous|last|this|next|later|that) periods?\b", "work period"),
@@ -44,8 +48,10 @@ PATTERNS = [
     (r"\bagents?\b", "agent"),
     (r"\bthe lead\b", "the lead"),
     (r"\bCEO\b", "CEO"),
-    (r"\b(?:earlier|previous) (?:work|runs?|models?|revisions?|readings?|versions?|sessions?)\b",
-     "earlier work"),
+    (
+        r"\b(?:earlier|previous) (?:work|runs?|models?|revisions?|readings?|versions?|sessions?)\b",
+        "earlier work",
+    ),
     (r"\bwas not run in\b", "history"),
     (r"\bStatus and what is left\b", "history"),
 ]

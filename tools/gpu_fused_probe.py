@@ -83,15 +83,26 @@ def wgmma_probe(row, what, params, x, a):
     nums = [int(t) for t in parts[1:] if t.isdigit()]
     kw = dict(slots=nums[0] if nums else None, pingpong="pp" in parts)
     fo = F.fold(params, a)
-    c = compile_and_check(row, jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw)), fo, x, params, a)
+    c = compile_and_check(
+        row, jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw)), fo, x, params, a
+    )
     # three poses, 50,001 points each
     rng = np.random.default_rng(1)
     a3 = jnp.asarray(rng.uniform(-1, 1, (3, a.shape[1])).astype(np.float32))
-    x3 = jnp.asarray(rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (3, 50001, 3)).astype(np.float32))
+    x3 = jnp.asarray(
+        rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (3, 50001, 3)).astype(np.float32)
+    )
     g3 = np.asarray(W.wgmma_forward(F.fold(params, a3), x3, **kw))
-    r3 = np.stack([np.asarray(xla("float32", "exact")(params, x3[i : i + 1], a3[i : i + 1]))[0] for i in range(3)])
+    r3 = np.stack(
+        [
+            np.asarray(xla("float32", "exact")(params, x3[i : i + 1], a3[i : i + 1]))[0]
+            for i in range(3)
+        ]
+    )
     e3 = np.abs(g3 - r3)
-    row.update(poses3_max_err_mm=float(e3.max() * 1e3), poses3_median_err_mm=float(np.median(e3) * 1e3))
+    row.update(
+        poses3_max_err_mm=float(e3.max() * 1e3), poses3_median_err_mm=float(np.median(e3) * 1e3)
+    )
     return c, fo
 
 

@@ -41,7 +41,11 @@ def top_kernels(fn, label, n=14):
     # command buffers and graph launches run there too); the rest are the GPU's streams
     host_pids = {pid for pid, name in tot if name.startswith("$")}
     dev = {k: v for k, v in tot.items() if k[0] not in host_pids}
-    gemm = sum(v for k, v in dev.items() if any(t in k[1] for t in ("gemm", "nvjet", "cutlass", "sm90", "dot")))
+    gemm = sum(
+        v
+        for k, v in dev.items()
+        if any(t in k[1] for t in ("gemm", "nvjet", "cutlass", "sm90", "dot"))
+    )
     print(f"   device kernels: {sum(dev.values()) / 3:.1f} us/call, of which GEMMs {gemm / 3:.1f}")
     rows = sorted(dev.items(), key=lambda kv: -kv[1])[:n]
     for (pid, name), us in rows:
@@ -56,7 +60,13 @@ def main():
 
     what = sys.argv[1:] or ["train", "query", "collect"]
     if "train" in what:
-        cfg = T.TrainConfig(batch_poses=32, surface_points=4800, offsurface_points=4800, steps_per_call=5, steps=10**6)
+        cfg = T.TrainConfig(
+            batch_poses=32,
+            surface_points=4800,
+            offsurface_points=4800,
+            steps_per_call=5,
+            steps=10**6,
+        )
         mesh = T.data_mesh()
         opt = T.make_optimizer(cfg)
         ds = fake_dataset()
@@ -77,7 +87,7 @@ def main():
             data = T.device_data(ds, mesh)
             step = T.make_train_step(vcfg, LossConfig(), opt, mesh, mcfg)
 
-            def call():
+            def call(state=state, step=step, data=data):
                 state["s"], m = step(state["s"], data)
                 return m["loss"]
 
@@ -87,23 +97,35 @@ def main():
         x = jax.random.uniform(jax.random.PRNGKey(1), (1 << 22, 3), minval=-0.4, maxval=0.4)
         q = jnp.array([0.3, -0.2, 0.5, 0.1])
         for md in ("float32", "bfloat16"):
-            f = jax.jit(lambda x, md=md: jax.vmap(lambda p: sdf_from_features(params, p, kinematic_features(params, q, md), md))(x).sum())
+            f = jax.jit(
+                lambda x, md=md: jax.vmap(
+                    lambda p: sdf_from_features(params, p, kinematic_features(params, q, md), md)
+                )(x).sum()
+            )
             top_kernels(lambda f=f: f(x), f"query_{md}")
     if "collect" in what:
         from vsm_jax.data import get_observer
 
-        for (W, H, B) in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
+        for W, H, B in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
             obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)
             q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
             idx = np.arange(B)
-            t = time.perf_counter(); out = jax.block_until_ready(obs(q, idx, 0)); first = time.perf_counter() - t
+            t = time.perf_counter()
+            out = jax.block_until_ready(obs(q, idx, 0))
+            first = time.perf_counter() - t
             t = time.perf_counter()
             for _ in range(3):
                 out = jax.block_until_ready(obs(q, idx, 0))
             per = (time.perf_counter() - t) / 3
             finite = bool(np.all(np.isfinite(np.asarray(out["points"]))))
-            print(f"collect {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}")
-            top_kernels(lambda: obs(q, idx, 0)["points"], f"collect_{W}x{H}_b{B}", n=10)
+            print(
+                f"collect {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}"
+            )
+            top_kernels(
+                lambda obs=obs, q=q, idx=idx: obs(q, idx, 0)["points"],
+                f"collect_{W}x{H}_b{B}",
+                n=10,
+            )
 
 
 if __name__ == "__main__":

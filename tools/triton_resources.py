@@ -71,8 +71,20 @@ def main():
         b = jnp.zeros((2, 256)) if a.epilogue == "sincos" else None
         fn = jax.jit(
             lambda a_, w, b, ins: F._mm_epilogue(
-                a.epilogue, a_, w, b, ins, jnp.bfloat16, a.block, a.warps, False, a.block_n,
-                a.block_k, a.stages, a.col_first, a.col_sums,
+                a.epilogue,
+                a_,
+                w,
+                b,
+                ins,
+                jnp.bfloat16,
+                a.block,
+                a.warps,
+                False,
+                a.block_n,
+                a.block_k,
+                a.stages,
+                a.col_first,
+                a.col_sums,
             )
         )
         fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, (act,) * n_in).lower(
