@@ -62,7 +62,7 @@ PRESETS = {
     "gpu": dict(
         # bf16 matmuls: with grad_impl "auto" that is the Pallas step (4.9 ms against 8.9 ms for
         # jax.grad of jax.grad in f32 on an H200), at the f32 model's accuracy (1,000 poses,
-        # 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm; results/gpu-train-8/)
+        # 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm; results/train-step-pallas-h200/)
         model=ModelConfig(matmul_dtype="bfloat16"),
         train=TrainConfig(
             steps=20_000,
