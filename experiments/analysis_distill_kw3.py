@@ -31,11 +31,11 @@ import numpy as np
 import optax
 
 import vsm_jax
-from vsm_jax import metrics
-from vsm_jax import robot as R
-from vsm_jax.checkpoint import export_model
-from vsm_jax.mesh import model_field
-from vsm_jax.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
+from vsm_jax.evaluation import metrics
+from vsm_jax.evaluation.mesh import model_field
+from vsm_jax.robot import description as R
+from vsm_jax.training.checkpoint import export_model
 
 TEACHER = "results/pretrained-kw30"  # the ω0 = 30 model learned from the cameras
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 import vsm_jax
-from vsm_jax import damage as D
-from vsm_jax import robot as R
+from vsm_jax.resilience import damage as D
+from vsm_jax.robot import description as R
 
 OBS = "runs/recovery-sweep/obs.pkl"
 CAMERA = dict(n_points=1024, n_off=1024, width=160, height=120)
