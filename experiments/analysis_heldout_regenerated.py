@@ -1,4 +1,4 @@
-"""A model's held-out report (`vsm_jax.heldout.travelling_report`: 20 test poses of the
+"""A model's held-out report (`vsm_jax.evaluation.heldout.travelling_report`: 20 test poses of the
 shipped model's 10,000-pose dataset, seed 0) recomputed without the dataset on disk: the
 report reads only the poses, so their angles are regenerated from the dataset's seed
 (`data.pose_qpos`, `data.make_split`). Prints one JSON row per model directory.

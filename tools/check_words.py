@@ -37,8 +37,8 @@ PATTERNS = [
     # pytest's scope="session" is an API word, not a work period
     (r'(?<!scope=")(?<!scope=\')\bsessions?\b', "session"),
     (r"\b(?:earlier|previous|last|this|next|later|that) periods?\b", "work period"),
-    # "call 3", "call3"; not "--steps-per-call 10" (an option)
-    (r"(?<![-\w])calls? \d+\b", "numbered call"),
+    # "call 3", "call3"; not "--steps-per-call 10" (an option) nor "first call 0.49 s"
+    (r"(?<![-\w])calls? \d+(?![.\d])", "numbered call"),
     (r"\bcall\d+\b", "numbered call"),
     (r"\blent\b", "lent"),
     (r"\blend(?:s|ing)?\b", "lend"),

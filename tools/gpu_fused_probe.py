@@ -73,7 +73,7 @@ def compile_and_check(row, fn, fo, x, params, a):
 
 
 def wgmma_probe(row, what, params, x, a):
-    """The Mosaic GPU kernel (vsm_jax.fused_wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also
+    """The Mosaic GPU kernel (vsm_jax.kernels.wgmma): wgmma[:SLOTS][:pp] (pp: ping-pong). Also
     checks several poses and a point count that is not a multiple of the tile against the
     XLA model; returns the compiled kernel and its operands for the timing."""
     from vsm_jax.kernels import fused as F

@@ -38,7 +38,7 @@
 #                                                                          [make bench-collect]
 #   bench-train [ARGS]   `experiments.bench train --steps-per-call 5 --variants VARIANTS`
 #                        (VARIANTS: autodiff,default,bf16,bf16-pallas)       [make bench-train]
-#   xla-flags [ARGS]     bench-train's VARIANTS (default,bf16-fastsin) under XLA_FLAGS unset,
+#   xla-flags [ARGS]     bench-train's VARIANTS (autodiff,autodiff-bf16-fastsin) under XLA_FLAGS unset,
 #                        --xla_gpu_triton_gemm_any=true and --xla_gpu_enable_triton_gemm=false,
 #                        one process each -> default/, triton-gemm-any/, cublas-only/
 #   bench-query [ARGS]   `experiments.bench query --variants default,bf16-fastsin,fused,fused-triton`
@@ -52,7 +52,7 @@
 #   damage SCENARIO [ARGS]  `experiments.damage --scenario SCENARIO --size gpu --width 640 ARGS`,
 #                        e.g. `damage broken-motor --joint wrist_angle --angle 90`   [make damage]
 #   profile [WHAT...]    tools/gpu_profile.py (train, query, collect): top kernels by GPU time;
-#                        TRAIN_VARIANTS and MM_TILE as that script reads them -> profile.txt
+#                        TRAIN_VARIANTS and KERNEL_CONFIG as that script reads them -> profile.txt
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -209,7 +209,7 @@ case $JOB in
       case $fl in "") tag=default ;; *any*) tag=triton-gemm-any ;; *) tag=cublas-only ;; esac
       mkdir -p "$W/$tag"
       step bench.log env XLA_FLAGS="$fl" "$PY" -m experiments.bench train --steps-per-call 5 \
-        --variants "${VARIANTS:-default,bf16-fastsin}" --out "$W/$tag" "$@"
+        --variants "${VARIANTS:-autodiff,autodiff-bf16-fastsin}" --out "$W/$tag" "$@"
     done ;;
   bench-query)
     step bench.log "$PY" -m experiments.bench query \
