@@ -1,6 +1,8 @@
-# Re-runs every CPU result the README quotes for the shipped model (after a new one ships):
-# damage (intact, three broken motors, extended link), planning (Tasks 1-3) and evaluation.
-# One job at a time (a 2-core machine): logs under runs/cpu_results/. ~50 min.
+# Re-runs the CPU results of the README and docs for the shipped model (after a new one
+# ships): damage (intact, four broken motors, the extended link by an attached part and by
+# fine-tuning), planning (Tasks 1-3, the end-effector head), the paper's from-scratch head
+# baseline and the evaluation. One job at a time (a 2-core machine): logs under
+# runs/cpu_results/. About an hour.
 set -u
 PY=${PY:-.venv/bin/python}
 L=runs/cpu_results; mkdir -p $L
@@ -8,7 +10,8 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 job() { local name=$1; shift; echo "== $name: $*"; local t=$(date +%s)
   "$PY" "$@" > $L/$name.log 2>&1; echo "   rc $? in $(( $(date +%s) - t )) s"; }
 D=results/damage
-job ext      -m experiments.damage --size cpu --scenario extended-link --out $D/extended-link
+job ext      -m experiments.damage --size cpu --scenario extended-link --save-model --out $D/extended-link
+job extft    -m experiments.damage --size cpu --scenario extended-link --recover-method finetune --out $D/extended-link-finetune
 job intact   -m experiments.damage --size cpu --scenario intact --out $D/intact
 job wrist90  -m experiments.damage --size cpu --scenario broken-motor --joint wrist_angle --angle 90 --out $D/broken-wrist_angle-90
 job elbow30  -m experiments.damage --size cpu --scenario broken-motor --joint elbow --angle 30 --no-recover --out $D/broken-elbow-30
@@ -16,6 +19,8 @@ job shoul45  -m experiments.damage --size cpu --scenario broken-motor --joint sh
 job waist60  -m experiments.damage --size cpu --scenario broken-motor --joint waist --angle 60 --no-recover --out $D/broken-waist-60
 P=results/planning
 job any      -m experiments.plan --task touch-any --inits 256 --iters 300 --out $P/touch-any
+job ee       -m experiments.plan --task touch-ee --inits 128 --iters 300 --train-ee-head --scratch-from results/pretrained-kw30 --out $P/touch-ee
+job scratch  -m experiments.ee_features assets/pretrained/widowx200 results/pretrained-kw30 --scratch-network 30 3 --out runs/cpu_results/ee_features.json
 job anypaper -m experiments.plan --task touch-any --objective paper --sphere-points 8 --num-targets 20 --inits 128 --iters 300 --out $P/touch-any-paper
 job avoid8   -m experiments.plan --task avoid --inits 128 --iters 300 --goals 8 --time-limit 3 --out $P/avoid
 job avoid1   -m experiments.plan --task avoid --inits 128 --iters 300 --out $P/avoid-g1
