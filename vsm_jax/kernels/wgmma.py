@@ -14,7 +14,7 @@ registers the activations take leave room for one CTA per SM, so nothing overlap
 The CTAs are persistent (one per SM, looping over tiles of points), so the weight stream
 never drains between tiles. Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate
 layer in f32 on the FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
-(ninth session, `tools/gpu_fused_probe.py OUT wgmma:5`, 16.8 M points of one pose): 1.53e9
+(`tools/gpu_fused_probe.py OUT wgmma:5`, 16.8 M points of one pose, docs/speed.md): 1.53e9
 points/s on an H100 against 8.65e8 for the Triton kernel in the same call, the same error.
 """
 
