@@ -323,10 +323,12 @@ class Viewer:
             )
             g["inits"] = gui.add_number("initialisations", self.plan_cfg.inits, min=1, step=1)
             g["iters"] = gui.add_number("iterations", self.plan_cfg.iters, min=1, step=1)
+            g["show_target"] = gui.add_checkbox("target and gizmo", True)
             g["plan"] = gui.add_button("Plan")
             g["play"] = gui.add_button("Play trajectory")
             self._status["plan"] = gui.add_markdown("Drag the gizmo or type the centre; then Plan.")
             g["target"].on_update(lambda _: self._on_target_typed())
+            g["show_target"].on_update(lambda _: self._show_target())
             g["task"].on_update(lambda _: self._show_cube())
             g["plan"].on_click(lambda _: self._request_plan())
             g["play"].on_click(lambda _: self._request_animation())
@@ -339,9 +341,12 @@ class Viewer:
                 g["joint"] = gui.add_dropdown(
                     "broken joint", rob.joint_names, initial_value=rob.joint_names[-1]
                 )
-                g["angle"] = gui.add_slider("stuck angle (deg)", -180.0, 180.0, 0.5, 45.0)
+                g["angle"] = gui.add_slider("stuck angle (deg)", -180.0, 180.0, 0.5, 90.0)
                 g["method"] = gui.add_dropdown(
                     "observed by", ("cameras", "exact"), initial_value=self.damage_cfg.method
+                )
+                g["anyway"] = gui.add_checkbox(
+                    "recover even if not detected", self.damage_cfg.recover_anyway
                 )
                 g["run_damage"] = gui.add_button("Run detect / identify / recover")
                 g["d_cloud"] = gui.add_checkbox("observed cloud", True)
@@ -495,7 +500,7 @@ class Viewer:
             "/plan/target", self.plan_cfg.radius, TARGET_RGB, position=c, **NO_SHADOW
         )
         self._gizmo = s.add_transform_controls(
-            "/plan/gizmo", scale=0.12, disable_rotations=True, position=c
+            "/plan/gizmo", scale=0.08, disable_rotations=True, position=c
         )
         self._gizmo.on_update(lambda _: self._on_gizmo())
         cube = targets.Cube()
@@ -508,6 +513,9 @@ class Viewer:
             visible=False,
             **NO_SHADOW,
         )
+
+    def _show_target(self) -> None:
+        self._sphere.visible = self._gizmo.visible = bool(self._gui["show_target"].value)
 
     def _on_gizmo(self) -> None:
         p = tuple(float(v) for v in self._gizmo.position)
@@ -588,7 +596,9 @@ class Viewer:
         scen = T.make_damage(
             g["scenario"].value, g["joint"].value, math.radians(float(g["angle"].value))
         )
-        cfg = dataclasses.replace(self.damage_cfg, method=g["method"].value)
+        cfg = dataclasses.replace(
+            self.damage_cfg, method=g["method"].value, recover_anyway=bool(g["anyway"].value)
+        )
         res = T.run_damage(self.model, scen, cfg, log=self._damage_log)
         self.last["damage"] = res
         obs = res["observation"]

@@ -188,17 +188,12 @@ def panel_screenshots(viewer, out_dir: str | Path, pose=None, timeout_s: float =
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
     with open_page(viewer.url) as page:
-        if pose is not None:
-            viewer.set_pose(pose)
-        settled_image(viewer, page, timeout_s)
-        paths["body"] = _shot(page, out / "viewer-body.png")
-
         open_tab(page, "Cameras")
         tick(page, "camera frusta")
         if viewer.dataset is not None:
             tick(page, "fused cloud")
             tick(page, "normals")
-        viewer.look((2.1, -2.3, 1.9), (0.0, 0.0, 0.35))
+        viewer.look((1.55, -1.75, 1.35), (0.0, 0.0, 0.3))
         settled_image(viewer, page, timeout_s)
         paths["cameras"] = _shot(page, out / "viewer-cameras.png")
         tick(page, "camera frusta")
@@ -206,8 +201,16 @@ def panel_screenshots(viewer, out_dir: str | Path, pose=None, timeout_s: float =
             tick(page, "fused cloud")
             tick(page, "normals")
         viewer.look_home()
+        if pose is not None:
+            viewer.set_pose(pose)
 
         open_tab(page, "Plan")
+        tick(page, "target and gizmo")  # the body panel shows the body alone
+        open_tab(page, "Body")
+        settled_image(viewer, page, timeout_s)
+        paths["body"] = _shot(page, out / "viewer-body.png")
+        open_tab(page, "Plan")
+        tick(page, "target and gizmo")
         choose(page, "task", "avoid")
         click_button(page, "Plan")
         wait_text(page, "true distance (MuJoCo)", timeout_s)

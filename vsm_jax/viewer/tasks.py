@@ -224,6 +224,7 @@ class DamageConfig:
     recover_steps: int = 100  # broken motor: fine-tuning steps from the clamped repair
     part_steps: int = 150  # topology change: Adam steps per attached-part candidate
     max_capsules: int = 1  # topology change: capsules per part candidate
+    recover_anyway: bool = False  # recover (as a topology change) even when nothing is detected
     seed: int = 0
 
 
@@ -287,7 +288,7 @@ def run_damage(
     out["diagnosis"] = diag
     out["hypothesis"] = hyp
     out["recovery"] = None
-    if diag["identified"] == "none":
+    if diag["identified"] == "none" and not cfg.recover_anyway:
         out["seconds"] = time.perf_counter() - t_all
         return out
 
@@ -380,12 +381,12 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
         lines.append(f"**identified**: broken motor, {diag['joint']} at {diag['angle_deg']:.1f}°")
     else:
         lines.append(f"**identified**: {ident}")
-    cmd, inf = res["observation"].commands[0], res["inferred"]
+    obs, inf = res["observation"], res["inferred"]
     lines.append(
-        "pose behind the shown cloud (commanded → inferred): "
+        "the shown cloud's pose, commanded / actual / inferred from the cloud: "
         + ", ".join(
-            f"{n} {math.degrees(a):.0f}°→{math.degrees(b):.0f}°"
-            for n, a, b in zip(robot.joint_names, cmd, inf)
+            f"{n} {math.degrees(a):.0f}° / {math.degrees(b):.0f}° / {math.degrees(c):.0f}°"
+            for n, a, b, c in zip(robot.joint_names, obs.commands[0], obs.actual[0], inf)
         )
     )
     rec = res["recovery"]

@@ -74,18 +74,18 @@ def _config_path(path: Path) -> Path | None:
 
 
 def find_scene(scene: str) -> Path:
-    """The MJCF a checkpoint names: a shipped scene name, an existing path, or (for a path
-    recorded in another checkout) the same file under this package's assets/."""
+    """The MJCF a checkpoint names: a shipped scene name; a path under some checkout's
+    assets/ that this package ships too (configs record absolute paths); any other path."""
     if scene in R.SCENES:
         return R.SCENES[scene]
     p = Path(scene)
+    if "assets" in p.parts:
+        last = len(p.parts) - 1 - p.parts[::-1].index("assets")
+        ours = R.ASSETS.joinpath(*p.parts[last + 1 :])
+        if ours.is_file():
+            return ours
     if p.is_file():
         return p
-    if "assets" in p.parts:
-        rel = p.parts[len(p.parts) - 1 - p.parts[::-1].index("assets") + 1 :]
-        q = R.ASSETS.joinpath(*rel)
-        if q.is_file():
-            return q
     raise FileNotFoundError(f"robot scene {scene!r} not found; pass --robot SCENE_OR_MJCF")
 
 
