@@ -603,9 +603,13 @@ class Viewer:
         self.last["damage"] = res
         obs = res["observation"]
         cmd = obs.commands[0]
-        # The damage picture replaces the body panel's (whose pose would not match it).
+        # The damage picture replaces the body panel's and the plan's (whose poses differ).
         g["show_learned"].value = False
         g["show_truth"].value = False
+        g["show_target"].value = False
+        self._cube.visible = False
+        if "/plan/path" in self._nodes:
+            self._nodes["/plan/path"].visible = False
         self._add(
             "point_cloud",
             "/damage/cloud",

@@ -214,8 +214,10 @@ def panel_screenshots(viewer, out_dir: str | Path, pose=None, timeout_s: float =
         choose(page, "task", "avoid")
         click_button(page, "Plan")
         wait_text(page, "true distance (MuJoCo)", timeout_s)
+        viewer.look(*side_view(viewer.last["plan"]["target"]))
         settled_image(viewer, page, timeout_s)
         paths["plan"] = _shot(page, out / "viewer-plan.png")
+        viewer.look_home()
 
         open_tab(page, "Damage")
         click_button(page, "Run detect / identify / recover")
@@ -223,12 +225,34 @@ def panel_screenshots(viewer, out_dir: str | Path, pose=None, timeout_s: float =
         settled_image(viewer, page, timeout_s)
         paths["damage"] = _shot(page, out / "viewer-damage.png")
 
+        for layer in (
+            "observed cloud",
+            "belief before recovery",
+            "belief after recovery",
+            "true changed body",
+        ):
+            tick(page, layer)
+        open_tab(page, "Body")
+        tick(page, "learned surface")
+        tick(page, "true robot (MuJoCo)")
         open_tab(page, "Export")
+        click_button(page, "Screenshot (.png)")
+        wait_text(page, " px", timeout_s)
         click_button(page, "Download mesh (.ply)")
         wait_text(page, "bytes", timeout_s)
         settled_image(viewer, page, timeout_s)
         paths["export"] = _shot(page, out / "viewer-export.png")
     return paths
+
+
+def side_view(target, distance: float = 0.95, height: float = 0.65):
+    """(camera position, look-at) beside the arm reaching from the base to `target`, so the
+    reach is seen across rather than along."""
+    t = np.asarray(target, np.float64)
+    d = t[:2] / max(np.linalg.norm(t[:2]), 1e-9)
+    mid = 0.5 * t[:2]
+    side = np.array([-d[1], d[0]])
+    return (*(mid + distance * side), height), (*mid, 0.3)
 
 
 def _shot(page, path: Path) -> Path:
