@@ -7,7 +7,8 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 .PHONY: venv train test lint format collect evaluate plan damage view screenshots clean \
-        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
+        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling \
+        bench-view
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
@@ -69,6 +70,8 @@ bench-damage: venv
 	$(VPY) -m experiments.bench damage $(ARGS)
 bench-scaling: venv
 	$(VPY) -m experiments.bench scaling $(ARGS)
+bench-view: venv
+	$(VPY) -m experiments.bench view $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache
