@@ -256,7 +256,11 @@ def side_view(target, distance: float = 0.95, height: float = 0.65):
 
 
 def _shot(page, path: Path) -> Path:
+    from PIL import Image
+
     dismiss_notifications(page)
     time.sleep(0.3)
-    page.screenshot(path=str(path))
+    img = Image.open(io.BytesIO(page.screenshot())).convert("RGB")
+    # 256 colours: a third of the bytes for pictures kept in the repository
+    img.quantize(256, Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
     return path

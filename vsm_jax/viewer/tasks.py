@@ -214,15 +214,15 @@ DAMAGE_SCENARIOS = ("broken-motor", "extended-link")
 @dataclasses.dataclass(frozen=True)
 class DamageConfig:
     method: str = "cameras"  # how the changed body is observed: "cameras" or "exact" geometry
-    width: int = 80  # camera image width (height: 3/4 of it)
-    points: int = 512  # cloud points per observation
+    width: int = 160  # camera image width (height: 3/4 of it)
+    points: int = 1024  # cloud points per observation
     calib_poses: int = 8  # intact poses the detection threshold is calibrated on
-    detect_poses: int = 4  # commanded poses of the detection set
-    recover_poses: int = 12  # new observations recovery learns from
-    val_poses: int = 3  # of those, kept apart to select the recovered model
+    detect_poses: int = 8  # commanded poses of the detection set
+    recover_poses: int = 20  # new observations recovery learns from
+    val_poses: int = 4  # of those, kept apart to select the recovered model
     heldout_poses: int = 2  # changed poses the recovery is scored on
     recover_steps: int = 100  # broken motor: fine-tuning steps from the clamped repair
-    part_steps: int = 150  # topology change: Adam steps per attached-part candidate
+    part_steps: int = 200  # topology change: Adam steps per attached-part candidate
     max_capsules: int = 1  # topology change: capsules per part candidate
     recover_anyway: bool = False  # recover (as a topology change) even when nothing is detected
     seed: int = 0
@@ -390,6 +390,19 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
         )
     )
     rec = res["recovery"]
+    part = (rec or {}).get("part") or {}
+    if rec is not None and "unexplained_points" in part:
+        if part.get("link") is None:
+            lines.append(
+                f"no attached part lowered the validation error "
+                f"({part['unexplained_points']} observed points the model could not explain)"
+            )
+        else:
+            body = robot.body_name(P.link_bodies(robot)[part["link"]])
+            radii = ", ".join(f"{1e3 * r:.1f}" for r in part.get("radii_m", []))
+            lines.append(
+                f"attached part: {part.get('capsules')} capsule(s) on {body}, radii {radii} mm"
+            )
     if rec is not None:
         lines.append(
             f"**recovered** ({rec['method']}): held-out error {1e3 * rec['before_m']:.2f} → "
