@@ -353,11 +353,14 @@ class Viewer:
                 g["d_before"] = gui.add_checkbox("belief before recovery", True)
                 g["d_after"] = gui.add_checkbox("belief after recovery", True)
                 g["d_truth"] = gui.add_checkbox("true changed body", True)
+                # the sliders then pose the recovered model (its body is the changed one)
+                g["use_recovered"] = gui.add_checkbox("body panel shows the recovered model", False)
                 self._status["damage"] = gui.add_markdown(
                     "Pick a damage and run: the cameras observe the changed body."
                 )
                 g["joint"].on_update(lambda _: self._angle_limits())
                 g["run_damage"].on_click(lambda _: self._request_damage())
+                g["use_recovered"].on_update(lambda _: self._use_recovered())
                 for k, node in (
                     ("d_cloud", "cloud"),
                     ("d_before", "before"),
@@ -428,7 +431,11 @@ class Viewer:
             if st["faces"]
             else "no zero level set in the box"
         )
-        which = "recovered model" if self._body_params is not None else "learned model"
+        which = (
+            "recovered model (coloured against the intact robot)"
+            if self._body_params is not None
+            else "learned model"
+        )
         self._status["body"].content = (
             f"re-meshed in {st['seconds']:.2f} s (grid {cfg.resolution}, {cfg.precision}): "
             f"{st['faces']:,} faces of the {which}; {err}  \n"
@@ -584,6 +591,12 @@ class Viewer:
         g["angle"].min, g["angle"].max = lo, hi
         g["angle"].value = float(np.clip(g["angle"].value, lo, hi))
 
+    def _use_recovered(self) -> None:
+        rec = (self.last.get("damage") or {}).get("recovery")
+        on = bool(self._gui["use_recovered"].value) and rec is not None
+        self._body_params = rec["params"] if on else None
+        self._request_body()
+
     def _request_damage(self) -> None:
         self._status["damage"].content = "running…"
         self.task_jobs.submit("damage", self._run_damage)
@@ -615,7 +628,7 @@ class Viewer:
             "/damage/cloud",
             obs.points[0],
             CLOUD_RGB,
-            point_size=0.005,
+            point_size=0.003,
             visible=g["d_cloud"].value,
         )
         vcfg = self._current_view_cfg()
