@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m experiments.bench {collect,train,query,eval,plan,damage,scaling} [args]`.
+"""Benchmarks: `python -m experiments.bench {collect,train,query,eval,plan,damage,scaling,torch,e2e,render} [args]`.
 
 Each writes a JSON under bench/ named after the stage and the machine (CPU model or GPU card),
 reports compile time apart from steady-state time, and prints a short table.
@@ -7,7 +7,7 @@ reports compile time apart from steady-state time, and prints a short table.
 import importlib
 import sys
 
-STAGES = ("collect", "train", "query", "eval", "plan", "damage", "scaling")
+STAGES = ("collect", "train", "query", "eval", "plan", "damage", "scaling", "torch", "e2e", "render")
 
 
 def main(argv=None) -> None:
