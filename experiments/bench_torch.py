@@ -49,9 +49,9 @@ def _parse_batches(text: str) -> list[tuple[int, int]]:
 
 def time_ours(name, poses, points, steps, kin_omega0=None) -> dict:
     from experiments.bench_train import bench_step, fake_dataset
-    from vsm_jax import train as T
-    from vsm_jax.losses import LossConfig
-    from vsm_jax.model import ModelConfig
+    from vsm_jax.training import loop as T
+    from vsm_jax.core.losses import LossConfig
+    from vsm_jax.core.model import ModelConfig
 
     md, gi = OURS[name]
     spc = max(1, min(steps, 10))

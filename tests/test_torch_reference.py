@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax.losses import LossConfig, batch_loss
-from vsm_jax.model import ModelConfig, init_params, query_sdf
+from vsm_jax.core.losses import LossConfig, batch_loss
+from vsm_jax.core.model import ModelConfig, init_params, query_sdf
 
 torch = pytest.importorskip("torch")
 from vsm_jax.bench import torch_reference as TR  # noqa: E402
