@@ -1,0 +1,172 @@
+"""Batched depth rendering: MJX ray casting (the collection's backend) beside MuJoCo Warp's
+batch renderer (PyPI `mujoco-warp` with `warp-lang`, optional), their throughput and their
+agreement pixel by pixel. Depth is z-depth in metres along each camera's optical axis, inf
+where a pixel has no return, (B, C, H, W) for B poses and the scene's C cameras.
+
+warp and mujoco_warp are imported on first use only: neither is a dependency of vsm_jax.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsm_jax.data import pipeline as D
+from vsm_jax.robot import cameras as camlib
+from vsm_jax.robot.description import Robot, full_qpos
+
+
+def mjx_depth(robot: Robot, width: int, height: int):
+    """Jitted depth(qpos_full (B, nq) f32) -> (B, C, H, W) by MJX ray casting (the floor and
+    other static geoms included, as in collection)."""
+    rig = D.stack_cameras(camlib.cameras_from_model(robot.model, width, height))
+    one = D.make_mjx_depth(robot.model, rig, include_static=True)
+    if jax.default_backend() == "cpu":  # as the observer: sequential poses on a CPU
+        return jax.jit(lambda q: jax.lax.map(one, q))
+    return jax.jit(jax.vmap(one))
+
+
+def warp_available() -> str | None:
+    """None if MuJoCo Warp can be imported, else why not (one line)."""
+    try:
+        import mujoco_warp  # noqa: F401
+        import warp  # noqa: F401
+    except Exception as e:  # ImportError, or a warp that finds no usable device
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+class WarpDepth:
+    """MuJoCo Warp's batch renderer for `nworld` poses at a time, depth only: kinematics,
+    camera poses, BVH refit, one render launch over every world and camera."""
+
+    def __init__(self, robot: Robot, width: int, height: int, nworld: int):
+        import mujoco_warp as mjw
+        import warp as wp
+
+        self.wp, self.mjw, self.robot = wp, mjw, robot
+        mjm = robot.model
+        cams = camlib.cameras_from_model(mjm, width, height)
+        self.names = [c.name for c in cams]
+        ids = [mjm.camera(n).id for n in self.names]
+        if ids != sorted(ids):  # the context lists active cameras in model order
+            raise ValueError(f"cameras {self.names} are not in the model's order")
+        self.W, self.H, self.nworld = width, height, nworld
+        self.m = mjw.put_model(mjm)
+        self.d = mjw.make_data(mjm, nworld=nworld)
+        self.rc = mjw.create_render_context(
+            mjm,
+            nworld=nworld,
+            cam_res=(width, height),
+            render_rgb=False,
+            render_depth=True,
+            use_textures=False,
+            use_shadows=False,
+            cam_active=self.names,
+        )
+        self.adr = np.asarray(self.rc.depth_adr.numpy(), np.int64)
+
+    def render(self, qpos_full: np.ndarray) -> None:
+        """Renders (asynchronously on a GPU) nworld poses of full qpos (nworld, nq)."""
+        wp, mjw = self.wp, self.mjw
+        q = np.asarray(qpos_full, np.float32)
+        if q.shape != (self.nworld, self.robot.model.nq):
+            raise ValueError(f"qpos must be ({self.nworld}, {self.robot.model.nq}); got {q.shape}")
+        wp.copy(self.d.qpos, wp.array(q, dtype=float, device=self.d.qpos.device))
+        mjw.kinematics(self.m, self.d)
+        mjw.camlight(self.m, self.d)  # cam_xpos / cam_xmat
+        mjw.refit_bvh(self.m, self.d, self.rc)
+        mjw.render(self.m, self.d, self.rc)
+
+    def depth(self) -> np.ndarray:
+        """The last render's depth (nworld, C, H, W), inf where nothing was hit. The raw
+        planar depth buffer (get_depth would clamp it to [0, 1] for images)."""
+        raw = self.rc.depth_data.numpy()
+        n = self.W * self.H
+        out = np.stack([raw[:, a : a + n] for a in self.adr], 1)
+        out = out.reshape(self.nworld, len(self.adr), self.H, self.W)
+        return np.where(out > 0, out, np.inf).astype(np.float32)
+
+    def synchronize(self) -> None:
+        self.wp.synchronize()
+
+
+def _poses(robot: Robot, n: int, seed: int = 0) -> np.ndarray:
+    return full_qpos(robot, D.pose_qpos(robot, seed, np.arange(n))).astype(np.float32)
+
+
+def bench_mjx(robot: Robot, width: int, height: int, poses: int, batch: int) -> dict:
+    """Depth-only throughput of MJX ray casting (compile timed apart)."""
+    fn = mjx_depth(robot, width, height)
+    q = jnp.asarray(_poses(robot, batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(q))
+    first = time.perf_counter() - t0
+    calls = max(1, -(-poses // batch))
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        out = fn(q)
+    jax.block_until_ready(out)
+    dt = time.perf_counter() - t0
+    return _row("mjx", width, height, batch, calls * batch, first, dt, out.shape[1])
+
+
+def bench_warp(robot: Robot, width: int, height: int, poses: int, batch: int) -> dict:
+    """Depth-only throughput of MuJoCo Warp's batch renderer (kernel build timed apart)."""
+    t0 = time.perf_counter()
+    r = WarpDepth(robot, width, height, batch)
+    q = _poses(robot, batch)
+    r.render(q)
+    r.synchronize()
+    first = time.perf_counter() - t0
+    calls = max(1, -(-poses // batch))
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        r.render(q)
+    r.synchronize()
+    dt = time.perf_counter() - t0
+    return _row("warp", width, height, batch, calls * batch, first, dt, len(r.names))
+
+
+def _row(backend, w, h, batch, n, first, dt, cams) -> dict:
+    return {
+        "backend": backend,
+        "width": w,
+        "height": h,
+        "cameras": int(cams),
+        "batch": int(batch),
+        "poses_timed": int(n),
+        "compile_and_first_call_s": first,
+        "steady_s": dt,
+        "poses_per_s": n / dt,
+        "rays_per_s": n * cams * w * h / dt,
+        "s_per_10k_poses": 1e4 * dt / n,
+    }
+
+
+def agreement(robot: Robot, width: int, height: int, n_poses: int = 4, seed: int = 1) -> dict:
+    """Both renderers on the same poses: the share of pixels where they agree on a return,
+    and |depth difference| (m) over the pixels both hit."""
+    q = _poses(robot, n_poses, seed)
+    a = np.asarray(mjx_depth(robot, width, height)(jnp.asarray(q)))
+    r = WarpDepth(robot, width, height, n_poses)
+    r.render(q)
+    r.synchronize()
+    b = r.depth()
+    ha, hb = np.isfinite(a), np.isfinite(b)
+    both = ha & hb
+    diff = np.abs(a[both] - b[both])
+    return {
+        "poses": int(n_poses),
+        "pixels": int(a.size),
+        "hit_agreement": float(np.mean(ha == hb)),
+        "hits_mjx": int(ha.sum()),
+        "hits_warp": int(hb.sum()),
+        "median_abs_diff_m": float(np.median(diff)) if diff.size else None,
+        "p99_abs_diff_m": float(np.quantile(diff, 0.99)) if diff.size else None,
+        "max_abs_diff_m": float(diff.max()) if diff.size else None,
+        "share_within_1mm": float(np.mean(diff < 1e-3)) if diff.size else None,
+    }
