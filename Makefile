@@ -7,7 +7,8 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 .PHONY: venv train test lint format collect evaluate plan damage clean \
-        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
+        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling \
+        bench-e2e bench-torch bench-render
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
@@ -57,6 +58,12 @@ bench-damage: venv
 	$(VPY) -m experiments.bench damage $(ARGS)
 bench-scaling: venv
 	$(VPY) -m experiments.bench scaling $(ARGS)
+bench-e2e: venv
+	$(VPY) -m experiments.bench e2e $(ARGS)
+bench-torch: venv
+	$(VPY) -m experiments.bench torch $(ARGS)
+bench-render: venv
+	$(VPY) -m experiments.bench render $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

@@ -24,8 +24,11 @@ from vsm_jax.bench import e2e as E
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.bench e2e", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.bench e2e",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--config", choices=sorted(E.CONFIGS), help="recipe (default: gpu or cpu)")
     p.add_argument("--out-dir", help="run directory, empty or absent (default: runs/e2e-CONFIG)")
     p.add_argument("--out", default="bench", help="where the JSON goes")
@@ -77,15 +80,24 @@ def build(a) -> E.E2EConfig:
 
 def print_record(r: dict) -> None:
     h = r["heldout_travelling"]
-    print(f"\n[{r['config']}] stages (s): " + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in r["stages_s"].items()))
+    print(
+        f"\n[{r['config']}] stages (s): "
+        + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in r["stages_s"].items())
+    )
     print(
         f"[{r['config']}] total to checkpoint {r['total_to_checkpoint_s']:.1f} s "
         f"(target {r['targets']['total_s']:.0f}); {r['steps']} steps at {r['train_step_ms']:.2f} ms; "
         f"collection {r['collect_poses_per_s']:.0f} poses/s; report {r['eval_s']:.1f} s"
     )
-    print(f"  held-out travelling links, {h['poses']} test poses, mm:   model   wrong pose   target")
-    print(f"  median |SDF| at surface points          {h['surface_mm']:8.2f} {h['surface_wrong_mm']:10.2f} {r['targets']['surface_mm']:8.2f}")
-    print(f"  median |error| 1-10 cm away             {h['offsurface_mm']:8.2f} {h['offsurface_wrong_mm']:10.2f} {r['targets']['offsurface_mm']:8.2f}")
+    print(
+        f"  held-out travelling links, {h['poses']} test poses, mm:   model   wrong pose   target"
+    )
+    print(
+        f"  median |SDF| at surface points          {h['surface_mm']:8.2f} {h['surface_wrong_mm']:10.2f} {r['targets']['surface_mm']:8.2f}"
+    )
+    print(
+        f"  median |error| 1-10 cm away             {h['offsurface_mm']:8.2f} {h['offsurface_wrong_mm']:10.2f} {r['targets']['offsurface_mm']:8.2f}"
+    )
 
 
 def main(argv=None) -> dict:

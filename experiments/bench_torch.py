@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -40,7 +39,9 @@ def _parse_batches(text: str) -> list[tuple[int, int]]:
         try:
             p, n = (int(v) for v in part.lower().split("x"))
         except ValueError:
-            raise SystemExit(f"--ours-batches: {part!r} is not POSESxPOINTS (e.g. 16x4800)")
+            raise SystemExit(
+                f"--ours-batches: {part!r} is not POSESxPOINTS (e.g. 16x4800)"
+            ) from None
         if p < 1 or n < 1:
             raise SystemExit(f"--ours-batches: {part!r} must be positive")
         out.append((p, n))
@@ -49,9 +50,9 @@ def _parse_batches(text: str) -> list[tuple[int, int]]:
 
 def time_ours(name, poses, points, steps, kin_omega0=None) -> dict:
     from experiments.bench_train import bench_step, fake_dataset
-    from vsm_jax.training import loop as T
     from vsm_jax.core.losses import LossConfig
     from vsm_jax.core.model import ModelConfig
+    from vsm_jax.training import loop as T
 
     md, gi = OURS[name]
     spc = max(1, min(steps, 10))

@@ -22,7 +22,12 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
 
     # the record: every stage timed, metrics present and finite
     assert set(rec["stages_s"]) == {
-        "setup_s", "compile_s", "collect_s", "to_device_s", "train_s", "checkpoint_s"
+        "setup_s",
+        "compile_s",
+        "collect_s",
+        "to_device_s",
+        "train_s",
+        "checkpoint_s",
     }
     assert rec["total_to_checkpoint_s"] >= sum(rec["stages_s"].values()) - 1e-6
     h = rec["heldout_travelling"]
@@ -34,9 +39,15 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
     mine = D.load_dataset(tmp_path / "run" / "data")
     ref = D.load_dataset(
         D.collect(
-            tmp_path / "ref", poses=cfg.poses, width=cfg.width, height=cfg.height,
-            points=cfg.points, off_points=cfg.off_points, shard_size=cfg.shard_size,
-            seed=cfg.seed, progress=False,
+            tmp_path / "ref",
+            poses=cfg.poses,
+            width=cfg.width,
+            height=cfg.height,
+            points=cfg.points,
+            off_points=cfg.off_points,
+            shard_size=cfg.shard_size,
+            seed=cfg.seed,
+            progress=False,
         )
     )
     assert json.loads((tmp_path / "run/data/meta.json").read_text()) == json.loads(

@@ -76,7 +76,9 @@ def test_matches_jax_model_and_loss(kin_omega0):
     cfg = LossConfig(kind="paper")
     total, ours_terms = batch_loss(params, cfg, {k: jnp.asarray(v) for k, v in metric.items()})
     for k in TR.WEIGHTS:
-        np.testing.assert_allclose(float(terms[k].detach()), float(ours_terms[k]), rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            float(terms[k].detach()), float(ours_terms[k]), rtol=2e-4, atol=1e-6
+        )
     loss = TR.total_loss(terms)
     np.testing.assert_allclose(float(loss.detach()), float(total), rtol=2e-4)
 
@@ -85,7 +87,9 @@ def test_matches_jax_model_and_loss(kin_omega0):
 
     def jl(net):
         return batch_loss(
-            {"net": net, "norm": params["norm"]}, cfg, {k: jnp.asarray(v) for k, v in metric.items()}
+            {"net": net, "norm": params["norm"]},
+            cfg,
+            {k: jnp.asarray(v) for k, v in metric.items()},
         )[0]
 
     gj = jax.grad(jl)(params["net"])

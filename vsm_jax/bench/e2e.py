@@ -142,8 +142,13 @@ CONFIGS = {
             coord_width=32, kin_width=32, kin_layers=2, head_width=64, head_layers=2, sine="fast"
         ),
         train=T.TrainConfig(
-            steps=24, batch_poses=2, surface_points=64, offsurface_points=64, lr=1e-4,
-            warmup_steps=4, steps_per_call=4,
+            steps=24,
+            batch_poses=2,
+            surface_points=64,
+            offsurface_points=64,
+            lr=1e-4,
+            warmup_steps=4,
+            steps_per_call=4,
         ),
         sync_every=2,
         eval_poses=1,
@@ -379,7 +384,11 @@ def run(cfg: E2EConfig, out_dir, log=print) -> dict:
 
         params = jax.device_get(state.params)
         config = T.run_config(model_cfg, tcfg, cfg.loss, ds)
-        config["e2e"] = {"name": cfg.name, "schedule": cfg.schedule, "final_lr_frac": cfg.final_lr_frac}
+        config["e2e"] = {
+            "name": cfg.name,
+            "schedule": cfg.schedule,
+            "final_lr_frac": cfg.final_lr_frac,
+        }
         ckpt.export_model(params, model_dir, config)
     finally:
         writer.wait()  # the dataset is complete on disk before the clock stops
@@ -391,7 +400,13 @@ def run(cfg: E2EConfig, out_dir, log=print) -> dict:
     t0 = time.perf_counter()
     loaded = ckpt.load_checkpoint(model_dir)
     report = travelling_report(
-        loaded, rob, ds, split="test", max_poses=cfg.eval_poses, seed=cfg.seed, n_points=cfg.eval_points
+        loaded,
+        rob,
+        ds,
+        split="test",
+        max_poses=cfg.eval_poses,
+        seed=cfg.seed,
+        n_points=cfg.eval_points,
     )
     eval_s = time.perf_counter() - t0
     record = {
