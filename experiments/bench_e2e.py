@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -85,7 +86,7 @@ def print_record(r: dict) -> None:
         + ", ".join(f"{k[:-2]} {v:.1f}" for k, v in r["stages_s"].items())
     )
     print(
-        f"[{r['config']}] total to checkpoint {r['total_to_checkpoint_s']:.1f} s "
+        f"[{r['config']}] total {r['total_s']:.1f} s from the process start to the checkpoint "
         f"(target {r['targets']['total_s']:.0f}); {r['steps']} steps at {r['train_step_ms']:.2f} ms; "
         f"collection {r['collect_poses_per_s']:.0f} poses/s; report {r['eval_s']:.1f} s"
     )
@@ -100,14 +101,29 @@ def print_record(r: dict) -> None:
     )
 
 
+def process_age_s() -> float:
+    """Seconds since this process started (Linux /proc; 0 elsewhere): the interpreter's start
+    and the imports, which the end-to-end time includes."""
+    try:
+        with open("/proc/self/stat") as f:
+            start = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            return max(0.0, float(f.read().split()[0]) - start / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def main(argv=None) -> dict:
     a = parse_args(argv)
     try:
         cfg = build(a)
         out_dir = Path(a.out_dir or f"runs/e2e-{cfg.name}")
-        rec = E.run(cfg, out_dir)
+        rec = E.run(cfg, out_dir, startup_s=process_age_s())
     except (ValueError, FileNotFoundError) as e:  # user mistakes: one line, no traceback
         sys.exit(f"bench e2e: error: {e}")
+    except FloatingPointError as e:  # a recipe that diverged is a result too
+        write_json(f"e2e-{cfg.name}", {"config": cfg.name, "error": str(e)}, a.out)
+        sys.exit(f"bench e2e: {cfg.name} diverged: {e}")
     if a.drop_data:
         shutil.rmtree(out_dir / "data", ignore_errors=True)
     print_record(rec)

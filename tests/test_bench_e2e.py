@@ -22,6 +22,7 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
 
     # the record: every stage timed, metrics present and finite
     assert set(rec["stages_s"]) == {
+        "startup_s",
         "setup_s",
         "compile_s",
         "collect_s",
@@ -29,7 +30,7 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
         "train_s",
         "checkpoint_s",
     }
-    assert rec["total_to_checkpoint_s"] >= sum(rec["stages_s"].values()) - 1e-6
+    assert rec["total_s"] >= sum(rec["stages_s"].values()) - 1e-6
     h = rec["heldout_travelling"]
     for k in ("surface_mm", "surface_wrong_mm", "offsurface_mm", "offsurface_wrong_mm"):
         assert np.isfinite(h[k]) and h[k] > 0

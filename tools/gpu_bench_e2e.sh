@@ -113,10 +113,12 @@ for name, r in recs.items():
             print(f"{row['impl']:26s} {row['step_ms']:9.2f} ms/step  ({row['poses']} x {row['points_per_pose']})")
         for k, v in r["ratios"].items():
             print(f"  {k}: {v:.2f}x")
+    elif str(r.get("stage", "")).startswith("e2e") and "error" in r:
+        print(f"{r['config']:8s} FAILED: {r['error']}")
     elif str(r.get("stage", "")).startswith("e2e"):
         h = r["heldout_travelling"]
         st = " ".join(f"{k[:-2]}={v:.1f}" for k, v in r["stages_s"].items())
-        print(f"{r['config']:8s} total {r['total_to_checkpoint_s']:6.1f} s  surface {h['surface_mm']:.2f} mm "
+        print(f"{r['config']:8s} total {r['total_s']:6.1f} s  surface {h['surface_mm']:.2f} mm "
               f"(wrong {h['surface_wrong_mm']:.0f})  1-10cm {h['offsurface_mm']:.2f} mm "
               f"(wrong {h['offsurface_wrong_mm']:.0f})  step {r['train_step_ms']:.2f} ms  [{st}]  meets {r['meets']}")
     elif r.get("stage") == "render":

@@ -284,9 +284,11 @@ def _pad(a, n):
     return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)])
 
 
-def run(cfg: E2EConfig, out_dir, log=print) -> dict:
+def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     """Runs the recipe into `out_dir` (must be empty or absent): dataset in `out_dir/data`,
-    checkpoint in `out_dir/model`. Returns the record (stage times, metrics, config)."""
+    checkpoint in `out_dir/model`. Returns the record (stage times, metrics, config).
+    `startup_s`: what the process spent before this call (interpreter start and imports),
+    counted in the total the target is judged on."""
     t_start = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -411,7 +413,8 @@ def run(cfg: E2EConfig, out_dir, log=print) -> dict:
     eval_s = time.perf_counter() - t0
     record = {
         "config": cfg.name,
-        "stages_s": times,
+        "stages_s": {"startup_s": float(startup_s), **times},
+        "total_s": float(startup_s) + total,
         "total_to_checkpoint_s": total,
         "eval_s": eval_s,
         "heldout_travelling": report,
@@ -422,7 +425,7 @@ def run(cfg: E2EConfig, out_dir, log=print) -> dict:
         "final_loss": history[-1] if history else None,
         "targets": TARGETS,
         "meets": {
-            "total_s": total <= TARGETS["total_s"],
+            "total_s": float(startup_s) + total <= TARGETS["total_s"],
             "surface_mm": report["surface_mm"] <= TARGETS["surface_mm"],
             "offsurface_mm": report["offsurface_mm"] <= TARGETS["offsurface_mm"],
         },
