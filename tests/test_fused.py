@@ -8,6 +8,7 @@ import pytest
 
 from vsm_jax.core.model import ModelConfig, init_params, query_sdf
 from vsm_jax.kernels import fused as fused
+from vsm_jax.kernels.config import WgmmaConfig
 
 
 def _reference(params, x, a):
@@ -68,32 +69,48 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(chunks, vec, x, C, H, n_hidden):
+def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
-    (`fused_wgmma.rows`, chunks in `_plan`'s order): x f32[P, N, 3] -> field before the
-    output bias."""
-    from vsm_jax.kernels.wgmma import _CH, rows
+    (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
+    order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads
+    an input block before its sines, reuses an accumulator before its block is done or takes
+    a block's sines before its GEMM groups have completed (wgmma.wait_group semantics: all
+    but the n most recent groups)."""
+    from vsm_jax.kernels.wgmma import _CH, blocks, rows, schedule
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
     kc, kh = C // _CH, H // _CH
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
+    bl = blocks(kc, kh, n_hidden)
     out = []
     for p in range(x.shape[0]):
         v = vec[p]
         w0 = np.stack([np.concatenate([v[r_w0[d] + k] for k in range(kc)]) for d in range(3)])
         b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
-        h = np.sin(x[p] @ w0 + b0)
-        c = 0
-        for li in range(n_hidden + 1):
-            nk = kc if li == 0 else kh
-            cols = []
-            for n in range(kh):
-                z = sum(h[:, k * _CH : (k + 1) * _CH] @ chunks[c + k] for k in range(nk))
-                cols.append(np.sin(z + v[r_b[li + 1] + n]))
-                c += nk
-            h = np.concatenate(cols, axis=1)
-        w_out = np.concatenate([v[r_out + n] for n in range(kh)])
-        out.append(h @ w_out)
+        h0 = np.sin(x[p] @ w0 + b0)
+        h = {(-1, k): h0[:, k * _CH : (k + 1) * _CH] for k in range(kc)}
+        acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
+        for op, j, k in schedule(kc, kh, n_hidden, pipeline):
+            li, n, nk, first = bl[j]
+            s = j % 2 if pipeline else 0
+            bias = v[r_b[li + 1] + n]
+            if op == "mma":
+                if k == 0:
+                    assert owner[s] is None, f"accumulator {s} reused before block {owner[s]}"
+                    owner[s], acc[s] = j, (bias if pipeline else 0.0)
+                assert owner[s] == j
+                acc[s] = acc[s] + h[(li - 1, k)] @ chunks[first + k]  # KeyError: no input yet
+                in_flight.append(j)
+                continue
+            in_flight = in_flight[len(in_flight) - k :] if k else []
+            assert j not in in_flight, f"block {j}'s sines before its GEMMs completed"
+            a = np.sin(acc[s] + (0.0 if pipeline else bias))
+            owner[s] = None
+            if li < n_hidden:
+                h[(li, n)] = a
+            else:
+                f = f + a @ v[r_out + n]
+        out.append(f)
     return np.stack(out)
 
 
@@ -112,6 +129,117 @@ def test_wgmma_operands_reproduce_the_model(trained):
     # bf16 weight chunks (the kernel's operands) against the f32 model: sub-millimetre
     err = np.abs(got - np.asarray(_reference(trained, x, a)))
     assert np.median(err) < 3e-4 and err.max() < 3e-3, (np.median(err), err.max())
+
+
+def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
+    """The two-accumulator schedule (`WgmmaConfig.pipeline`) takes the same sums in another
+    order: the emulation of both agrees to float64 rounding, for the paper's network and
+    for narrower and deeper ones; and the ring it needs is what `ring_need` says."""
+    from vsm_jax.kernels import wgmma as W
+
+    rng = np.random.default_rng(7)
+    x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 64, 3)).astype(np.float32)
+    a = rng.uniform(-1.5, 1.5, (2, 4)).astype(np.float32)
+    nets = [
+        trained,
+        init_params(jax.random.PRNGKey(1), ModelConfig(head_width=128, head_layers=4)),
+        init_params(jax.random.PRNGKey(2), ModelConfig(coord_width=256, head_layers=2)),
+    ]
+    for params in nets:
+        folded = fused.fold(params, jnp.asarray(a), "float32")
+        chunks, vec = W.pack(folded)
+        C, H = folded["w1"].shape
+        nh = len(folded["hidden"])
+        serial = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline=False)
+        piped = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline=True)
+        np.testing.assert_allclose(piped, serial, rtol=1e-12, atol=1e-12)
+        # both consume the chunks in the order the memory warpgroup streams them
+        bl = W.blocks(C // 128, H // 128, nh)
+        for pipeline in (False, True):
+            ops = W.schedule(C // 128, H // 128, nh, pipeline)
+            order = [bl[j][3] + k for op, j, k in ops if op == "mma"]
+            assert order == list(range(len(chunks)))
+    # the paper's network: one block's 2 chunks at a time serially, 4 with two accumulators
+    assert W.ring_need(1, 2, 2, False) == 2 and W.ring_need(1, 2, 2, True) == 4
+    assert W.ring_need(1, 2, 2, True, resident=2) == 4
+
+
+def _kernel_mlir(cfg, folded):
+    """The Mosaic GPU kernel's MLIR for cfg, as the lowering hands it to its serialiser."""
+    from jax import export
+    from jax.experimental.mosaic.gpu import core as MC
+
+    from vsm_jax.kernels import wgmma as W
+
+    texts, orig = [], MC._run_serde_pass
+
+    def grab(module, **kw):
+        texts.append(module.operation.get_asm(enable_debug_info=False))
+        return orig(module, **kw)
+
+    MC._run_serde_pass = grab
+    try:
+        f = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, cfg=cfg, num_sms=132))
+        export.export(f, platforms=["cuda"])(
+            folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
+        )
+    finally:
+        MC._run_serde_pass = orig
+    assert texts, "the kernel's module was not captured"
+    return texts[-1]
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        WgmmaConfig(pipeline=True),
+        WgmmaConfig(resident=2),
+        WgmmaConfig(pipeline=True, resident=2, regs=240),
+    ],
+    ids=["pipeline", "resident2", "pipeline-resident2-regs240"],
+)
+def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
+    """Each schedule variant lowers for CUDA, and its compute warpgroups commit wgmma groups
+    and wait on them in exactly `schedule`'s order (one group a K chunk, wait_group n where
+    the schedule takes a block's sines)."""
+    import re
+
+    from vsm_jax.kernels import wgmma as W
+
+    folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
+    text = _kernel_mlir(cfg, folded)
+    got = [
+        "C" if m.group(1) == "commit" else f"W{m.group(2)}"
+        for m in re.finditer(r"nvvm\.wgmma\.(commit|wait)\.group\.sync\.aligned(?: (\d+))?", text)
+    ]
+    want = ["C" if op == "mma" else f"W{n}" for op, _, n in W.schedule(1, 2, 2, cfg.pipeline)]
+    assert got == want
+    regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
+    assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
+
+
+def test_wgmma_config_rejects_bad_schedules(trained):
+    from jax import export
+
+    from vsm_jax.kernels import wgmma as W
+
+    with pytest.raises(ValueError, match="regs"):
+        WgmmaConfig(regs=248)
+    with pytest.raises(ValueError, match="two different schedules"):
+        WgmmaConfig(pipeline=True, pingpong=True)
+    folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
+    # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 resident chunks
+    # leave 6 streamed, which a ring of 4 does not divide; 4 + 4 chunks overflow shared memory
+    for cfg in (
+        WgmmaConfig(pipeline=True, slots=2),
+        WgmmaConfig(resident=4, slots=4),
+        WgmmaConfig(resident=5, slots=5),
+    ):
+        with pytest.raises(ValueError, match="weight ring"):
+            export.export(
+                jax.jit(lambda fo, x, c=cfg: W.wgmma_forward(fo, x, cfg=c, num_sms=132)),
+                platforms=["cuda"],
+            )(folded, jax.ShapeDtypeStruct((1, 256, 3), jnp.float32))
 
 
 def test_wgmma_kernel_lowers_for_cuda(trained):
@@ -133,7 +261,9 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
         with pytest.raises(ValueError, match="weight ring"):
             export.export(
                 jax.jit(
-                    lambda fo, x, s=slots: fused_wgmma.wgmma_forward(fo, x, slots=s, num_sms=132)
+                    lambda fo, x, s=slots: fused_wgmma.wgmma_forward(
+                        fo, x, cfg=WgmmaConfig(slots=s), num_sms=132
+                    )
                 ),
                 platforms=["cuda"],
             )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))

@@ -29,3 +29,38 @@ class KernelConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"KernelConfig.{name} must be a positive integer, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class WgmmaConfig:
+    """The Mosaic GPU forward kernel's schedule (`kernels.wgmma.wgmma_forward`). The defaults
+    are the layout measured at 1.53e9 points/s on an H100 (docs/speed.md); the other fields
+    are opt-in variants, to be made defaults only by a measurement on the card."""
+
+    slots: int | None = None  # weight ring slots, 32 KB each (None: wgmma.default_slots)
+    # FlashAttention-3's ping-pong: the two compute warpgroups alternate by a barrier
+    pingpong: bool = False
+    # two accumulators a warpgroup: the next output block's GEMMs (and the next layer's, as
+    # soon as their input block exists) are issued before this block's sines, so the tensor
+    # cores work while the same warpgroup takes its sines
+    pipeline: bool = False
+    # leading weight chunks (in order of use) loaded once per CTA and kept in shared memory
+    # for all its tiles instead of streamed through the ring every tile (fewer L2 reads)
+    resident: int = 0
+    # registers a compute-warpgroup thread gets by setmaxnreg (the memory warpgroup gets
+    # what is left of the launch's 168 x 384: 504 - 2 x regs, at least 24)
+    regs: int = 232
+
+    def __post_init__(self):
+        if self.slots is not None and (not isinstance(self.slots, int) or self.slots < 1):
+            raise ValueError(
+                f"WgmmaConfig.slots must be a positive integer or None, got {self.slots!r}"
+            )
+        if not isinstance(self.resident, int) or self.resident < 0:
+            raise ValueError(f"WgmmaConfig.resident must be >= 0, got {self.resident!r}")
+        if not isinstance(self.regs, int) or self.regs % 8 or not 168 <= self.regs <= 240:
+            raise ValueError(
+                f"WgmmaConfig.regs must be a multiple of 8 in 168..240, got {self.regs!r}"
+            )
+        if self.pingpong and self.pipeline:
+            raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")

@@ -16,6 +16,14 @@ never drains between tiles. Same arithmetic as `fused.fused_forward`: the 3 -> C
 layer in f32 on the FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
 (`tools/gpu_fused_probe.py OUT wgmma:5`, 16.8 M points of one pose, docs/speed.md): 1.53e9
 points/s on an H100 against 8.65e8 for the Triton kernel in the same call, the same error.
+
+By an estimate of cycles per 128-point tile and SM (docs/speed.md) that speed is the GEMMs'
+~10 k cycles plus the sines' ~7 k one after the other: both warpgroups wait on the same
+weight chunk, issue their GEMMs together and take their sines together. `WgmmaConfig` holds
+the schedules that attack this, opt-in until measured on the card: `pipeline` (two
+accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`), `resident`
+(leading weight chunks kept in shared memory instead of re-streamed from L2 every tile),
+`regs` (the compute warpgroups' register share) and FlashAttention-3's `pingpong`.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from vsm_jax.core.fieldgrad import body_config
+from vsm_jax.kernels.config import WgmmaConfig
 
 _BM = 64  # points per compute warpgroup (the wgmma M)
 _CH = 128  # chunk width: weights stream as _CH x _CH tiles, outputs form in _CH columns
@@ -47,7 +56,8 @@ def _plan(C: int, H: int, n_hidden: int):
     ]
 
 
-_MAX_SLOTS = 6  # 6 x 32 KB of weights + ~25 KB of x, vectors and output: 227 KB of smem
+_MAX_CHUNKS = 6  # ring + resident chunks: 6 x 32 KB of weights + ~25 KB of x, vectors, output
+_SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
 
 
 def rows(kc: int, kh: int, n_hidden: int):
@@ -58,13 +68,105 @@ def rows(kc: int, kh: int, n_hidden: int):
     return r_w0, r_b, 4 * kc + (n_hidden + 1) * kh
 
 
+def blocks(kc: int, kh: int, n_hidden: int):
+    """A tile's output blocks in order: (layer, column block n, K chunks, first chunk), the
+    chunks numbered as in `_plan`."""
+    out, c = [], 0
+    for li in range(n_hidden + 1):
+        nk = kc if li == 0 else kh
+        for n in range(kh):
+            out.append((li, n, nk, c))
+            c += nk
+    return out
+
+
+def schedule(kc: int, kh: int, n_hidden: int, pipeline: bool):
+    """A compute warpgroup's steps for one tile: ("mma", j, k) issues block j's GEMM over its
+    K chunk k (one wgmma group); ("done", j, n) waits until at most the n groups issued after
+    block j's are in flight, then takes block j's sines. Without pipeline each block's GEMMs
+    are followed by its sines. With it, block j accumulates in accumulator j % 2 and each
+    GEMM is issued as soon as its input block has its sines and its accumulator is free, so
+    the next block's (and the next layer's first) GEMMs run while this block's sines do. The
+    chunks are consumed in `_plan`'s order either way (the memory warpgroup's stream)."""
+    bl = blocks(kc, kh, n_hidden)
+    ops = []
+    if not pipeline:
+        for j, (_, _, nk, _) in enumerate(bl):
+            ops += [("mma", j, k) for k in range(nk)] + [("done", j, 0)]
+        return ops
+    done, ready, last, groups = set(), set(), {}, 0
+    j = k = 0
+    while len(done) < len(bl):
+        while j < len(bl):
+            li, _, nk, _ = bl[j]
+            if not ((li == 0 or (li - 1, k) in ready) and (j < 2 or j - 2 in done)):
+                break
+            ops.append(("mma", j, k))
+            groups += 1
+            k += 1
+            if k == nk:
+                last[j], j, k = groups, j + 1, 0
+        oldest = min(set(range(len(bl))) - done)
+        if oldest not in last:  # cannot happen for the layouts `blocks` makes
+            raise AssertionError("schedule: the oldest block has GEMMs not yet issued")
+        ops.append(("done", oldest, groups - last[oldest]))
+        done.add(oldest)
+        ready.add(bl[oldest][:2])
+    return ops
+
+
+def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0) -> int:
+    """The most streamed chunks a schedule holds at once (issued, not yet freed): a ring of
+    fewer slots deadlocks."""
+    bl = blocks(kc, kh, n_hidden)
+    held = need = 0
+    for op, j, k in schedule(kc, kh, n_hidden, pipeline):
+        if op == "mma":
+            held += bl[j][3] + k >= resident
+            need = max(need, held)
+        else:
+            held -= sum(bl[j][3] + i >= resident for i in range(bl[j][2]))
+    return need
+
+
 def default_slots(C: int, H: int, n_hidden: int) -> int | None:
     """The largest ring that divides a tile's chunks (so slots repeat from tile to tile) and
     holds an output block's K chunks at once (each block waits on all of them before it frees
     any); None where no ring fits."""
     n, need = len(_plan(C, H, n_hidden)), max(C, H) // _CH
-    fits = [s for s in range(need, min(5, _MAX_SLOTS) + 1) if n % s == 0]
+    fits = [s for s in range(need, min(5, _MAX_CHUNKS) + 1) if n % s == 0]
     return max(fits) if fits else None
+
+
+def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
+    """The ring's slots for this network under cfg, or a ValueError naming what does not fit:
+    the streamed chunks must divide into the ring (slots repeat from tile to tile), the ring
+    must hold what the schedule keeps in flight (`ring_need`), and the ring and the resident
+    chunks must fit shared memory."""
+    n_chunks = len(_plan(C, H, n_hidden))
+    kc, kh = C // _CH, H // _CH
+    slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden)
+    if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
+        fits = [
+            s
+            for s in range(1, _MAX_CHUNKS - cfg.resident + 1)
+            if (n_chunks - cfg.resident) % s == 0
+        ]
+        slots = max(fits) if fits else None
+    streamed = n_chunks - cfg.resident
+    need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident) if streamed > 0 else 0
+    if cfg.resident >= n_chunks or slots is None or streamed % slots or slots < need:
+        raise ValueError(
+            f"slots={slots}, resident={cfg.resident}: the weight ring must divide the "
+            f"{streamed} streamed chunks of a tile and hold the {need} that the schedule keeps "
+            f"in flight"
+        )
+    if slots + cfg.resident > _MAX_CHUNKS:
+        raise ValueError(
+            f"slots={slots}, resident={cfg.resident}: the weight ring and the resident chunks "
+            f"hold at most {_MAX_CHUNKS} chunks of 32 KB in shared memory"
+        )
+    return slots
 
 
 def supports(params: dict) -> bool:
@@ -108,20 +210,15 @@ def pack(folded: dict):
     return chunks, vec
 
 
-@functools.partial(jax.jit, static_argnames=("slots", "num_sms", "pingpong"))
-def wgmma_forward(
-    folded: dict, x, *, slots: int | None = None, num_sms: int | None = None, pingpong: bool = False
-):
+@functools.partial(jax.jit, static_argnames=("cfg", "num_sms"))
+def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms: int | None = None):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for `fused.fold`'s poses. GPU
     (sm_90) only: Mosaic GPU's interpreter (private in jax 0.10) covers neither the
-    register A operand nor the layouts this kernel uses, so the CPU tests check its operands
-    and its lowering instead.
-    slots: weight chunks in flight (32 KB of shared memory each; must divide the chunks of
-    a tile and hold an output block's K chunks; None: `default_slots`, 5 for the paper's
-    network of 10 chunks). pingpong: alternate the two compute warpgroups by a
-    barrier (FlashAttention-3's schedule: one's sines run while the other's GEMM does)
-    instead of leaving the interleaving to the warp schedulers."""
-    import jax.experimental.pallas as pl
+    register A operand nor the layouts this kernel uses, so the CPU tests check its operands,
+    its schedule and its lowering instead.
+    cfg: the schedule (`kernels.config.WgmmaConfig`; the default is the measured layout:
+    5 weight slots for the paper's network of 10 chunks, no ping-pong, one accumulator)."""
+    import jax.experimental.pallas as pl  # Mosaic GPU: imported only where the kernel is built
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
     P, N, _ = x.shape
@@ -131,17 +228,16 @@ def wgmma_forward(
     n_hidden = len(folded["hidden"])
     plan = _plan(C, H, n_hidden)
     n_chunks = len(plan)
+    slots = check_config(C, H, n_hidden, cfg)
+    res = cfg.resident
     chunks, vec = pack(folded)
     R = vec.shape[1]
     kc, kh = C // _CH, H // _CH
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
-    if slots is None:
-        slots = default_slots(C, H, n_hidden)
-    if slots is None or n_chunks % slots or not max(kc, kh) <= slots <= _MAX_SLOTS:
-        raise ValueError(
-            f"slots={slots}: the weight ring must divide the {n_chunks} chunks of a tile, hold "
-            f"an output block's {max(kc, kh)} K chunks and fit shared memory (<= {_MAX_SLOTS})"
-        )
+    bl = blocks(kc, kh, n_hidden)
+    ops = schedule(kc, kh, n_hidden, cfg.pipeline)
+    pingpong = cfg.pingpong
+    mem_regs = 504 - 2 * cfg.regs  # the rest of the launch's 168 x 384 registers
 
     tile = _WGS * _BM
     n_pad = -N % tile
@@ -157,16 +253,30 @@ def wgmma_forward(
     tiling = plgpu.TilingTransform((8, 64))
     swizzle = plgpu.SwizzleTransform(128)
 
-    def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, o_smem, bars):
-        x_full, v_full, x_free, w_full, w_free, sched = bars
+    def slot_of(c):  # streamed chunk c's ring slot (the pattern repeats every tile)
+        return (c - res) % slots
+
+    def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, bars):
+        x_full, v_full, x_free, w_full, w_free, sched, *r_full = bars
+        r_full = r_full[0] if res else None
         wg = lax.axis_index("wg")
         sm = lax.axis_index("sm")
         n_tiles = (total - sm + G - 1) // G  # this CTA's tiles: sm, sm + G, ...
 
+        def weights(c):  # chunk c's shared-memory ref, after waiting for it if streamed
+            if c < res:
+                return r_smem.at[c]
+            plgpu.barrier_wait(w_full.at[slot_of(c)])
+            return w_smem.at[slot_of(c)]
+
+        def free(c):
+            if c >= res:
+                plgpu.barrier_arrive(w_free.at[slot_of(c)])
+
         @pl.when(wg < _WGS)
         def _compute():
-            plgpu.set_max_registers(232, action="increase")
-            rows = pl.ds(wg * _BM, _BM)
+            plgpu.set_max_registers(cfg.regs, action="increase")
+            rows_ = pl.ds(wg * _BM, _BM)
 
             def rendezvous():
                 if pingpong:
@@ -177,15 +287,12 @@ def wgmma_forward(
                 v = plgpu.load(v_smem.at[slot, r], (), layout=col_l)
                 return lax.broadcast_in_dim(v, (_BM, _CH), [1])
 
-            def tile_body(i, carry):
-                g = sm + i * G
-                p, t = g // T, g % T
-                s2 = lax.rem(i, 2)
+            def coord_layer(s2):
                 plgpu.barrier_wait(x_full.at[s2])
                 plgpu.barrier_wait(v_full.at[s2])
                 xs = [
                     lax.broadcast_in_dim(
-                        plgpu.load(x_smem.at[s2, d, rows], (), layout=row_l), (_BM, _CH), [0]
+                        plgpu.load(x_smem.at[s2, d, rows_], (), layout=row_l), (_BM, _CH), [0]
                     )
                     for d in range(3)
                 ]
@@ -195,26 +302,27 @@ def wgmma_forward(
                     for d in range(3):
                         z = z + xs[d] * col(s2, r_w0[d] + k)
                     h.append(jnp.sin(z).astype(jnp.bfloat16))
-                c = 0
+                return h
+
+            def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
+                h = coord_layer(s2)
                 out = None
                 for li in range(n_hidden + 1):
                     nk = kc if li == 0 else kh
                     new = []
                     for n in range(kh):
-                        first = c
+                        first = bl[li * kh + n][3]
 
                         def mma(acc_ref, first=first, h=h, nk=nk):
                             rendezvous()  # the other warpgroup has issued its GEMM
                             for k in range(nk):
-                                plgpu.barrier_wait(w_full.at[(first + k) % slots])
-                                plgpu.wgmma(acc_ref, h[k], w_smem.at[(first + k) % slots])
+                                plgpu.wgmma(acc_ref, h[k], weights(first + k))
                             rendezvous()  # ... and now takes its sines while this GEMM runs
                             return acc_ref[...]
 
                         acc = pl.run_scoped(mma, plgpu.ACC((_BM, _CH), jnp.float32))
                         for k in range(nk):
-                            plgpu.barrier_arrive(w_free.at[(first + k) % slots])
-                        c += nk
+                            free(first + k)
                         a = jnp.sin(acc + col(s2, r_b[li + 1] + n))
                         if li < n_hidden:
                             new.append(a.astype(jnp.bfloat16))
@@ -222,6 +330,39 @@ def wgmma_forward(
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
                     h = new
+                return out
+
+            def pipelined_tile(s2):  # two accumulators, `schedule`'s order
+                h = {(-1, k): t for k, t in enumerate(coord_layer(s2))}
+
+                def run(acc0, acc1):
+                    accs, out = (acc0, acc1), None
+                    for op, j, k in ops:
+                        li, n, nk, first = bl[j]
+                        acc = accs[j % 2]
+                        if op == "mma":
+                            if k == 0:  # the accumulator starts at the block's bias
+                                acc[...] = col(s2, r_b[li + 1] + n)
+                            plgpu.wgmma(acc, h[(li - 1, k)], weights(first + k))
+                            continue
+                        a = jnp.sin(plgpu.wgmma_accumulator_load(acc, wait_n=k))
+                        for i in range(nk):
+                            free(first + i)
+                        if li < n_hidden:
+                            h[(li, n)] = a.astype(jnp.bfloat16)
+                        else:
+                            part = jnp.sum(a * col(s2, r_out + n), axis=1)
+                            out = part if out is None else out + part
+                    return out
+
+                acc_t = plgpu.ACC((_BM, _CH), jnp.float32)
+                return pl.run_scoped(run, acc_t, acc_t)
+
+            def tile_body(i, carry):
+                g = sm + i * G
+                p, t = g // T, g % T
+                s2 = lax.rem(i, 2)
+                out = pipelined_tile(s2) if cfg.pipeline else serial_tile(s2)
                 plgpu.barrier_arrive(x_free.at[s2])
                 plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # o_smem's last copy has read it
                 o_smem.at[wg][...] = out
@@ -229,6 +370,8 @@ def wgmma_forward(
                 plgpu.copy_smem_to_gmem(o_smem.at[wg], o_ref.at[p, pl.ds(t * tile + wg * _BM, _BM)])
                 return carry
 
+            for c in range(res):  # the resident chunks, loaded once
+                plgpu.barrier_wait(r_full.at[c])
             if pingpong:  # warpgroup 1 runs one rendezvous behind; both pass as many
                 pl.when(wg == 1)(rendezvous)
             lax.fori_loop(0, n_tiles, tile_body, 0)
@@ -238,7 +381,9 @@ def wgmma_forward(
 
         @pl.when(wg == _WGS)
         def _memory():
-            plgpu.set_max_registers(40, action="decrease")
+            plgpu.set_max_registers(mem_regs, action="decrease")
+            for c in range(res):
+                plgpu.copy_gmem_to_smem(w_ref.at[c], r_smem.at[c], r_full.at[c])
 
             def tile_body(i, carry):
                 g = sm + i * G
@@ -253,9 +398,9 @@ def wgmma_forward(
                     x_ref.at[p, :, pl.ds(t * tile, tile)], x_smem.at[s2], x_full.at[s2]
                 )
                 plgpu.copy_gmem_to_smem(vec_ref.at[p], v_smem.at[s2], v_full.at[s2])
-                for c in range(n_chunks):
-                    slot = c % slots
-                    if c >= slots:
+                for c in range(res, n_chunks):
+                    slot = slot_of(c)
+                    if c - res >= slots:
                         plgpu.barrier_wait(w_free.at[slot])
                     else:
 
@@ -268,13 +413,15 @@ def wgmma_forward(
 
             lax.fori_loop(0, n_tiles, tile_body, 0)
 
+    w_t = dict(transforms=(tiling, swizzle))
     out = plgpu.kernel(
         body,
         out_type=jax.ShapeDtypeStruct((P, Np), jnp.float32),
         scratch_types=[
             plgpu.SMEM((2, 8, tile), jnp.float32),
             plgpu.SMEM((2, R, _CH), jnp.float32),
-            plgpu.SMEM((slots, _CH, _CH), jnp.bfloat16, transforms=(tiling, swizzle)),
+            plgpu.SMEM((slots, _CH, _CH), jnp.bfloat16, **w_t),
+            plgpu.SMEM((res, _CH, _CH), jnp.bfloat16, **w_t) if res else None,
             plgpu.SMEM((_WGS, _BM), jnp.float32),
             (
                 plgpu.Barrier(num_barriers=2),
@@ -283,7 +430,8 @@ def wgmma_forward(
                 plgpu.Barrier(num_barriers=slots),
                 plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots),
                 plgpu.Barrier(num_arrivals=_WGS),
-            ),
+            )
+            + ((plgpu.Barrier(num_barriers=res),) if res else ()),
         ],
         grid=(G,),
         grid_names=("sm",),
