@@ -21,6 +21,16 @@ from vsm_jax.core.model import PAPER_SCENE_BOX, ModelConfig
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.training import loop as T
 
+# dense bf16 tensor-core peak of an H100 SXM (and an H200: the same chip), TFLOP/s
+BF16_PEAK_TFLOPS = 989.0
+
+
+def step_flop_per_point(m: ModelConfig) -> int:
+    """GEMM FLOPs of a train step per point: the head's forward work 2 (C H + (L - 1) H^2)
+    six times over (forward, x-sweep, its adjoint, the forward's adjoint, and the two weight
+    gradients); the K = 3 coordinate products are left out."""
+    return 6 * 2 * (m.coord_width * m.head_width + (m.head_layers - 1) * m.head_width**2)
+
 
 def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
     rng = np.random.default_rng(seed)
@@ -78,7 +88,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32 matmuls at 'highest' precision (no TF32)",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 = Adam's first moment in bf16",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -102,7 +112,14 @@ def main(argv=None):
         prec = "highest" if v == "highest" else None
         gi = "autodiff" if "autodiff" in v else "fused" if "pallas" in v else "manual"
         # "f32out": the backward GEMMs' outputs in f32 (A/B)
-        vcfg = dataclasses.replace(cfg, grad_impl=gi, gemm_out_f32="f32out" in v)
+        vcfg = dataclasses.replace(
+            cfg,
+            grad_impl=gi,
+            gemm_out_f32="f32out" in v,
+            # "flatadam": Adam over one flattened vector; "mu16": its first moment in bf16
+            adam_flat="flatadam" in v,
+            adam_mu_dtype="bfloat16" if "mu16" in v else None,
+        )
         # the Pallas kernels' tiles (KernelConfig). A variant without tile parts runs the
         # default; one with any names all of its layout: -k64 K loop tile, s3 stages, w8 warps,
         # b128 points, n128 columns (-k1: K in one block; unnamed numbers: 8 warps, 128 points,
@@ -128,6 +145,7 @@ def main(argv=None):
             rows.append({"variant": v, "grad_impl": gi, "error": f"{type(e).__name__}: {e}"[:2000]})
             continue
         pts = a.poses * 2 * a.points
+        tflops = pts * step_flop_per_point(mcfg) / step_s / 1e12
         rows.append(
             {
                 "variant": v,
@@ -136,11 +154,15 @@ def main(argv=None):
                 "step_ms": step_s * 1e3,
                 "points_per_step": pts,
                 "points_per_s": pts / step_s,
+                "gemm_tflops": tflops,
+                "bf16_peak_fraction": tflops / BF16_PEAK_TFLOPS,
                 "loss": loss,
             }
         )
         print(
-            f"{v:22s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  (compile+first {first:.1f} s)"
+            f"{v:22s} step {step_s * 1e3:8.2f} ms  {pts / step_s:10.3g} points/s  "
+            f"{tflops:6.1f} TFLOP/s ({tflops / BF16_PEAK_TFLOPS:.1%} of bf16 peak)  "
+            f"(compile+first {first:.1f} s)"
         )
     write_json("train", {"config": dataclasses.asdict(cfg), "loss": a.loss, "results": rows}, a.out)
 

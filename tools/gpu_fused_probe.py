@@ -2,7 +2,11 @@
 hung compile cannot take the rest down), compile timed apart from the steady state, the
 error against the XLA model in f32, one JSON line appended to OUT/fused_probe.jsonl.
 
-    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:SLOTS][:pp]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
+    python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:OPTS]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
+
+wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
+slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident chunks, rN =
+N registers a compute thread (e.g. wgmma:pipe:r240, wgmma:res2:4).
 """
 
 import json
@@ -21,6 +25,37 @@ def steady(fn, *args, reps=10):
         out = fn(*args)
     jax.block_until_ready(out)
     return (time.perf_counter() - t) / reps
+
+
+def median_call(fn, *args, reps=9):
+    """Median seconds of single synchronised calls (the spread of `steady`'s mean)."""
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def wgmma_config(what):
+    """wgmma[:OPTS] -> a WgmmaConfig (see the module docstring)."""
+    from vsm_jax.kernels.config import WgmmaConfig
+
+    kw = {}
+    for t in what.split(":")[1:]:
+        if t.isdigit():
+            kw["slots"] = int(t)
+        elif t == "pp":
+            kw["pingpong"] = True
+        elif t == "pipe":
+            kw["pipeline"] = True
+        elif t.startswith("res") and t[3:].isdigit():
+            kw["resident"] = int(t[3:])
+        elif t.startswith("r") and t[1:].isdigit():
+            kw["regs"] = int(t[1:])
+        else:
+            raise ValueError(f"gpu_fused_probe: unknown wgmma option {t!r} in {what!r}")
+    return WgmmaConfig(**kw)
 
 
 def trivial(row):
@@ -79,9 +114,8 @@ def wgmma_probe(row, what, params, x, a):
     from vsm_jax.kernels import fused as F
     from vsm_jax.kernels import wgmma as W
 
-    parts = what.split(":")
-    nums = [int(t) for t in parts[1:] if t.isdigit()]
-    kw = dict(slots=nums[0] if nums else None, pingpong="pp" in parts)
+    kw = dict(cfg=wgmma_config(what))
+    row["config"] = repr(kw["cfg"])
     fo = F.fold(params, a)
     c = compile_and_check(
         row, jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw)), fo, x, params, a
@@ -140,7 +174,12 @@ def main():
             c = compile_and_check(row, fn, fo, x, params, a)
         if what != "xla":
             t = steady(c, fo, x)
-            row.update(s=t, points_per_s=N / t)
+            row.update(s=t, points_per_s=N / t, median_s=median_call(c, fo, x))
+            # bf16 GEMM work a point: 2 x (C H + (layers - 1) H^2) FLOP, against the card's
+            # dense bf16 peak (989 TFLOP/s on an H100 SXM)
+            C, H = fo["w1"].shape
+            flop = 2 * (C * H + len(fo["hidden"]) * H * H)
+            row.update(gemm_tflops=N / t * flop / 1e12, peak_fraction=N / t * flop / 989e12)
     print(row, flush=True)
     with open(f"{out_dir}/fused_probe.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")

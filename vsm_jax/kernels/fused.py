@@ -23,8 +23,8 @@ from jax.experimental import pallas as pl
 
 from vsm_jax.core import fieldgrad as FG
 from vsm_jax.core import model as M
-from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels import wgmma
+from vsm_jax.kernels.config import KernelConfig
 
 _TWO_PI = 2.0 * math.pi
 
@@ -351,6 +351,7 @@ def _mm_epilogue(
         in_specs=specs,
         out_specs=out_specs,
         interpret=interpret,
+        name=f"epilogue_{kind}",  # the step's name in profiles (else all are "kernel")
         **kw,
     )(*args)
     res = tuple(o.reshape(P, N, M) for o in outs[: FG.N_OUT[kind]])

@@ -53,6 +53,10 @@ class TrainConfig:
     grad_impl: str = "auto"
     kernel: KernelConfig = KernelConfig()  # the Pallas kernels' tiles (grad_impl "fused")
     gemm_out_f32: bool = False  # "manual": the backward GEMMs write f32 (fieldgrad.XlaGemm)
+    # Adam on one flattened vector of all the weights (optax.flatten): a few large update
+    # kernels instead of a few per weight array
+    adam_flat: bool = False
+    adam_mu_dtype: str | None = None  # Adam's first moment's dtype ("bfloat16"; None: f32)
 
 
 def gemm_step(cfg: TrainConfig, grad_impl: str):
@@ -104,7 +108,12 @@ def make_optimizer(cfg: TrainConfig):
         )
     else:
         raise ValueError(f"schedule must be 'cosine' or 'constant'; got {cfg.schedule!r}")
-    return optax.adam(lr)
+    if cfg.adam_mu_dtype not in (None, "float32", "bfloat16"):
+        raise ValueError(
+            f"adam_mu_dtype must be None, 'float32' or 'bfloat16'; got {cfg.adam_mu_dtype!r}"
+        )
+    opt = optax.adam(lr, mu_dtype=cfg.adam_mu_dtype and jnp.dtype(cfg.adam_mu_dtype))
+    return optax.flatten(opt) if cfg.adam_flat else opt
 
 
 def data_mesh(devices=None) -> jax.sharding.Mesh:
