@@ -88,7 +88,7 @@ def main(argv=None):
         default="default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin",
         help="comma list: 'autodiff' in a name = jax.grad of jax.grad (else the hand-written "
         "backward, vsm_jax.fieldgrad); bf16 = bf16 matmuls (and kept activations); fastsin = "
-        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 = Adam's first moment in bf16",
+        "the polynomial sine; pallas = the hand-written backward with Pallas GEMM + epilogue kernels; f32out = the hand-written backward's GEMM outputs in f32; -k64s3w4b64n128 = the Pallas kernels' tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = column tiles of a row tile launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 = Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas kernel (KernelConfig.fuse_last)",
     )
     p.add_argument("--out", default="bench")
     a = p.parse_args(argv)
@@ -138,6 +138,10 @@ def main(argv=None):
                 col_sums="-cs" in v,
             )
             vcfg = dataclasses.replace(vcfg, kernel=kcfg)
+        if "fuselast" in v:  # the last layer's adjoint in one kernel (KernelConfig.fuse_last)
+            vcfg = dataclasses.replace(
+                vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_last=True)
+            )
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, LossConfig(kind=a.loss), ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)

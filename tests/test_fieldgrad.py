@@ -146,15 +146,17 @@ def test_bad_input(setup):
     [
         {"block_k": None, "col_first": False, "col_sums": False},
         {"block_k": 16, "stages": 2, "block_n": 16, "col_first": True, "col_sums": True},
+        {"block_n": 16, "fuse_last": True},
     ],
-    ids=["one-k-row-first-xla-sums", "k-loop-col-first-sums"],
+    ids=["one-k-row-first-xla-sums", "k-loop-col-first-sums", "fused-last-layer"],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     """gemm=PallasGemm (each GEMM and its elementwise neighbours in one Pallas kernel; run by
     the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile;
     with the K dimension in one block, row tiles first and the bias sums left to XLA, and as
     a loop over 16-wide K tiles with 16-column tiles launched column-first and the bias
-    gradient's sums taken in the zbar kernel."""
+    gradient's sums taken in the zbar kernel; and with the last layer's adjoint in one kernel
+    (`fuse_last`: z̄_L and the sums for its bias and the output weights from the GEMM)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 
@@ -173,6 +175,30 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)
     for g, r in zip(jax.tree_util.tree_leaves(got[1]), jax.tree_util.tree_leaves(ref[1])):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
+
+
+def test_fused_last_step_in_xla_matches_autodiff(setup):
+    """The "last" step (`XlaGemm(fuse_last=True)`): the same gradients as jax.grad of
+    jax.grad, in f32 and (as a descent direction) with bf16 GEMMs and residuals."""
+    from vsm_jax.core.fieldgrad import XlaGemm
+
+    p, x, a, _ = setup
+    wf = jax.random.normal(jax.random.PRNGKey(6), x.shape[:2])
+    wg = jax.random.normal(jax.random.PRNGKey(7), x.shape)
+
+    def grads(fg):
+        return jax.value_and_grad(lambda net: _loss(fg, {**p, "net": net}, x, a, wf, wg))(p["net"])
+
+    fused = XlaGemm(fuse_last=True)
+    got = grads(lambda p, x, k: field_and_grad(p, x, k, gemm=fused))
+    ref = grads(_autodiff)
+    np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)
+    for g, r in zip(jax.tree_util.tree_leaves(got[1]), jax.tree_util.tree_leaves(ref[1])):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
+    bf = grads(lambda p, x, k: field_and_grad(p, x, k, "bfloat16", "bfloat16", gemm=fused))
+    flat = lambda g: np.concatenate([np.ravel(t) for t in jax.tree_util.tree_leaves(g)])  # noqa: E731
+    c = flat(bf[1]) @ flat(ref[1]) / np.linalg.norm(flat(bf[1])) / np.linalg.norm(flat(ref[1]))
+    assert c > 0.99
 
 
 def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():

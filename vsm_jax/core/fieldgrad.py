@@ -45,16 +45,26 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 #   "mul"     x-sweep            e = d W^T         -> (e, cos z_prev * e)
 #   "mul2"    first adjoint      d̄ = ē W           -> (c̄ = d̄ e, ē' = d̄ cos z)
 #   "zbar"    second adjoint     h̄ = z̄ W^T         -> z̄' = h̄ cos z - c̄ sin z
+#   "last"    the last layer's first adjoint and the start of the second, fused (opt-in,
+#             `fuse_last`):  d̄ = ē W_L -> z̄_L = w (f̄ cos z_L - d̄ sin z_L), with the sums
+#             over each pose's points of z̄_L (bias gradient) and of d̄ cos z_L + f̄ sin z_L
+#             (output weights' gradient); b carries w = w_out, ins (cos z_L, sin z_L, f̄)
 # In XLA each is a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with
 # gemm=PallasGemm() each is one Pallas kernel that applies `epilogue` to the accumulator on
 # chip (vsm_jax.kernels.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
-N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1}
+N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1, "last": 1}
 
 
-def epilogue(kind, acc, ins, sincos=None):
+def epilogue(kind, acc, ins, sincos=None, vecs=()):
     """The elementwise part of step `kind` on the f32 GEMM result acc; ins are the tiles it
-    reads (residuals), sincos the (sin, cos) function of the forward step."""
+    reads (residuals), sincos the (sin, cos) function of the forward step, vecs the column
+    vectors it reads ("last": w_out). "last" returns z̄_L and the output weights' gradient
+    term, whose sums over points the caller takes (the second is not stored)."""
     f32 = jnp.float32
+    if kind == "last":
+        c, h, fb = (t.astype(f32) for t in ins)
+        (w,) = vecs
+        return w * (fb * c - acc * h), acc * c + fb * h
     if kind == "sincos":
         return (sincos or (lambda z: (jnp.sin(z), jnp.cos(z))))(acc)
     if kind == "mul":
@@ -79,8 +89,13 @@ class XlaGemm:
     several rad: bf16 would cost ~1e-2 rad of phase)."""
 
     out_f32: bool = False
+    fuse_last: bool = False  # the "last" step: z̄_L and its sums from the GEMM in one pass
 
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
+        if kind == "last":  # b is w_out; ins (cos z_L, sin z_L, f̄ (P, N))
+            acc = _mm(a, w, dt)
+            z, gw = epilogue(kind, acc, (ins[0], ins[1], ins[2][..., None]), vecs=(b,))
+            return z.astype(rdt), jnp.sum(z, axis=1), jnp.sum(gw, axis=1)
         out = jnp.float32 if (kind == "sincos" or self.out_f32) else rdt
         acc = _mm(a, w, dt, out).astype(jnp.float32)
         if b is not None:
@@ -144,15 +159,22 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
                 "mul2", e_bar, ws[i + 1], None, (es[i + 1], cs[i + 1]), dt, rdt, sine, gemm
             )
             c_bar.append(cb)
-    d_bar = _mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
-    c_bar.append((d_bar * w_out).astype(rdt))
-    gwo = jnp.einsum("pnm->m", d_bar * f32(cs[L])) + jnp.einsum("pn,pnm->m", f_bar, f32(hs[L]))
     gbo = jnp.sum(f_bar)
-
-    # Adjoint of the forward pass, from f (and every c̄_i) back to x.
-    h_bar = f_bar[..., None] * w_out
-    z_bar = (h_bar * f32(cs[L]) - f32(c_bar[L]) * f32(hs[L])).astype(rdt)
-    z_sum = None  # z̄'s sums over each pose's points, where the step returned them
+    if getattr(gemm, "fuse_last", False):
+        # d̄_L, c̄_L = d̄_L w_out, z̄_L and the sums for gb_L and gw_out in one step: d̄_L
+        # (f32) never reaches HBM
+        z_bar, z_sum, gwo_sum = _step(
+            "last", e_bar, ws[L], w_out, (cs[L], hs[L], f_bar), dt, rdt, sine, gemm
+        )
+        gwo = jnp.sum(gwo_sum, axis=0)
+    else:
+        d_bar = _mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
+        c_bar_L = (d_bar * w_out).astype(rdt)
+        gwo = jnp.einsum("pnm->m", d_bar * f32(cs[L])) + jnp.einsum("pn,pnm->m", f_bar, f32(hs[L]))
+        # Adjoint of the forward pass, from f (and every c̄_i) back to x.
+        h_bar = f_bar[..., None] * w_out
+        z_bar = (h_bar * f32(cs[L]) - f32(c_bar_L) * f32(hs[L])).astype(rdt)
+        z_sum = None  # z̄'s sums over each pose's points, where the step returned them
     for i in range(L, -1, -1):
         zf = f32(z_bar)
         if z_sum is None:

@@ -23,6 +23,10 @@ class KernelConfig:
     # the "zbar" kernel also sums z̄ over each pose's points for the bias gradient (saves XLA a
     # pass over the output)
     col_sums: bool = True
+    # the last layer's adjoint in one kernel ("last" step of core.fieldgrad): z̄_L and the
+    # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
+    # through HBM and three XLA passes over it
+    fuse_last: bool = False
 
     def __post_init__(self):
         for name in ("block", "num_warps", "stages"):

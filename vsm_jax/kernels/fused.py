@@ -299,16 +299,21 @@ def _mm_epilogue(
     row = spec((bm, K), lambda i, j: (i, 0))
     tile = spec((bm, bn), lambda i, j: (i, j))
     specs, args = [row, spec((K, bn), lambda i, j: (0, j))], [a2, w]
+    last = kind == "last"  # b is w_out (read, not added); ins' last entry f̄ is one per point
     if b is not None:
         if b.ndim == 2:  # one bias row per pose: tile i lies in pose i // T
             specs.append(spec((None, bn), lambda i, j: (i // T, j)))
         else:
             specs.append(spec((bn,), lambda i, j: (j,)))
         args.append(b.astype(jnp.float32))
-    for t in ins:
+    for t in ins[:-1] if last else ins:
         specs.append(tile)
         args.append(t.reshape(P * N, M))
+    if last:
+        specs.append(spec((bm,), lambda i, j: (i,)))
+        args.append(ins[-1].reshape(P * N).astype(jnp.float32))
     n_in = len(args)
+    n_sums = 2 if last else int(col_sums)
 
     bk = block_k or K
 
@@ -324,15 +329,21 @@ def _mm_epilogue(
             acc = jnp.dot(refs[0][...], refs[1][...], preferred_element_type=jnp.float32)
         else:
             acc = jax.lax.fori_loop(0, K // bk, body, jnp.zeros((bm, bn), jnp.float32))
-        if b is not None:
-            acc = acc + refs[2][...][None, :]
         extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
+        vecs = ()
+        if last:
+            vecs, extra[-1] = (refs[2][...][None, :],), extra[-1][:, None]
+        elif b is not None:
+            acc = acc + refs[2][...][None, :]
         mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
-        outs = FG.epilogue(kind, acc, extra, mufu)
-        for r, o in zip(refs[n_in:], outs):
+        outs = FG.epilogue(kind, acc, extra, mufu, vecs)
+        n_out = FG.N_OUT[kind]
+        for r, o in zip(refs[n_in : n_in + n_out], outs):
             r[...] = o.astype(r.dtype)
-        if col_sums:  # this tile's column sums of the first output (a bias gradient's share)
-            refs[-1][...] = jnp.sum(outs[0], axis=0)
+        # this tile's column sums: of the first output (a bias gradient's share) and, for
+        # "last", of the output weights' gradient term
+        for r, o in zip(refs[n_in + n_out :], (outs[0], outs[-1])[:n_sums]):
+            r[...] = jnp.sum(o, axis=0)
 
     kw = {}
     if not interpret:
@@ -341,7 +352,7 @@ def _mm_epilogue(
         kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=stages)
     out_shape = [jax.ShapeDtypeStruct((P * N, M), out_dtype)] * FG.N_OUT[kind]
     out_specs = [tile] * FG.N_OUT[kind]
-    if col_sums:
+    for _ in range(n_sums):
         out_shape.append(jax.ShapeDtypeStruct((P * T, M), jnp.float32))
         out_specs.append(spec((None, bn), lambda i, j: (i, j)))
     outs = pl.pallas_call(
@@ -355,8 +366,8 @@ def _mm_epilogue(
         **kw,
     )(*args)
     res = tuple(o.reshape(P, N, M) for o in outs[: FG.N_OUT[kind]])
-    if col_sums:  # per pose: the tiles of pose p are rows p T .. p T + T - 1
-        res += (outs[-1].reshape(P, T, M).sum(axis=1),)
+    # per pose: the tiles of pose p are rows p T .. p T + T - 1
+    res += tuple(o.reshape(P, T, M).sum(axis=1) for o in outs[FG.N_OUT[kind] :])
     return res
 
 
@@ -377,7 +388,7 @@ def mm_epilogue(
     kernel also returns its output's sums over each pose's points, (P, M) f32, taken in the
     kernel from the f32 values (saves XLA a pass over the output for a bias gradient)."""
     block = cfg.block
-    col_sums = cfg.col_sums and kind == "zbar"
+    col_sums = cfg.col_sums and kind == "zbar"  # ("last" always returns its two sums)
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
@@ -387,8 +398,8 @@ def mm_epilogue(
             f"(Triton blocks); got {K} -> {w.shape[1]}: use grad_impl='manual'"
         )
     pad = -N % block
-    if pad:
-        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad), (0, 0)))  # noqa: E731
+    if pad:  # zero rows: nothing in the sums ("last": f̄ (P, N) too)
+        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
         a, ins = padn(a), tuple(padn(t) for t in ins)
     bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
     outs = _mm_epilogue(
@@ -420,6 +431,10 @@ class PallasGemm:
 
     cfg: KernelConfig = KernelConfig()
     interpret: bool | None = None
+
+    @property
+    def fuse_last(self) -> bool:  # field_and_grad runs the "last" step (KernelConfig)
+        return self.cfg.fuse_last
 
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         del sine  # the kernels use the GPU's hardware sine

@@ -61,7 +61,9 @@ class TrainConfig:
 
 def gemm_step(cfg: TrainConfig, grad_impl: str):
     """The GEMM + elementwise step of the hand-written backward for a resolved grad_impl."""
-    return PallasGemm(cfg.kernel) if grad_impl == "fused" else XlaGemm(cfg.gemm_out_f32)
+    if grad_impl == "fused":
+        return PallasGemm(cfg.kernel)
+    return XlaGemm(cfg.gemm_out_f32, cfg.kernel.fuse_last)
 
 
 def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
