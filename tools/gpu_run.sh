@@ -53,6 +53,10 @@
 #                        e.g. `damage broken-motor --joint wrist_angle --angle 90`   [make damage]
 #   profile [WHAT...]    tools/gpu_profile.py (train, query, collect): top kernels by GPU time;
 #                        TRAIN_VARIANTS and KERNEL_CONFIG as that script reads them -> profile.txt
+#   speed [ARGS]         tools/gpu_speed.py: the forward-kernel schedules (WgmmaConfig), the
+#                        train-step variants and a kernel profile of the default step, one
+#                        process each under its own limit, within BUDGET (400) s -> summary.jsonl,
+#                        one folder of logs a variant; ARGS e.g. --only forward --tags fwd-pipe
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -81,7 +85,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe "
+JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -229,6 +233,8 @@ case $JOB in
   profile)
     [ $# -gt 0 ] || set -- train
     step profile.txt "$PY" tools/gpu_profile.py "$@" ;;
+  speed)
+    step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
   probe)
     [ $# -gt 0 ] || set -- wgmma:5 128:2:8:1:raw xla
     for c in "$@"; do

@@ -32,14 +32,13 @@ CMDBUF = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 VARIANTS = [
     ("fwd-wgmma", "forward", "wgmma", {}, 90),
     ("fwd-pipe", "forward", "wgmma:pipe", {}, 90),
-    ("train-default", "train", "bf16-pallas", {}, 150),
-    ("profile-default", "profile", "bfloat16:exact:fused", {}, 150),
     ("fwd-pipe-r240", "forward", "wgmma:pipe:r240", {}, 90),
     ("fwd-res2", "forward", "wgmma:res2:4", {}, 90),
     ("fwd-pipe-res2-r240", "forward", "wgmma:pipe:res2:4:r240", {}, 90),
+    ("train-default", "train", "bf16-pallas", {}, 150),
     ("train-fuselast", "train", "bf16-pallas-fuselast", {}, 150),
-    ("train-flatadam", "train", "bf16-pallas-flatadam", {}, 150),
-    ("train-mu16", "train", "bf16-pallas-mu16", {}, 150),
+    ("profile-default", "profile", "bfloat16:exact:fused", {}, 150),
+    ("train-flatadam-mu16", "train", "bf16-pallas-flatadam-mu16", {}, 150),
     (
         "train-cmdbuf-while",
         "train",
@@ -47,6 +46,7 @@ VARIANTS = [
         {"XLA_FLAGS": f"--xla_gpu_enable_command_buffer={CMDBUF}"},
         150,
     ),
+    ("train-spc20", "train", "bf16-pallas@20", {}, 150),
     (
         "train-cmdbuf-off",
         "train",
@@ -54,7 +54,6 @@ VARIANTS = [
         {"XLA_FLAGS": "--xla_gpu_enable_command_buffer="},
         150,
     ),
-    ("train-spc20", "train", "bf16-pallas@20", {}, 150),
     ("fwd-triton", "forward", "128:2:8:1:raw", {}, 90),
 ]
 
@@ -89,9 +88,16 @@ def result(kind: str, out: str, log: str) -> dict:
     return {"error": tail}
 
 
+def _why(text: str) -> str:
+    """The line of a failed variant's log that names the error (else its last line)."""
+    lines = [x.strip() for x in text.strip().splitlines() if x.strip()] or ["?"]
+    named = [x for x in lines if "Error" in x or "error:" in x or "Exception" in x]
+    return (named or lines)[-1][:110]
+
+
 def line(tag: str, r: dict) -> str:
     if "error" in r:
-        return f"{tag:24s} FAILED: {r['error'].strip().splitlines()[-1][:90] if r['error'].strip() else '?'}"
+        return f"{tag:24s} FAILED: {_why(r['error'])}"
     if "points_per_s" in r and "step_ms" not in r:
         return (
             f"{tag:24s} {r['points_per_s']:.3g} points/s ({r.get('peak_fraction', 0):.0%} of bf16"
@@ -112,7 +118,7 @@ def line(tag: str, r: dict) -> str:
 def main():
     p = argparse.ArgumentParser(prog="tools/gpu_speed.py")
     p.add_argument("out")
-    p.add_argument("--budget", type=float, default=430, help="seconds for all variants")
+    p.add_argument("--budget", type=float, default=400, help="seconds for all variants")
     p.add_argument("--only", default="forward,train,profile", help="kinds to run")
     p.add_argument("--tags", default="", help="comma list of variant tags (default: all)")
     p.add_argument("--list", action="store_true")
@@ -136,6 +142,10 @@ def main():
         log = f"{out}/log.txt"
         cmd = command(kind, arg, out)
         penv = {**os.environ, **env, "OUT": out, "PYTHONUNBUFFERED": "1"}
+        # this tree's vsm_jax first (the tools' own folder is what a script's path adds)
+        penv["PYTHONPATH"] = ROOT + (
+            os.pathsep + penv["PYTHONPATH"] if penv.get("PYTHONPATH") else ""
+        )
         if kind == "profile":
             penv["TRAIN_VARIANTS"] = arg
         if kind == "forward":
