@@ -8,7 +8,7 @@ export PYTHONUNBUFFERED := 1
 
 .PHONY: venv train test lint format collect evaluate plan damage view screenshots clean \
         bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling \
-        bench-view
+        bench-e2e bench-torch bench-render bench-view
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
@@ -70,6 +70,12 @@ bench-damage: venv
 	$(VPY) -m experiments.bench damage $(ARGS)
 bench-scaling: venv
 	$(VPY) -m experiments.bench scaling $(ARGS)
+bench-e2e: venv
+	$(VPY) -m experiments.bench e2e $(ARGS)
+bench-torch: venv
+	$(VPY) -m experiments.bench torch $(ARGS)
+bench-render: venv
+	$(VPY) -m experiments.bench render $(ARGS)
 bench-view: venv
 	$(VPY) -m experiments.bench view $(ARGS)
 
