@@ -10,7 +10,7 @@ import pytest
 
 import vsm_jax
 from vsm_jax.core.model import kinematic_features, query_sdf
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
 from vsm_jax.resilience import parts as A
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt
@@ -93,12 +93,12 @@ def test_fit_part_finds_the_stick_of_the_extended_link(robot, model, head):
     np.testing.assert_allclose(far[i], [0.208, 0.0, 0.0], atol=0.012)
     assert abs(float(rep["part"]["r"][i]) - 0.008) < 0.003, rep["radii_m"]
     recovered = A.with_part(model, rep["part"])
-    ext = R.make_gt_sdf(D.scene_robot(scen.scene))
+    ext = R.make_gt_sdf(scen.body(robot))
     dcfg = D.DetectConfig(points=512)
     before = D.summary_error(D.observation_errors(model, te, dcfg))
     after = D.summary_error(D.observation_errors(recovered, te, dcfg))
     assert after < 0.8 * before, (before, after)
-    ext_robot = D.scene_robot(scen.scene)
+    ext_robot = scen.body(robot)
     intact = R.make_gt_sdf(robot)
     g = ext_robot.model.geom("stick").id
     for i in range(len(te)):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from vsm_jax.core.model import ModelConfig, init_params
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
 from vsm_jax.robot import description as R
 
 # Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
@@ -218,7 +218,7 @@ def test_start_fields_match_query_sdf():
     rng = np.random.default_rng(0)
     a = rng.uniform(-1, 1, (11, 4)).astype(np.float32)
     x = (rng.uniform(-0.3, 0.3, (11, 50, 3)) + [0, 0, 0.3]).astype(np.float32)
-    (f,) = D._fields_at(p, a, x)
+    (f,) = D.fields_at(p, a, x)
     ref = np.stack([jax.vmap(query_sdf, in_axes=(None, 0, None))(p, x[i], a[i]) for i in range(11)])
     np.testing.assert_allclose(f, ref, atol=1e-6)
 

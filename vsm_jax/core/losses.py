@@ -84,17 +84,26 @@ def terms_from_values(cfg: LossConfig, fs, gs, surf_n, fo, go, obs_d, scale, sur
 
 
 def pose_loss_terms(
-    params, cfg: LossConfig, a, surf_x, surf_n, free_x, obs_x, obs_d, compute=(None, None)
+    params,
+    cfg: LossConfig,
+    a,
+    surf_x,
+    surf_n,
+    free_x,
+    obs_x,
+    obs_d,
+    compute=(None, None),
+    surf_t=None,
 ):
     """`sdf_loss_terms` of the self-model at joint angles a (J,) radians; `compute` =
-    (matmul_dtype, sine) of the model's arithmetic."""
+    (matmul_dtype, sine) of the model's arithmetic; surf_t: targets at the surface points."""
     scale = params["norm"]["scale"]
     k = kinematic_features(params, a, *compute)  # once per pose
 
     def f(x):
         return sdf_from_features(params, x, k, *compute)
 
-    return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale)
+    return sdf_loss_terms(f, cfg, surf_x, surf_n, free_x, obs_x, obs_d, scale, surf_t)
 
 
 def batch_loss(

@@ -224,6 +224,19 @@ def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine:
     return f
 
 
+def sdf_at_points(params: dict, x, k, matmul_dtype: str | None = None, sine: str | None = None):
+    """F at points x (P, 3) metres for one pose's kinematic features k -> (P,) metres."""
+    return jax.vmap(lambda xi: sdf_from_features(params, xi, k, matmul_dtype, sine))(x)
+
+
+def pose_field(params: dict, a, matmul_dtype: str | None = None, sine: str | None = None):
+    """The field of one pose as a function of points, x (P, 3) -> (P,) metres: features
+    first, then points, so the kinematic branch runs once for every point set it is
+    applied to."""
+    k = kinematic_features(params, a, matmul_dtype, sine)
+    return lambda x: sdf_at_points(params, x, k, matmul_dtype, sine)
+
+
 def query_sdf(params: dict, x, a, matmul_dtype: str | None = None, sine: str | None = None):
     """Signed distance (metres, negative inside) of the robot body at x f32[3] (metres, robot
     base frame) for joint angles a f32[J] (radians). Pure; jit/vmap/grad in x and a.

@@ -27,12 +27,17 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
+import optax
+from scipy.cluster.vq import kmeans2
+from scipy.spatial import cKDTree
 
-from vsm_jax.core.model import config_from_params, kinematic_features, sdf_from_features
+from vsm_jax.core.model import config_from_params, kinematic_features, sdf_at_points
 from vsm_jax.core.parts import (
     capsules_sdf,
     check_frame_head,
@@ -41,9 +46,10 @@ from vsm_jax.core.parts import (
     with_part,
 )
 from vsm_jax.planning.ee_head import _features, apply_head, train_head
-from vsm_jax.resilience import damage as D
+from vsm_jax.resilience.detect import DetectConfig, observation_errors, summary_error
 from vsm_jax.robot.description import forward, sample_qpos
 from vsm_jax.training import checkpoint as ckpt
+from vsm_jax.training.step import init_state, make_update_step, scan_steps
 
 FRAME_SPAN = 0.1  # metres between a frame's origin and its two axis points (head targets)
 
@@ -60,8 +66,6 @@ def link_bodies(robot) -> list[int]:
 def frame_targets(robot, q, bodies=None, span: float = FRAME_SPAN) -> np.ndarray:
     """(N, L * 9): per link, its origin and the points span along its x and y axes (metres),
     from MuJoCo's kinematics at joint angles q (N, J)."""
-    import mujoco
-
     bodies = link_bodies(robot) if bodies is None else bodies
     d = mujoco.MjData(robot.model)
     out = []
@@ -133,8 +137,6 @@ class PartConfig:
 
 
 def _kmeans(p, k, seed):
-    from scipy.cluster.vq import kmeans2
-
     if k == 1:
         return np.zeros(len(p), np.int64)
     _, lab = kmeans2(p.astype(np.float64), k, seed=seed, minit="++")
@@ -145,8 +147,6 @@ def _dense(p, radius: float = 0.015):
     """The half of local points p (n, 3) with the most neighbours within `radius`: in the
     right link's frame a rigid part's points from every pose pile up; stray misses of the
     frozen model (a different place at each pose) do not."""
-    from scipy.spatial import cKDTree
-
     if len(p) < 8:
         return p
     count = cKDTree(p).query_ball_point(p, radius, return_length=True)
@@ -175,14 +175,8 @@ def _seed_capsules(p, k, seed):
 
 @functools.cache
 def _field_fns():
-
     feats = jax.jit(jax.vmap(kinematic_features, in_axes=(None, 0)))
-    field = jax.jit(
-        jax.vmap(
-            lambda p, kk, x: jax.vmap(lambda xx: sdf_from_features(p, xx, kk))(x),
-            in_axes=(None, 0, 0),
-        )
-    )
+    field = jax.jit(jax.vmap(sdf_at_points, in_axes=(None, 0, 0)))  # (params, x, k) per pose
     frames = jax.jit(jax.vmap(head_frames, in_axes=(None, 0)))
     return feats, field, frames
 
@@ -198,7 +192,7 @@ def _features_and_fields(params, obs, chunk: int = 8):
     def at(x):
         return np.concatenate(
             [
-                np.asarray(field(base, k[i : i + chunk], x[i : i + chunk]))
+                np.asarray(field(base, x[i : i + chunk], k[i : i + chunk]))
                 for i in range(0, n, chunk)
             ]
         )
@@ -226,22 +220,15 @@ def _objective(clip):
 @functools.cache
 def _refiner(clip: float, steps: int, lr: float):
     """jit(Adam refinement of capsules): one compile per (config, K), not per link."""
-    import optax
-
     loss = _objective(clip)
     # cosine from lr (big moves first: a seed radius can be off by centimetres) to 1 %
     opt = optax.adam(optax.cosine_decay_schedule(lr, steps, alpha=0.01))
+    multi = scan_steps(make_update_step(lambda th, key, *data: loss(th, *data), opt), steps)
 
     @jax.jit
     def run(theta, data):
-        def step(carry, _):
-            th, s = carry
-            v, g = jax.value_and_grad(loss)(th, *data)
-            u, s = opt.update(g, s, th)
-            return (optax.apply_updates(th, u), s), v
-
-        (th, _), vals = jax.lax.scan(step, (theta, opt.init(theta)), None, length=steps)
-        return th, vals
+        state, metrics = multi(init_state(theta, opt, jax.random.PRNGKey(0)), *data)
+        return state.params, metrics["loss"]
 
     return run
 
@@ -336,11 +323,11 @@ def recover_with_part(
     out_dir=None,
 ) -> dict:
     """Recovery from a topology change by attaching a part (`fit_part`): the same validation
-    split as `damage.recover` (`val_poses` of the new observations, seeded permutation), the
-    held-out changed poses only logged. Returns the keys `damage.recover` returns; the curve
+    split as `recover.recover` (`val_poses` of the new observations, seeded permutation), the
+    held-out changed poses only logged. Returns the keys `recover.recover` returns; the curve
     holds the held-out error of the best model so far after each link's fits."""
 
-    dcfg = detect_cfg or D.DetectConfig()
+    dcfg = detect_cfg or DetectConfig()
     n = len(train_obs)
     if not 0 < val_poses < n:
         raise ValueError(f"val_poses={val_poses} must split the {n} observations in two")
@@ -351,7 +338,7 @@ def recover_with_part(
     time_s = time.perf_counter() - t0
 
     def err(p):
-        return D.summary_error(D.observation_errors(p, heldout, dcfg))
+        return summary_error(observation_errors(p, heldout, dcfg))
 
     start = with_part(params, None)
     curve = [{"step": 0, "time_s": 0.0, "error_m": err(start)}]
@@ -359,8 +346,6 @@ def recover_with_part(
         curve.append({"step": 1, "time_s": time_s, "error_m": err(with_part(params, rep["part"]))})
     chosen = with_part(params, rep["part"])
     if out_dir is not None:
-        from pathlib import Path
-
         meta = {k: v for k, v in rep.items() if k not in ("part", "candidates")}
         ckpt.export_model(chosen, Path(out_dir) / "model", {"attach": meta})
     return {

@@ -1,4 +1,4 @@
-"""Training: train state, jitted multi-step factory, device-resident data, sharding, loop.
+"""Training: the jitted multi-step (from `training.step`), device-resident data, sharding, loop.
 
 The whole dataset lives on the device(s) (replicated); each step draws its poses and points
 there, so the host only launches `steps_per_call` steps at a time (`lax.scan`) and logs.
@@ -15,9 +15,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,6 +29,7 @@ from vsm_jax.core.model import ModelConfig, config_from_params, init_params
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels.fused import PallasGemm, pallas_width
 from vsm_jax.training import checkpoint as ckpt
+from vsm_jax.training.step import TrainState, make_update_step, scan_steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,14 +80,6 @@ def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
         and pallas_width(m.coord_width)
     )
     return "fused" if fused else "manual"
-
-
-@flax.struct.dataclass
-class TrainState:
-    params: Any
-    opt_state: Any
-    step: jax.Array
-    rng: jax.Array
 
 
 def make_optimizer(cfg: TrainConfig):
@@ -198,29 +189,14 @@ def make_train_step(
     gemm = gemm_step(cfg, grad_impl)
     impl = "autodiff" if grad_impl == "autodiff" else "manual"
 
-    def loss_fn(net, norm, batch):
-        params = {"net": net, "norm": norm}
-        return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
-
-    def one_step(state: TrainState, data):
-        rng, key = jax.random.split(state.rng)
+    def loss_fn(params, key, data):
         batch = draw_batch(key, data, cfg, need_obs)
         if shard is not None:  # shard the pose axis: data parallelism
             batch = jax.lax.with_sharding_constraint(batch, shard)
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params["net"], state.params["norm"], batch
-        )
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params["net"])
-        net = optax.apply_updates(state.params["net"], updates)
-        new = state.replace(
-            params={**state.params, "net": net}, opt_state=opt_state, step=state.step + 1, rng=rng
-        )
-        return new, {"loss": loss, **terms}
+        return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
 
-    def multi_step(state, data):
-        return jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=cfg.steps_per_call)
-
-    return jax.jit(multi_step, donate_argnums=0)
+    step = make_update_step(loss_fn, optimizer, has_aux=True, train_key="net")
+    return jax.jit(scan_steps(step, cfg.steps_per_call), donate_argnums=0)
 
 
 def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
