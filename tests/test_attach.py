@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import vsm_jax
-from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax import resilience as D
+from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax.resilience import parts as A
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt

@@ -11,8 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from vsm_jax.core.model import ModelConfig, init_params
 from vsm_jax import resilience as D
+from vsm_jax.core.model import ModelConfig, init_params
 from vsm_jax.robot import description as R
 
 # Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
