@@ -7,7 +7,7 @@ Identification: the jitted search is lowered and compiled first (compile time re
 apart), then timed on several observations (targets: <= 1 s per observation on one H100).
 Recovery: fine-tuning on `--observations` exact-geometry observations of a broken-motor body
 for `--steps` steps; compile is the first scanned call minus one call's steady time (target:
-<= 60 s on one H100). Attach: the topology change's recovery (`vsm_jax.attach.fit_part`) on
+<= 60 s on one H100). Attach: the topology change's recovery (`vsm_jax.resilience.parts.fit_part`) on
 exact-geometry observations of the extended arm, first fit and steady fit. The model is the
 pretrained one when shipped, else a SIREN of the paper's size at its initialisation (same
 cost per candidate and per step).
@@ -25,25 +25,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments._benchutil import machine_name, timed, write_json
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
+from vsm_jax.resilience.experiment import PRESETS
 from vsm_jax.robot import description as R
 
-IDENTIFY = {
-    "full": D.IdentifyConfig(grad_steps=30),
-    "small": D.IdentifyConfig(
-        elites=8, samples=64, coarse_steps=4, rounds=8, points=128, chunk=512
-    ),
+IDENTIFY = {  # the damage experiment's searches ("small": the CPU preset's, shortened)
+    "full": PRESETS["gpu"].identify,
+    "small": dataclasses.replace(PRESETS["cpu"].identify, coarse_steps=4, rounds=8, shrink=0.6),
 }
 
 
 def _recover_sizes() -> dict:
-    """The recovery configuration experiments.damage uses ("full": its GPU size), run for a
-    fixed number of steps (no early stop) so the per-step time is measured."""
-    from experiments.damage import SIZES
-
-    gpu = dataclasses.replace(SIZES["gpu"]["recover"], max_seconds=None, patience=10**6)
+    """The recovery configuration of the damage experiment's presets ("full": its GPU size),
+    run for a fixed number of steps (no early stop) so the per-step time is measured."""
+    gpu = dataclasses.replace(PRESETS["gpu"].recovery, max_seconds=None, patience=10**6)
     small = dataclasses.replace(
-        SIZES["cpu"]["recover"],
+        PRESETS["cpu"].recovery,
         batch_poses=2,
         surface_points=256,
         offsurface_points=256,
@@ -53,7 +50,7 @@ def _recover_sizes() -> dict:
         patience=10**6,
     )
     return {
-        "full": dict(cfg=dataclasses.replace(gpu, steps=1000), points=4096),
+        "full": dict(cfg=dataclasses.replace(gpu, steps=1000), points=PRESETS["gpu"].points),
         "small": dict(cfg=dataclasses.replace(small, steps=150), points=512),
     }
 
@@ -180,7 +177,7 @@ def main(argv=None) -> dict:
 
 
 def _bench_attach(params, robot, n_obs: int, points: int) -> dict:
-    """The topology change's recovery (vsm_jax.attach.fit_part) on exact-geometry observations
+    """The topology change's recovery (vsm_jax.resilience.parts.fit_part) on exact-geometry observations
     of the extended arm: the first fit (compiles) and a second, steady one."""
     from vsm_jax.planning import ee_head as E
     from vsm_jax.resilience import parts as A

@@ -77,6 +77,7 @@ def add_config_args(
         shown = getattr(defaults, f.name) if defaults is not None else f.default
         h = helps.get(f.name, "")
         h = f"{h} (default {shown!r})" if h else f"default {shown!r}"
+        h = h.replace("%", "%%")  # argparse formats help with %
         if tp is bool:
             group.add_argument(name, dest=dest, action=argparse.BooleanOptionalAction, help=h)
         elif _parser_type(tp) is not None:

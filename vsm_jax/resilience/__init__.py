@@ -10,6 +10,10 @@ from vsm_jax.resilience.detect import model_field as model_field
 from vsm_jax.resilience.detect import observation_errors as observation_errors
 from vsm_jax.resilience.detect import pose_errors as pose_errors
 from vsm_jax.resilience.detect import summary_error as summary_error
+from vsm_jax.resilience.experiment import PRESETS as PRESETS
+from vsm_jax.resilience.experiment import DamageConfig as DamageConfig
+from vsm_jax.resilience.experiment import load_model as load_model
+from vsm_jax.resilience.experiment import run_damage as run_damage
 from vsm_jax.resilience.identify import DiagnoseConfig as DiagnoseConfig
 from vsm_jax.resilience.identify import HypothesisConfig as HypothesisConfig
 from vsm_jax.resilience.identify import IdentifyConfig as IdentifyConfig

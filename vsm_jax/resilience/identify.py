@@ -41,7 +41,7 @@ class IdentifyConfig:
     init_width: float | None = None  # first box half-width / joint range; None: ~ coarse spacing
     shrink: float = 0.6  # box scale after a round with no improvement
     grad_steps: int = 0  # optional Adam polish of the elites through the model
-    grad_lr: float = 3e-3
+    grad_lr: float = 3e-3  # learning rate of that polish (radians per step)
     clip: float = 0.05  # metres: |SDF| clipped so unexplained parts (a stick) cannot dominate
     chunk: int = 8192  # candidates per vmapped block (memory: chunk x points x width)
     matmul_dtype: str | None = None  # "bfloat16" for the network's matmuls on GPU

@@ -47,16 +47,32 @@ class Observation:
 
 
 def _render_cameras(
-    robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed: int, **render_kw
+    robot: R.Robot, q, n_points: int, n_off: int, seed: int, progress, batch: int = 16, **kw
 ):
-    # the dataset's own camera pipeline
-    obs = data.render_observation(
-        robot, q, points=n_points, off_points=n_off, seed=seed, return_depth=False, **render_kw
-    )
+    """The dataset's own camera pipeline, one batch of poses at a time (the pose ids, not the
+    batches, seed the sampling: the same clouds as in one call)."""
+    outs = []
+    for s in range(0, len(q), batch):
+        idx = np.arange(s, min(s + batch, len(q)))
+        outs.append(
+            data.render_observation(
+                robot,
+                q[idx],
+                points=n_points,
+                off_points=n_off,
+                seed=seed,
+                index=idx,
+                batch=batch,
+                return_depth=False,
+                **kw,
+            )
+        )
+        progress(len(idx))
+    obs = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     return obs["points"], obs["normals"], obs.get("off_points"), obs.get("off_sdf")
 
 
-def _render_exact(robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed: int, box):
+def _render_exact(robot: R.Robot, q, n_points: int, n_off: int, seed: int, box, progress):
     """Exact-geometry stand-in for the cameras (tests, oracles): the true outer surface, its
     normals from the exact SDF, and near + uniform (in the scene box) free-space samples."""
     grad = _cached_grad(robot)
@@ -73,6 +89,7 @@ def _render_exact(robot: R.Robot, q: np.ndarray, n_points: int, n_off: int, seed
         o = np.concatenate([near, uni]).astype(np.float32)
         offp.append(o)
         offd.append(R.gt_sdf_numpy(robot, o, qi))
+        progress(1)
     return (
         np.stack(pts),
         np.stack(nrm).astype(np.float32),
@@ -102,6 +119,7 @@ def observe(
     seed: int = 0,
     robot: R.Robot | None = None,
     scene_box=PAPER_SCENE_BOX,
+    progress=None,
     **render_kw,
 ) -> Observation:
     """Commands the (possibly damaged) `robot` (default: the default robot) and observes it.
@@ -109,7 +127,7 @@ def observe(
     angle); the extended link renders the extended body at the commanded angles. `method`:
     "cameras" (the dataset's camera pipeline; `render_kw` such as width, height, noise go to
     `data.render_observation`), "exact" (exact-geometry surface samples, free-space samples
-    in `scene_box`) or "auto" (cameras)."""
+    in `scene_box`) or "auto" (cameras). `progress(n)` is called as n more poses are seen."""
     if method not in METHODS:
         raise ValueError(f"method must be 'auto', 'cameras' or 'exact'; got {method!r}")
     robot = robot if robot is not None else scene_robot()
@@ -118,10 +136,15 @@ def observe(
     actual = scenario.actual(robot, commands)
     body = scenario.body(robot)
     method = "cameras" if method == "auto" else method
+    progress = progress or (lambda n: None)
     if method == "cameras":
-        pts, nrm, offp, offd = _render_cameras(body, actual, n_points, n_off, seed, **render_kw)
+        pts, nrm, offp, offd = _render_cameras(
+            body, actual, n_points, n_off, seed, progress, **render_kw
+        )
     else:
-        pts, nrm, offp, offd = _render_exact(body, actual, n_points, n_off, seed, scene_box)
+        pts, nrm, offp, offd = _render_exact(
+            body, actual, n_points, n_off, seed, scene_box, progress
+        )
     asf = lambda a: None if a is None else np.asarray(a, np.float32)  # noqa: E731
     return Observation(
         commands, actual, asf(pts), asf(nrm), asf(offp), asf(offd), body.path, method

@@ -133,7 +133,7 @@ class PartConfig:
     clip: float = 0.05  # per-point errors truncated here (a few wild points cannot dominate)
     min_points: int = 20  # fewer unexplained points than this: nothing to attach
     min_rel_gain: float = 0.02  # a part must lower the validation error this much to be kept
-    seed: int = 0
+    seed: int = 0  # k-means seeding of the capsules
 
 
 def _kmeans(p, k, seed):

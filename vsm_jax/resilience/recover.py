@@ -221,6 +221,7 @@ def recover(
     log=print,
     frozen_joints: tuple = (),
     scene_box=PAPER_SCENE_BOX,
+    callback=None,
 ) -> dict:
     """Fine-tunes the self-model on observations of the changed body (at the commanded angles).
 
@@ -231,7 +232,8 @@ def recover(
     training (patience). The held-out changed poses' error (`summary_error`) is only logged,
     every `eval_every` steps: it is never used for training or selection. `out_dir` (or
     None) receives the recovered model; free-space points are drawn in `scene_box` (the
-    model's). Returns {"params", "curve", "time_s", "steps", ...}."""
+    model's); `callback(point)` sees each point of the curve as it is logged (progress).
+    Returns {"params", "curve", "time_s", "steps", ...}."""
     if not is_params(params):
         raise ValueError("recover needs self-model params to fine-tune (not a fixed SDF function)")
     if len(train_obs) == 0 or len(heldout) == 0:
@@ -333,6 +335,8 @@ def recover(
         if step % cfg.eval_every and step < cfg.steps and not out_of_time:
             continue
         curve.append(point(step, {"net": net, "norm": norm}, time.perf_counter() - t0, **last))
+        if callback is not None:
+            callback(curve[-1])
         if progress:
             log(f"recover step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in curve[-1].items()))
         if score(curve[-1]) < best[0]:

@@ -91,8 +91,8 @@ class ExtendedLink:
     """A stick (capsule) on the end-effector link: from the end-effector site, `length`
     metres outwards (away from the link's origin), `radius` metres thick."""
 
-    length: float = 0.1  # metres (the paper's 3D-printed stick: 10 cm)
-    radius: float = 0.008  # metres
+    length: float = 0.1  # the stick's length in metres (the paper's 3D-printed one: 10 cm)
+    radius: float = 0.008  # the stick's radius in metres
     kind: ClassVar[str] = "topology-change"
 
     def validate(self, robot: R.Robot) -> None:
