@@ -5,21 +5,33 @@ exact-geometry samples stand in for the cameras, so any error is the search's ow
 """
 
 import dataclasses
+import json
 import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from vsm_jax import resilience as D
+from vsm_jax.cli import damage as C
 from vsm_jax.core.model import ModelConfig, init_params
+from vsm_jax.resilience import experiment as X
 from vsm_jax.robot import description as R
+from vsm_jax.training import checkpoint as ckpt
 
 # Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
 SMALL = D.IdentifyConfig(
     elites=4, samples=128, coarse_steps=4, rounds=24, points=96, chunk=512, shrink=0.7
 )
 ANGLE_TOL_DEG = 3.0
+TINY = dict(coord_width=32, kin_width=32, kin_layers=2, head_width=64, head_layers=2)
 
 
 @pytest.fixture(scope="module")
@@ -229,3 +241,183 @@ def test_threshold_compares_a_set_with_the_worst_intact_set_of_its_size():
     assert c.threshold_for(1) == 1.5 * 4.0  # one pose: the worst intact pose
     assert c.threshold_for(2) == 1.5 * 3.5  # two: the mean of the two worst
     assert c.threshold_for(10) == 1.5 * 2.5  # more than calibrated: the mean of all
+
+
+# --------------------------------------------------------------------------- any robot, MjSpec
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# A 3-joint arm none of the damage code knows: its last link is rotated against its parent and
+# carries the end-effector site along its own x axis.
+ARM3 = """
+<mujoco model="arm3">
+  <compiler angle="radian"/>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <body name="base"><geom name="base" type="box" size=".05 .05 .02" pos="0 0 .02"/>
+      <body name="l1" pos="0 0 .04"><joint name="j1" axis="0 0 1" range="-3 3"/>
+        <geom name="g1" type="capsule" fromto="0 0 0 0 0 .2" size=".02"/>
+        <body name="l2" pos="0 0 .2"><joint name="j2" axis="0 1 0" range="-1.5 1.5"/>
+          <geom name="g2" type="box" size=".1 .015 .015" pos=".1 0 0"/>
+          <body name="l3" pos=".2 0 0" quat="0.9238795 0 -0.3826834 0">
+            <joint name="j3" axis="0 1 0" range="-1.5 1.5"/>
+            <geom name="g3" type="box" size=".05 .01 .01" pos=".05 0 0"/>
+            <site name="tip" pos=".1 0 0"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+@pytest.fixture(scope="module")
+def arm3(tmp_path_factory):
+    path = tmp_path_factory.mktemp("arm3") / "arm3.xml"
+    path.write_text(ARM3)
+    return R.load_robot(path, joint_names=("j1", "j2", "j3"), ee_site="tip", travelling_from="j2")
+
+
+def test_extended_link_built_by_mjspec_is_the_shipped_scene(robot):
+    """The stick MjSpec adds to the arm's own file is the hand-written extended scene's."""
+    ext, shipped = D.ExtendedLink().body(robot), D.scene_robot("widowx200_extended")
+    for f in ("geom_type", "geom_size", "geom_pos", "geom_quat", "geom_bodyid"):
+        np.testing.assert_allclose(getattr(ext.model, f), getattr(shipped.model, f), atol=1e-12)
+    assert ext.joint_names == shipped.joint_names
+    np.testing.assert_array_equal(ext.travelling, shipped.travelling)
+    rng = np.random.default_rng(0)
+    x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (256, 3)).astype(np.float32)
+    f_ext, f_shipped = R.batched_gt_sdf(ext), R.batched_gt_sdf(shipped)
+    for q in R.sample_qpos(robot, 3, 1):
+        np.testing.assert_array_equal(f_ext(x, q), f_shipped(x, q))
+
+
+def test_extended_link_and_broken_motor_on_another_robot(arm3):
+    """On a robot written here: the stick starts at the end-effector site and leaves the link
+    outwards (MuJoCo's own posed capsule and the exact SDF at its tip are the oracles); a
+    motor stuck at the last joint holds it whatever is commanded."""
+    L, r = 0.08, 0.006
+    ext = D.ExtendedLink(length=L, radius=r).body(arm3)
+    g = ext.model.geom("stick").id
+    assert ext.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    np.testing.assert_allclose(ext.model.geom_size[g][:2], [r, L / 2], atol=1e-7)
+    gt_ext, gt = R.make_gt_sdf(ext), R.make_gt_sdf(arm3)
+    site, body = arm3.ee_site, int(arm3.model.site_bodyid[arm3.ee_site])
+    for q in R.sample_qpos(arm3, 3, 2):
+        d = R.forward(arm3, q)
+        out = d.site_xpos[site] - d.xpos[body]
+        out /= np.linalg.norm(out)
+        de = R.forward(ext, q)
+        np.testing.assert_allclose(de.geom_xpos[g], d.site_xpos[site] + 0.5 * L * out, atol=1e-6)
+        beyond = jnp.asarray(d.site_xpos[site] + (L + r + 0.02) * out, jnp.float32)
+        assert abs(float(gt_ext(beyond, jnp.asarray(q))) - 0.02) < 1e-5
+        assert float(gt(beyond, jnp.asarray(q))) > L  # the intact arm is far from there
+    cmd = R.sample_qpos(arm3, 2, 3)
+    obs = D.observe(
+        D.BrokenMotor("j3", 0.7), cmd, n_points=64, n_off=64, method="exact", robot=arm3
+    )
+    np.testing.assert_allclose(obs.actual[:, 2], 0.7)
+    np.testing.assert_array_equal(obs.actual[:, :2], cmd[:, :2])
+    f = R.batched_gt_sdf(arm3)
+    for p, a in zip(obs.points, obs.actual):
+        assert np.abs(np.asarray(f(p, a))).max() < 1e-4  # on the body at the ACTUAL angles
+    with pytest.raises(ValueError, match="unknown joint"):
+        D.make_scenario("broken-motor", "elbow", 10.0, arm3)
+
+
+# --------------------------------------------------------------------------- the experiment and CLI
+
+
+def test_damage_experiment_end_to_end_on_the_oracle(robot, gt, tmp_path, capsys):
+    """The library's whole experiment (what the CLI calls) with the exact SDF as the model:
+    the stuck elbow is detected and named, its angle printed in rounded degrees, and the
+    results and figures written."""
+    cfg = dataclasses.replace(
+        X.PRESETS["small"],
+        points=256,
+        calib_poses=2,
+        detect_poses=3,
+        identify_poses=2,
+        heldout_poses=1,
+        method="exact",
+        detect=D.DetectConfig(points=256, margin=10.0),  # the oracle's floor: micrometres
+        identify=SMALL,
+        hypothesis=D.HypothesisConfig(points=64, off_points=64, coarse_deg=4.0),
+    )
+    scen = D.make_scenario("broken-motor", "elbow", 30.0, robot)
+    res = X.run_damage(gt, robot, scen, cfg, tmp_path, {"model": "exact-gt-sdf"}, progress=False)
+    out = capsys.readouterr().out
+    assert res["detected"] and res["identified"] == "broken-motor" and res["joint"] == "elbow"
+    assert abs(res["angle_deg"] - 30.0) < 2.0 and res["recovery"] is None  # nothing to tune
+    assert re.search(r"identify: broken-motor elbow at \d+\.\d°", out), out
+    assert not re.search(r"\d\.\d{4,}", out), out  # no raw floats
+    assert json.loads((tmp_path / "results.json").read_text())["joint"] == "elbow"
+    assert (tmp_path / "belief.png").is_file() and (tmp_path / "resilience.png").is_file()
+    assert X.deg(math.radians(30.000000827134)) == "30.0°"
+
+
+def test_cli_options_come_from_the_configs_with_help():
+    """Every option has a help text; stage options reach the nested configs; the preset
+    follows the device."""
+    p = C.parser(X.PRESETS["cpu"])
+    for a in p._actions:
+        assert a.help and not a.help.startswith("default"), a.option_strings
+    args = p.parse_args(
+        "--scenario intact --out o --recover-steps 7 --identify-elites 3 --points 99".split()
+    )
+    cfg = C.config(args, X.PRESETS["cpu"])
+    assert (cfg.recovery.steps, cfg.identify.elites, cfg.points) == (7, 3, 99)
+    assert cfg.recovery.lr == X.PRESETS["cpu"].recovery.lr  # the rest stays the preset's
+    assert X.default_preset()[0] == ("gpu" if jax.default_backend() == "gpu" else "cpu")
+    with pytest.raises(ValueError, match="for --scenario broken-motor"):
+        C.main("--scenario extended-link --joint elbow --out o".split())
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        C.main("--scenario intact --checkpoint /nonexistent/ckpt --out o".split())
+    with pytest.raises(ValueError, match="recover_method"):
+        C.main("--scenario intact --recover-method glue --out o".split())
+
+
+def _cli(*args, cwd=ROOT):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.damage", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_cli_reads_the_robot_from_the_checkpoint(tmp_path, arm3):
+    """A checkpoint trained on another robot is judged on THAT robot, never the default one;
+    mistakes end in one `vsm-jax damage: error:` line, exit 2."""
+    ckpt.export_model(
+        init_params(jax.random.PRNGKey(0), ModelConfig(num_joints=3, **TINY)),
+        tmp_path / "m",
+        {
+            "robot": {"path": arm3.path, "ee_site": "tip", "travelling_from": "j2"},
+            "joint_names": list(arm3.joint_names),
+        },
+    )
+    r = _cli("--scenario", "broken-motor", "--joint", "elbow", "--angle", "10", "--checkpoint",
+             str(tmp_path / "m"), "--out", str(tmp_path / "o"))  # fmt: skip
+    # (mujoco-mjx prints its optional imports' failures at import time: not this command's)
+    lines = [x for x in r.stdout.splitlines() if not x.startswith("Failed to import")]
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert lines[0].startswith("preset cpu: no GPU found"), r.stdout
+    assert f"robot: {arm3.path} (the checkpoint's config)" in r.stdout
+    err = [x for x in r.stderr.splitlines() if x.startswith("vsm-jax damage: error:")]
+    assert len(err) == 1 and "unknown joint 'elbow'" in err[0] and "'j3'" in err[0], r.stderr
+    assert "Traceback" not in r.stderr
+    ckpt.export_model(
+        init_params(jax.random.PRNGKey(0), ModelConfig(num_joints=3, **TINY)),
+        tmp_path / "gone",
+        {"robot": str(tmp_path / "elsewhere" / "arm.xml"), "joint_names": ["j1", "j2", "j3"]},
+    )
+    r = _cli("--scenario", "intact", "--checkpoint", str(tmp_path / "gone"), "--out",
+             str(tmp_path / "o"))  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "vsm-jax damage: error: the checkpoint was trained on robot" in r.stderr
+    assert "pass --robot FILE" in r.stderr

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import json
 import math
 import time
@@ -212,7 +213,7 @@ def model_robot(
     checkpoint config names, else the default robot; (Robot, where it came from). The moved
     joints are the checkpoint's; `num_joints` (the model's) must match them."""
     named = (config or {}).get("robot")
-    joints = (config or {}).get("joint_names")
+    kw = _load_kwargs(config or {})
     if robot is not None:
         path, source = R.resolve_scene(robot), "--robot"
         try:
@@ -220,12 +221,12 @@ def model_robot(
         except FileNotFoundError:
             own = None
         if named and (own is None or own.resolve() != path.resolve()):
-            source = f"--robot (the checkpoint names {named})"
+            shown = named.get("path") if isinstance(named, dict) else named
+            source = f"--robot (the checkpoint names {shown})"
     elif named:
         path, source = _robot_file(named), "the checkpoint's config"
     else:
         path, source = None, "the default robot: no checkpoint config names one"
-    kw = {"joint_names": tuple(joints)} if joints else {}
     r = R.load_robot(**kw) if path is None else R.load_robot(path, **kw)
     if num_joints is not None and r.num_joints != num_joints:
         raise ValueError(
@@ -233,6 +234,15 @@ def model_robot(
             f"joints {r.joint_names}"
         )
     return r, source
+
+
+def _load_kwargs(config: dict) -> dict:
+    """`load_robot`'s arguments a checkpoint records: its joint names, and what a robot
+    record {"path", ...} holds of the other arguments (end effector, travelling links)."""
+    rec = config.get("robot") if isinstance(config.get("robot"), dict) else {}
+    known = inspect.signature(R.load_robot).parameters
+    kw = {k: v for k, v in {**rec, **config}.items() if k in known and k != "scene"}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in kw.items()}
 
 
 def load_model(checkpoint=None, oracle: bool = False, robot: str | None = None):
