@@ -1,4 +1,4 @@
-"""The attached-part recovery (vsm_jax.attach) against independent oracles: analytic capsule
+"""The attached-part recovery (vsm_jax.resilience.parts) against independent oracles: analytic capsule
 distances, MuJoCo's link frames, and the extended-link MJCF's own stick (its exact SDF)."""
 
 import functools

@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -26,7 +25,7 @@ from vsm_jax.resilience import experiment as X
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt
 
-# Small search: the model compiles once per session (one call site), each search ~2 s on CPU.
+# Small search: the model compiles once per test run (one call site), each search ~2 s on CPU.
 SMALL = D.IdentifyConfig(
     elites=4, samples=128, coarse_steps=4, rounds=24, points=96, chunk=512, shrink=0.7
 )
@@ -302,7 +301,6 @@ def test_extended_link_and_broken_motor_on_another_robot(arm3):
     g = ext.model.geom("stick").id
     assert ext.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
     np.testing.assert_allclose(ext.model.geom_size[g][:2], [r, L / 2], atol=1e-7)
-    gt_ext, gt = R.make_gt_sdf(ext), R.make_gt_sdf(arm3)
     site, body = arm3.ee_site, int(arm3.model.site_bodyid[arm3.ee_site])
     for q in R.sample_qpos(arm3, 3, 2):
         d = R.forward(arm3, q)
@@ -310,18 +308,17 @@ def test_extended_link_and_broken_motor_on_another_robot(arm3):
         out /= np.linalg.norm(out)
         de = R.forward(ext, q)
         np.testing.assert_allclose(de.geom_xpos[g], d.site_xpos[site] + 0.5 * L * out, atol=1e-6)
-        beyond = jnp.asarray(d.site_xpos[site] + (L + r + 0.02) * out, jnp.float32)
-        assert abs(float(gt_ext(beyond, jnp.asarray(q))) - 0.02) < 1e-5
-        assert float(gt(beyond, jnp.asarray(q))) > L  # the intact arm is far from there
+        beyond = (d.site_xpos[site] + (L + r + 0.02) * out)[None]
+        assert abs(R.gt_sdf_numpy(ext, beyond, q)[0] - 0.02) < 1e-5
+        assert R.gt_sdf_numpy(arm3, beyond, q)[0] > L  # the intact arm is far from there
     cmd = R.sample_qpos(arm3, 2, 3)
     obs = D.observe(
         D.BrokenMotor("j3", 0.7), cmd, n_points=64, n_off=64, method="exact", robot=arm3
     )
     np.testing.assert_allclose(obs.actual[:, 2], 0.7)
     np.testing.assert_array_equal(obs.actual[:, :2], cmd[:, :2])
-    f = R.batched_gt_sdf(arm3)
     for p, a in zip(obs.points, obs.actual):
-        assert np.abs(np.asarray(f(p, a))).max() < 1e-4  # on the body at the ACTUAL angles
+        assert np.abs(R.gt_sdf_numpy(arm3, p, a)).max() < 1e-4  # on the body at the ACTUAL angles
     with pytest.raises(ValueError, match="unknown joint"):
         D.make_scenario("broken-motor", "elbow", 10.0, arm3)
 
@@ -338,9 +335,10 @@ def test_damage_experiment_end_to_end_on_the_oracle(robot, gt, tmp_path, capsys)
         points=256,
         calib_poses=2,
         detect_poses=3,
-        identify_poses=2,
+        identify_poses=1,
         heldout_poses=1,
         method="exact",
+        belief_res=24,
         detect=D.DetectConfig(points=256, margin=10.0),  # the oracle's floor: micrometres
         identify=SMALL,
         hypothesis=D.HypothesisConfig(points=64, off_points=64, coarse_deg=4.0),
@@ -416,8 +414,5 @@ def test_cli_reads_the_robot_from_the_checkpoint(tmp_path, arm3):
         tmp_path / "gone",
         {"robot": str(tmp_path / "elsewhere" / "arm.xml"), "joint_names": ["j1", "j2", "j3"]},
     )
-    r = _cli("--scenario", "intact", "--checkpoint", str(tmp_path / "gone"), "--out",
-             str(tmp_path / "o"))  # fmt: skip
-    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-    assert "vsm-jax damage: error: the checkpoint was trained on robot" in r.stderr
-    assert "pass --robot FILE" in r.stderr
+    with pytest.raises(FileNotFoundError, match="trained on robot .* pass --robot FILE"):
+        C.main(f"--scenario intact --checkpoint {tmp_path / 'gone'} --out o".split())

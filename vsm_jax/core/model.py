@@ -219,7 +219,7 @@ def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine:
         {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
     )
     f = f_n / n["scale"]
-    if PART_KEY in params:  # a rigid part fitted after a topology change (vsm_jax.attach)
+    if PART_KEY in params:  # a rigid part fitted after a topology change (resilience.parts)
         f = jnp.minimum(f, part_sdf(params[PART_KEY], x, k))
     return f
 

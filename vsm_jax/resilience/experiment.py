@@ -64,6 +64,7 @@ class DamageConfig:
     recover_anyway: bool = False  # recover even when nothing is identified (as a topology change)
     recover_method: str = "attach"  # topology change: "attach" a rigid part or "finetune"
     save_model: bool = False  # export the recovered model to OUT/recovery/model
+    belief_res: int = 96  # grid points per axis of the belief figure's level sets
     detect: DetectConfig = DetectConfig()
     identify: IdentifyConfig = IdentifyConfig()
     hypothesis: HypothesisConfig = HypothesisConfig()
@@ -71,7 +72,14 @@ class DamageConfig:
     part: A.PartConfig = A.PartConfig()
 
     def validate(self) -> None:
-        for name in ("points", "calib_poses", "detect_poses", "identify_poses", "width"):
+        for name in (
+            "points",
+            "calib_poses",
+            "detect_poses",
+            "identify_poses",
+            "width",
+            "belief_res",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1; got {getattr(self, name)}")
         if self.recover_poses < self.recovery.val_poses + 1 or self.heldout_poses < 1:
@@ -438,7 +446,13 @@ def run_damage(
 
     try:
         figures.belief_figure(
-            model, rec["params"] if rec else None, scenario.kind, held, out / "belief.png", box
+            model,
+            rec["params"] if rec else None,
+            scenario.kind,
+            held,
+            out / "belief.png",
+            box,
+            cfg.belief_res,
         )
     except Exception as e:  # a figure must not lose the results
         log(f"belief figure failed: {e!r}")

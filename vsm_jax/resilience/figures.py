@@ -39,15 +39,21 @@ def surface_points(model, a, scene_box=PAPER_SCENE_BOX, res: int = 96) -> np.nda
 
 
 def belief_figure(
-    model, recovered, kind: str, held: Observation, path: Path, scene_box=PAPER_SCENE_BOX
+    model,
+    recovered,
+    kind: str,
+    held: Observation,
+    path: Path,
+    scene_box=PAPER_SCENE_BOX,
+    res: int = 96,
 ) -> None:
     """The robot's belief (the model at the commanded angles) before and after recovery,
     beside the true changed body, for one held-out changed pose."""
     plt = _pyplot()
     cmd, truth = held.commands[0], held.points[0]
-    panels = [("belief before recovery", surface_points(model, cmd, scene_box))]
+    panels = [("belief before recovery", surface_points(model, cmd, scene_box, res))]
     if recovered is not None:
-        panels.append(("belief after recovery", surface_points(recovered, cmd, scene_box)))
+        panels.append(("belief after recovery", surface_points(recovered, cmd, scene_box, res)))
     panels.append(("true body (observed)", truth))
     lo, hi = np.asarray(scene_box[0]), np.asarray(scene_box[1])
     fig = plt.figure(figsize=(4.2 * len(panels), 4.4))

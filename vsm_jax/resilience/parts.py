@@ -1,7 +1,7 @@
 """A rigid part attached to a link: the structured recovery of a topology change.
 
 An unstructured fine-tune of the conditional field, from ~50 observations, fits the new part at
-the poses it saw and not between them (README, Resilience). The change this models is the
+the poses it saw and not between them (docs/resilience.md). The change this models is the
 one a topology change is: a rigid part carried by one of the links. The recovered field is
 
     F'(x, a) = min(F(x, a), G(R_l(a)^T (x - o_l(a))))
