@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import vsm_jax
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
 from vsm_jax.robot import description as R
 
 OBS = "runs/recovery-sweep/obs.pkl"

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 import vsm_jax
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
 
 OBS = "runs/recovery-sweep/obs.pkl"
 
