@@ -277,6 +277,7 @@ def load_model(checkpoint=None, oracle: bool = False, robot: str | None = None):
         "robot_from": source,
         "dir": None if src is None else (src if src.is_dir() else src.parent),
         "scene_box": tuple(map(tuple, box)) if box else PAPER_SCENE_BOX,
+        "config": cfg,
     }
     return (R.make_gt_sdf(r) if oracle else params), r, info
 
@@ -483,7 +484,15 @@ def _recover(model, robot, scenario, cfg, diag, intact, held, seeds, see, bar, i
         head, head_src = frame_head(model, robot, info.get("dir"), out, log)
         log("recover: fitting an attached part")
         rec = A.recover_with_part(
-            model, head, new, held, cfg.part, cfg.recovery.val_poses, detect_cfg=dcfg, out_dir=save
+            model,
+            head,
+            new,
+            held,
+            cfg.part,
+            cfg.recovery.val_poses,
+            detect_cfg=dcfg,
+            out_dir=save,
+            config=info.get("config"),
         )
         used = cfg.part
     else:
@@ -504,6 +513,7 @@ def _recover(model, robot, scenario, cfg, diag, intact, held, seeds, see, bar, i
                 frozen_joints=frozen,
                 scene_box=box,
                 callback=on_point,
+                config=info.get("config"),
             )
         used = rcfg
     res = {

@@ -321,11 +321,13 @@ def recover_with_part(
     seed: int = 0,
     detect_cfg=None,
     out_dir=None,
+    config: dict | None = None,
 ) -> dict:
     """Recovery from a topology change by attaching a part (`fit_part`): the same validation
     split as `recover.recover` (`val_poses` of the new observations, seeded permutation), the
     held-out changed poses only logged. Returns the keys `recover.recover` returns; the curve
-    holds the held-out error of the best model so far after each link's fits."""
+    holds the held-out error of the best model so far after each link's fits. `config` (the
+    starting checkpoint's) is recorded beside the exported model."""
 
     dcfg = detect_cfg or DetectConfig()
     n = len(train_obs)
@@ -347,7 +349,7 @@ def recover_with_part(
     chosen = with_part(params, rep["part"])
     if out_dir is not None:
         meta = {k: v for k, v in rep.items() if k not in ("part", "candidates")}
-        ckpt.export_model(chosen, Path(out_dir) / "model", {"attach": meta})
+        ckpt.export_model(chosen, Path(out_dir) / "model", {**(config or {}), "attach": meta})
     return {
         "params": chosen,
         "curve": curve,

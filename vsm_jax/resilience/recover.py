@@ -222,6 +222,7 @@ def recover(
     frozen_joints: tuple = (),
     scene_box=PAPER_SCENE_BOX,
     callback=None,
+    config: dict | None = None,
 ) -> dict:
     """Fine-tunes the self-model on observations of the changed body (at the commanded angles).
 
@@ -232,7 +233,8 @@ def recover(
     training (patience). The held-out changed poses' error (`summary_error`) is only logged,
     every `eval_every` steps: it is never used for training or selection. `out_dir` (or
     None) receives the recovered model; free-space points are drawn in `scene_box` (the
-    model's); `callback(point)` sees each point of the curve as it is logged (progress).
+    model's); `callback(point)` sees each point of the curve as it is logged (progress);
+    `config` (the starting checkpoint's: its robot, scene box) is recorded beside the export.
     Returns {"params", "curve", "time_s", "steps", ...}."""
     if not is_params(params):
         raise ValueError("recover needs self-model params to fine-tune (not a fixed SDF function)")
@@ -354,7 +356,8 @@ def recover(
         best = (None, step, jax.device_get(net))
     chosen = {"net": best[2], "norm": jax.device_get(norm)}
     if out_dir is not None:
-        ckpt.export_model(chosen, Path(out_dir) / "model", {"recover": dataclasses.asdict(cfg)})
+        meta = {**(config or {}), "recover": dataclasses.asdict(cfg)}
+        ckpt.export_model(chosen, Path(out_dir) / "model", meta)
     at = next(c for c in reversed(curve) if c["step"] == best[1])
     return {
         "params": chosen,
