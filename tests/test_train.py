@@ -8,7 +8,9 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from tests._synth import make_synth
@@ -17,6 +19,7 @@ from vsm_jax.core.model import ModelConfig
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt
 from vsm_jax.training import loop as T
+from vsm_jax.training.step import init_state, make_update_step, scan_steps
 
 TINY = ModelConfig(coord_width=32, kin_width=32, kin_layers=2, head_width=32, head_layers=2)
 CFG = T.TrainConfig(
@@ -168,3 +171,38 @@ def test_two_device_sharded_step_equals_one_device():
         timeout=300,
     )
     assert "SHARDED_OK" in r.stdout, r.stdout + r.stderr
+
+
+def test_update_step_is_sgd_on_what_moves():
+    """The one update-step factory against plain gradient descent written out: only
+    params[train_key] moves, masked weights stay, the key is split once per step, and
+    scan_steps equals the steps one by one."""
+    target = jnp.array([1.0, -2.0, 3.0])
+
+    def loss_fn(params, key, scale):  # 0.5 * scale * |w - target|^2, + a key-dependent zero
+        w = params["net"]["w"]  # the loss sees all params; only "net" moves
+        return 0.5 * scale * jnp.sum((w - target) ** 2) + 0.0 * jax.random.uniform(key), {
+            "w0": w[0]
+        }
+
+    lr, mask = 0.1, {"w": jnp.array([1.0, 1.0, 0.0])}
+    opt = optax.sgd(lr)
+    step = make_update_step(
+        loss_fn, opt, has_aux=True, train_key="net", grad_mask=mask, grad_norm=True
+    )
+    params = {"net": {"w": jnp.zeros(3)}, "norm": {"c": jnp.ones(2)}}
+    s0 = init_state(params, opt, jax.random.PRNGKey(0), train_key="net")
+    s1, m = step(s0, 2.0)
+    want = -lr * 2.0 * (0.0 - target) * mask["w"]
+    np.testing.assert_allclose(s1.params["net"]["w"], want, rtol=1e-6)
+    np.testing.assert_array_equal(s1.params["norm"]["c"], params["norm"]["c"])
+    assert int(s1.step) == 1 and float(m["w0"]) == 0.0
+    np.testing.assert_allclose(m["loss"], 0.5 * 2.0 * 14.0, rtol=1e-6)
+    np.testing.assert_allclose(m["grad_norm"], np.linalg.norm(2.0 * np.array([1.0, 2.0])))
+    np.testing.assert_array_equal(s1.rng, jax.random.split(s0.rng)[0])
+    s3, ms = jax.jit(scan_steps(step, 3))(s0, 2.0)
+    s = s0
+    for _ in range(3):
+        s, _ = step(s, 2.0)
+    np.testing.assert_allclose(s3.params["net"]["w"], s.params["net"]["w"], rtol=1e-6)
+    assert ms["loss"].shape == (3,) and int(s3.step) == 3

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_at_points
 from vsm_jax.kernels.fused import fold, fused_forward
 from vsm_jax.robot import description as robot_mod
 
@@ -52,7 +52,7 @@ def _kin_bf16(params, a):
 
 
 def _model_points(params, k, pts, matmul_dtype):
-    return jax.vmap(sdf_from_features, in_axes=(None, 0, None, None))(params, pts, k, matmul_dtype)
+    return sdf_at_points(params, pts, k, matmul_dtype)
 
 
 _MODEL_FNS = {
