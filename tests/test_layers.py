@@ -34,8 +34,9 @@ def _module_name(root: Path, path: Path) -> str:
     return ".".join(parts)
 
 
-def _imports(tree: ast.Module, pkg: str, name: str):
-    """(target module, line, inside a function) for every import of the package."""
+def _imports(tree: ast.Module, pkg: str, name: str, modules=frozenset()):
+    """(target module, line, inside a function) for every import of the package: for `from
+    a import b`, a.b where that is a module, else a."""
     func_nodes = set()
     for node in ast.walk(tree):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -50,7 +51,9 @@ def _imports(tree: ast.Module, pkg: str, name: str):
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            targets = [mod] + [f"{mod}.{a.name}" for a in node.names]
+            targets = [
+                f"{mod}.{a.name}" if f"{mod}.{a.name}" in modules else mod for a in node.names
+            ]
         for t in targets:
             if t == pkg or t.startswith(pkg + "."):
                 yield t, node.lineno, id(node) in func_nodes
@@ -74,7 +77,7 @@ def check_layers(root: Path, layers=LAYERS) -> list[str]:
         where = f"{path.relative_to(root.parent)}"
         if own is not None and own not in rank and path.parent != root:
             problems.append(f"{where}:1: package {own!r} is in no layer")
-        for target, line, in_func in _imports(tree, pkg, mod):
+        for target, line, in_func in _imports(tree, pkg, mod, modules):
             if target not in modules:  # `from pkg.mod import name`: the name, not a module
                 continue
             tl = layer_of(target)

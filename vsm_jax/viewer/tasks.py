@@ -20,7 +20,7 @@ import numpy as np
 from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax.planning import ee_head as E
 from vsm_jax.planning import ik, rrt, targets
-from vsm_jax.resilience import damage as D
+from vsm_jax import resilience as D
 from vsm_jax.resilience import parts as P
 from vsm_jax.robot import description as R
 from vsm_jax.viewer.views import Model, home_pose
@@ -238,7 +238,7 @@ def make_damage(scenario: str, joint: str | None = None, angle_rad: float | None
         if joint is None or angle_rad is None:
             raise ValueError("a broken motor needs a joint and its stuck angle")
         s = D.BrokenMotor(joint, float(angle_rad))
-        s.validate(D.scene_robot(s.scene))
+        s.validate(D.scene_robot("widowx200"))
         return s
     if scenario == "extended-link":
         return D.ExtendedLink()
@@ -357,9 +357,9 @@ def run_damage(
 def true_damaged_body(scen, commands) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of the changed body as MuJoCo poses it at the commanded angles: a
     broken motor's joint at its stuck angle, the extended arm with its stick."""
-    rob = D.scene_robot(scen.scene)
-    q = scen.actual(rob, np.atleast_2d(commands))[0]
-    m = R.posed_mesh(rob, q)
+    intact = D.scene_robot("widowx200")
+    q = scen.actual(intact, np.atleast_2d(commands))[0]
+    m = R.posed_mesh(scen.body(intact), q)
     return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
 
 
