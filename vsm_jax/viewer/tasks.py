@@ -17,10 +17,10 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from vsm_jax import resilience as D
 from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax.planning import ee_head as E
 from vsm_jax.planning import ik, rrt, targets
-from vsm_jax import resilience as D
 from vsm_jax.resilience import parts as P
 from vsm_jax.robot import description as R
 from vsm_jax.viewer.views import Model, home_pose
