@@ -6,8 +6,9 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv train test lint format collect evaluate plan damage clean \
-        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
+.PHONY: venv train test lint format collect evaluate plan damage view screenshots clean \
+        bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling \
+        bench-e2e bench-torch bench-render bench-view
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
@@ -22,13 +23,15 @@ train: venv
 test: venv
 	$(VPY) -m pytest tests $(ARGS)
 
+# ruff, then the words that narrate the project's making instead of describing it
 lint: venv
-	$(VPY) -m ruff check vsm_jax experiments tests
-	$(VPY) -m ruff format --check vsm_jax experiments tests
+	$(VPY) -m ruff check vsm_jax experiments tests tools
+	$(VPY) -m ruff format --check vsm_jax experiments tests tools
+	$(VPY) tools/check_words.py
 
 format: venv
-	$(VPY) -m ruff format vsm_jax experiments tests
-	$(VPY) -m ruff check --fix vsm_jax experiments tests
+	$(VPY) -m ruff format vsm_jax experiments tests tools
+	$(VPY) -m ruff check --fix vsm_jax experiments tests tools
 
 collect: venv
 	$(VPY) -m experiments.collect $(ARGS)
@@ -41,6 +44,16 @@ plan: venv
 
 damage: venv
 	$(VPY) -m experiments.damage $(ARGS)
+
+view: venv
+	$(VPY) -m experiments.view $(ARGS)
+
+# One PNG per viewer panel in docs/img/, through headless chromium (the browser test's code
+# path), over a small dataset for the cameras panel (collected once, resumed after).
+screenshots: venv
+	$(VPY) -m experiments.collect --out runs/data-view --poses 40 --width 160 --height 120 \
+		--shard-size 40 --no-progress
+	$(VPY) -m experiments.view --data runs/data-view --screenshots docs/img $(ARGS)
 
 # Benchmarks write JSON under bench/ (named by the machine they ran on).
 bench-collect: venv
@@ -57,6 +70,14 @@ bench-damage: venv
 	$(VPY) -m experiments.bench damage $(ARGS)
 bench-scaling: venv
 	$(VPY) -m experiments.bench scaling $(ARGS)
+bench-e2e: venv
+	$(VPY) -m experiments.bench e2e $(ARGS)
+bench-torch: venv
+	$(VPY) -m experiments.bench torch $(ARGS)
+bench-render: venv
+	$(VPY) -m experiments.bench render $(ARGS)
+bench-view: venv
+	$(VPY) -m experiments.bench view $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

@@ -40,15 +40,19 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="cameras JSON (intrinsics + T_base_cam), 'file' or 'rig' (default: the file's "
         "world-fixed cameras, else the paper's five-camera rig)",
     )
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="sizes to start from")
-    add_config_args(p, CollectConfig, defaults=PRESETS["paper"])
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="sizes to start from (default: the options' defaults below)",
+    )
+    add_config_args(p, CollectConfig)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
 
 def main(argv=None) -> None:
     a = parse_args(argv)
-    cfg = config_from_args(a, PRESETS[a.preset])
+    cfg = config_from_args(a, PRESETS[a.preset] if a.preset else CollectConfig())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         robot = load_robot(

@@ -22,5 +22,8 @@ from vsm_jax.data.store import UNITS as UNITS
 from vsm_jax.data.store import Dataset as Dataset
 from vsm_jax.data.store import load_dataset as load_dataset
 from vsm_jax.data.store import make_split as make_split
+from vsm_jax.data.store import shard_name as shard_name
 from vsm_jax.data.store import split_rows as split_rows
 from vsm_jax.data.store import write_dataset as write_dataset
+from vsm_jax.data.store import write_meta as write_meta
+from vsm_jax.data.store import write_shard as write_shard

@@ -356,6 +356,10 @@ def load_robot(
     scene_box=None,
     cameras=None,
     box_check: bool = True,
+    *,
+    joint_names=None,
+    ee_site: str | None = None,
+    travelling_from: str | None = None,
 ) -> Robot:
     """Loads a robot from an MJCF or URDF file (or a shipped scene's name, or the record a
     dataset's meta.json or a checkpoint holds: `Robot.source`).
@@ -364,7 +368,12 @@ def load_robot(
     end-effector site or body; travelling: the body whose subtree are the travelling links;
     scene_box: a SceneBox, ((x,y,z)min, (x,y,z)max), {"min", "max"} or "x0,y0,z0,x1,y1,z1";
     cameras: None (the file's, else the paper's rig), "file", "rig", a cameras JSON path or a
-    list of cameras. Bad input is a ValueError or FileNotFoundError naming the problem."""
+    list of cameras. Bad input is a ValueError or FileNotFoundError naming the problem.
+    (joint_names, ee_site and travelling_from are the older names of joints, ee and
+    travelling.)"""
+    joints = joint_names if joints is None else joints
+    ee = ee_site if ee is None else ee
+    travelling = travelling_from if travelling is None else travelling
     expect = None
     if isinstance(path_or_name, dict):
         rec = _record(path_or_name)
