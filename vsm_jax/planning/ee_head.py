@@ -22,13 +22,14 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import optax
 
 from vsm_jax.core.heads import ACTIVATIONS, apply_head
 from vsm_jax.core.heads import hidden as _hidden
 from vsm_jax.core.model import ModelConfig, init_params, kinematic_features
-from vsm_jax.robot.description import Robot, ee_position, sample_qpos
+from vsm_jax.robot.description import Robot, ee_position, forward, sample_qpos
 
 HEAD_FILES = ("ee_head.npz", "ee_head.json")
 WEIGHTS = ("w1", "b1", "w2", "b2")
@@ -78,6 +79,23 @@ def ee_dataset(robot: Robot, n: int, seed: int = 0, qpos=None) -> tuple[np.ndarr
     dataset's train split) replaces the random poses."""
     q = sample_qpos(robot, n, seed) if qpos is None else np.asarray(qpos, np.float32)
     return q, ee_position(robot, q)
+
+
+def approach_dataset(
+    robot: Robot, n: int, seed: int = 0, length: float = 0.05, qpos=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos (n, J), approach points (n, 3)): the point `length` metres in front of the
+    end-effector site along its x axis, from MuJoCo's kinematics. A head on these points and
+    the end-effector head together give the direction in which the end effector touches."""
+    q = sample_qpos(robot, n, seed) if qpos is None else np.asarray(qpos, np.float32)
+    d = mujoco.MjData(robot.model)
+    out = np.empty((len(q), 3), np.float32)
+    for i, qi in enumerate(q):
+        forward(robot, qi, d)
+        out[i] = (
+            d.site_xpos[robot.ee_site] + length * d.site_xmat[robot.ee_site].reshape(3, 3)[:, 0]
+        )
+    return q, out
 
 
 def _features(features_fn, q, chunk: int = 4096):

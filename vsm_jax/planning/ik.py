@@ -98,10 +98,14 @@ def make_touch_solver(
     lr: float = 0.05,
     gap_fn=None,
     init_qpos=None,
+    init_fn=None,
+    rank_fn=None,
 ):
     """Returns the pure solve(key, target) -> Solution. Candidates start uniform in the joint
-    box (plus `init_qpos`, e.g. the home pose, as the first candidates); Adam with a cosine
-    decay; every step is projected back onto the box."""
+    box (plus `init_qpos`, e.g. the home pose, as the first candidates), or where
+    `init_fn(key, target, num_inits) -> (num_inits, J)` puts them (`contact.screened_init`);
+    Adam with a cosine decay; every step is projected back onto the box. The answer is the
+    candidate with the lowest objective, or the lowest `rank_fn(q, target)` where given."""
     lower = jnp.asarray(lower, jnp.float32)
     upper = jnp.asarray(upper, jnp.float32)
     opt = optax.adam(optax.cosine_decay_schedule(lr, iters, alpha=0.01))
@@ -113,9 +117,12 @@ def make_touch_solver(
     def solve(key, target) -> Solution:
         c, r = target
         target = (jnp.asarray(c, jnp.float32), jnp.asarray(r, jnp.float32))
-        q0 = jax.random.uniform(key, (num_inits, lower.shape[0]), minval=lower, maxval=upper)
-        if fixed is not None:
-            q0 = q0.at[: fixed.shape[0]].set(fixed)
+        if init_fn is not None:
+            q0 = project(init_fn(key, target, num_inits), lower, upper)
+        else:
+            q0 = jax.random.uniform(key, (num_inits, lower.shape[0]), minval=lower, maxval=upper)
+            if fixed is not None:
+                q0 = q0.at[: fixed.shape[0]].set(fixed)
 
         def step(carry, _):
             q, state = carry
@@ -127,7 +134,8 @@ def make_touch_solver(
         (q, _), _ = jax.lax.scan(step, (q0, opt.init(q0)), None, length=iters)
         obj = per_candidate(q, target)
         obj = jnp.where(jnp.isfinite(obj), obj, jnp.inf)
-        best = jnp.argmin(obj)
+        rank = obj if rank_fn is None else jax.vmap(rank_fn, in_axes=(0, None))(q, target)
+        best = jnp.argmin(jnp.where(jnp.isfinite(rank), rank, jnp.inf))
         gap = (gap_fn or objective)(q[best], target)
         return Solution(q[best], obj[best], gap, q, obj)
 

@@ -197,6 +197,15 @@ class SdfCollisionChecker:
         self._edge = jax.jit(
             make_edge_check(batch, self.lever, self._tau, self.margin, self.max_steps)
         )
+        # Many edges in one call (a whole path, or the straight edges to several goals): the
+        # full point set, since under vmap the two-level bound's cond would evaluate both.
+        self._edges = jax.jit(
+            jax.vmap(
+                make_edge_check(
+                    jax.vmap(self._clearance_fn), self.lever, self._tau, self.margin, self.max_steps
+                )
+            )
+        )
 
     @property
     def state_threshold(self) -> float:
@@ -225,6 +234,19 @@ class SdfCollisionChecker:
         ok, n = self._edge(np.asarray(q1, np.float32), np.asarray(q2, np.float32))
         self.states_checked += int(n)
         return bool(ok)
+
+    def edges_valid(self, q1, q2) -> np.ndarray:
+        """Certifies many straight edges at once, (E, J) and (E, J) -> bool (E,)."""
+        q1, q2 = np.asarray(q1, np.float32), np.asarray(q2, np.float32)
+        self.edges_checked += len(q1)
+        ok, n = self._edges(q1, q2)
+        self.states_checked += int(np.sum(n))
+        return np.asarray(ok)
+
+    def path_valid(self, path) -> bool:
+        """Every edge of a joint-space path (K, J) certified (one call for all of them)."""
+        path = np.asarray(path, np.float32)
+        return bool(np.all(self.edges_valid(path[:-1], path[1:])))
 
     def compile(self, num_joints: int) -> None:
         z = np.zeros(num_joints, np.float32)

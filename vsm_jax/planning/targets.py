@@ -14,6 +14,8 @@ import numpy as np
 
 from vsm_jax.robot.description import (
     Robot,
+    _is_descendant,
+    add_probe_sphere,
     ee_position,
     forward,
     full_qpos,
@@ -30,6 +32,14 @@ SPHERE_RADIUS = 0.02
 CUBE_CENTER = (0.10, 0.0, 0.50)
 CUBE_HALF_SIZE = 0.10
 TOUCH_TOL = 0.005  # a sphere counts as touched when the true gap is at most 5 mm
+# Physical contact (MuJoCo): the touching link's signed distance to the sphere within +-3 mm
+# and no other part of the body inside the sphere by more than 1 mm.
+CONTACT_TOL = 0.003
+PENETRATION_TOL = 0.001
+# The cube relative to the robot's workspace (shoulder pivot, reach R): centre
+# pivot + (0.1805 R, 0, 0.7034 R), half size 0.1805 R, rounded to mm; on the WidowX 200
+# (R = 0.554 m, pivot z = 0.110 m) these are the paper's constants above.
+CUBE_WORKSPACE = (0.1805, 0.7034, 0.1805)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +55,15 @@ class Cube:
             "center": [float(c) for c in self.center],
             "half_size": float(self.half_size),
         }
+
+
+def workspace_cube(robot: Robot) -> Cube:
+    """Task 3's obstacle placed relative to the robot's workspace (`CUBE_WORKSPACE`): above
+    the shoulder, in front of the base along x, sized by the arm's reach."""
+    pivot, reach, _ = _reach(robot)
+    ax, az, h = CUBE_WORKSPACE
+    centre = np.round([pivot[0] + ax * reach, pivot[1], pivot[2] + az * reach], 3)
+    return Cube(tuple(float(c) for c in centre), float(np.round(h * reach, 3)))
 
 
 def home_qpos(robot: Robot) -> np.ndarray:
@@ -82,7 +101,11 @@ def _reach(robot: Robot) -> tuple[np.ndarray, float, np.ndarray]:
         d = forward(robot, np.zeros(robot.num_joints))
         pivot = d.xpos[
             robot.model.jnt_bodyid[
-                mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_JOINT, robot.joint_names[1])
+                mujoco.mj_name2id(
+                    robot.model,
+                    mujoco.mjtObj.mjOBJ_JOINT,
+                    robot.joint_names[min(1, robot.num_joints - 1)],  # the shoulder
+                )
             ]
         ].copy()
         reach = float(np.max(np.linalg.norm(ee_position(robot, q) - pivot, axis=-1)))
@@ -118,6 +141,18 @@ def check_target(
             f"(signed distance {np.max(sd):.3f} m in every pose)"
         )
     return c.astype(np.float32)
+
+
+def check_in_domain(center, radius: float, box, name: str = "target") -> None:
+    """A sphere must lie inside the self-model's domain (the scene box it was trained on,
+    metres): outside it the field is an extrapolation no camera ever constrained."""
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    c = np.asarray(center, np.float64)
+    if np.any(c - radius < lo - 1e-6) or np.any(c + radius > hi + 1e-6):
+        raise ValueError(
+            f"{name} {np.round(c, 3).tolist()} (radius {radius:g} m) is outside the self-model's "
+            f"domain, the scene box {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} m"
+        )
 
 
 def sample_targets(
@@ -232,6 +267,100 @@ def verify_trajectory(robot: Robot, path, cube: Cube, max_step: float = np.deg2r
         "min_clearance": float(dist.min()),
         "collision_free": bool(dist.min() > 0.0),
         "num_states": int(len(dense)),
+    }
+
+
+# --------------------------------------------------------------------------- physical contact
+
+
+@dataclasses.dataclass(frozen=True)
+class Links:
+    """The robot's links for contact: one per body that holds geoms. `link_of` (G,) maps each
+    robot geom (in `robot.geom_ids` order) to a link; `ee` is the end-effector link: the
+    site's body and the bodies below it (a gripper's fingers belong to it)."""
+
+    names: tuple[str, ...]
+    link_of: np.ndarray  # int (G,)
+    ee_geoms: np.ndarray  # bool (G,)
+
+
+def robot_links(robot: Robot) -> Links:
+    m = robot.model
+    bodies = sorted(set(int(b) for b in robot.geom_body))
+    index = {b: i for i, b in enumerate(bodies)}
+    ee_body = int(m.site_bodyid[robot.ee_site])
+    return Links(
+        names=tuple(m.body(b).name for b in bodies),
+        link_of=np.array([index[int(b)] for b in robot.geom_body], np.int64),
+        ee_geoms=np.array([_is_descendant(m, int(b), ee_body) for b in robot.geom_body]),
+    )
+
+
+_CONTACT_PROBES: dict = {}
+
+
+def geom_sphere_distances(robot: Robot, q, center, radius: float = SPHERE_RADIUS) -> np.ndarray:
+    """MuJoCo's signed distance (mj_geomDistance) from each robot geom to the sphere (G,),
+    metres, negative when they interpenetrate (by the penetration depth)."""
+    key = (id(robot), float(radius))
+    if key not in _CONTACT_PROBES or _CONTACT_PROBES[key][0] is not robot:
+        m, probe = add_probe_sphere(robot, radius)
+        _CONTACT_PROBES[key] = (robot, m, probe, mujoco.MjData(m))
+    _, m, probe, d = _CONTACT_PROBES[key]
+    d.qpos[:] = full_qpos(robot, np.asarray(q, np.float64))
+    d.mocap_pos[0] = np.asarray(center, np.float64)
+    mujoco.mj_kinematics(m, d)
+    fromto = np.zeros(6)
+    return np.array(
+        [mujoco.mj_geomDistance(m, d, int(g), probe, 10.0, fromto) for g in robot.geom_ids]
+    )
+
+
+def contact_measure(
+    robot: Robot, q, center, radius: float = SPHERE_RADIUS, link: str = "any", links=None
+) -> dict:
+    """Physical contact of a pose with the sphere, measured in MuJoCo. `link`: "any" (Task 1:
+    the link closest to the sphere is the one touching) or "ee" (Task 2: the end-effector
+    link). Returns link (its name), link_distance (its signed distance to the sphere),
+    others_distance (the smallest signed distance of every other link; +inf if none) and
+    contact: |link_distance| <= 3 mm and others_distance >= -1 mm."""
+    if link not in ("any", "ee"):
+        raise ValueError(f"link must be 'any' or 'ee'; got {link!r}")
+    links = links or robot_links(robot)
+    d = geom_sphere_distances(robot, q, center, radius)
+    per_link = np.full(len(links.names), np.inf)
+    np.minimum.at(per_link, links.link_of, d)
+    if link == "ee":
+        mine = links.ee_geoms
+        name = links.names[int(links.link_of[np.argmax(mine)])]
+    else:
+        k = int(np.argmin(per_link))
+        mine = links.link_of == k
+        name = links.names[k]
+    link_d = float(d[mine].min())
+    others = float(d[~mine].min()) if (~mine).any() else float("inf")
+    return {
+        "link": name,
+        "link_distance": link_d,
+        "others_distance": others,
+        "contact": bool(abs(link_d) <= CONTACT_TOL and others >= -PENETRATION_TOL),
+    }
+
+
+def contact_summary(measures: list[dict]) -> dict:
+    """Median and 90th percentile over targets of |link distance| (the contact error) and of
+    the other links' penetration depth max(0, -others_distance), with the contact rate."""
+    ld = np.array([m["link_distance"] for m in measures], np.float64)
+    pen = np.maximum(0.0, -np.array([m["others_distance"] for m in measures], np.float64))
+    return {
+        "link_distance_median_m": float(np.median(ld)),
+        "link_abs_distance_median_m": float(np.median(np.abs(ld))),
+        "link_abs_distance_p90_m": float(np.percentile(np.abs(ld), 90)),
+        "others_penetration_median_m": float(np.median(pen)),
+        "others_penetration_p90_m": float(np.percentile(pen, 90)),
+        "contact_rate": float(np.mean([m["contact"] for m in measures])),
+        "contact_tolerance_m": CONTACT_TOL,
+        "penetration_tolerance_m": PENETRATION_TOL,
     }
 
 
