@@ -245,8 +245,14 @@ class SdfCollisionChecker:
 
     def path_valid(self, path) -> bool:
         """Every edge of a joint-space path (K, J) certified (one call for all of them)."""
-        path = np.asarray(path, np.float32)
-        return bool(np.all(self.edges_valid(path[:-1], path[1:])))
+        return bool(self.paths_valid(np.asarray(path)[None])[0])
+
+    def paths_valid(self, paths) -> np.ndarray:
+        """Several paths (P, K, J) of K states each -> bool (P,), every edge certified, all
+        edges of all paths in one call."""
+        p = np.asarray(paths, np.float32)
+        ok = self.edges_valid(p[:, :-1].reshape(-1, p.shape[-1]), p[:, 1:].reshape(-1, p.shape[-1]))
+        return ok.reshape(p.shape[0], -1).all(axis=1)
 
     def compile(self, num_joints: int) -> None:
         z = np.zeros(num_joints, np.float32)

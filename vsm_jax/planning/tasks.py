@@ -78,13 +78,23 @@ class PlanConfig:
     tune_poses: int = 1000  # Task 3: held-out poses tau is tuned on
     goals: int = 4  # Task 3: goal states (clear Task 2 candidates) planned to at once
     waypoints: int = 32  # Task 3 trajopt: states per trajectory
-    via_seeds: int = 3  # Task 3 trajopt: via-point seeds per goal (besides the straight line)
+    via_seeds: int = 7  # Task 3 trajopt: via-point seeds per goal (besides the straight line)
+    via_pool: int = 512  # Task 3 trajopt: via-points scored per goal for those seeds
+    score_states: int = 16  # Task 3 trajopt: states per scored via-point path
+    score_grid: int = 3  # Task 3 trajopt: lattice points per cube edge when scoring
     traj_iters: int = 60  # Task 3 trajopt: most Adam steps
     traj_check_every: int = 10  # Task 3 trajopt: steps between feasibility checks
     traj_lr: float = 0.05  # Task 3 trajopt: Adam step (radians)
     slack: float = 0.01  # Task 3 trajopt: clearance kept above what certification needs (metres)
-    clearance_grid: int = 4  # Task 3 trajopt: grid points per cube edge of its clearance
-    trace_steps: int = 3  # Task 3 trajopt: sphere-tracing steps refining its clearance
+    speed_factor: float = 0.5  # Task 3 trajopt: share of a segment's half body motion a state must clear (1: one-step certificates)
+    certify: int = (
+        3  # Task 3 trajopt: best trajectories certified (in one call) before falling back
+    )
+    clearance_grid: int = (
+        4  # Task 3 trajopt: lattice points per cube edge (filling the cube) of its clearance
+    )
+    obstacle_k: int = 8  # Task 3 trajopt: lowest lattice points penalised per state
+    trace_steps: int = 3  # Task 3 trajopt: steps refining the lowest point
     rrt_time_limit: float = 1.0  # Task 3: seconds per plan for OMPL's RRT* (fallback and baseline)
     fallback: bool = True  # Task 3 trajopt: run RRT* when no trajectory is certified
     num_pngs: int = 3  # solutions drawn as PNGs
@@ -123,6 +133,10 @@ class PlanConfig:
             check_every=self.traj_check_every,
             lr=self.traj_lr,
             slack=self.slack,
+            speed_factor=self.speed_factor,
+            via_pool=self.via_pool,
+            score_states=self.score_states,
+            score_grid=self.score_grid,
         )
 
 
@@ -144,7 +158,9 @@ PRESETS = {
         tune_poses=400,
         goals=2,
         waypoints=24,
-        via_seeds=3,
+        via_seeds=5,
+        via_pool=128,
+        score_states=12,
         traj_iters=60,
         clearance_grid=3,
         trace_steps=4,
@@ -701,16 +717,19 @@ class AvoidPlanner:
             )
         solve = touch_solver("touch-ee", model, heads, cfg)
         self._goal = jax.jit(lambda k, c: solve(k, (c, jnp.float32(cfg.radius)))[3:])
-        clear = trajopt.make_fast_clearance(model.sdf_fn, cube, cfg.clearance_grid, cfg.trace_steps)
+        dist = trajopt.make_obstacle_distances(
+            model.sdf_fn, cube, cfg.clearance_grid, cfg.trace_steps, cfg.obstacle_k
+        )
         self._trajopt = jax.jit(
             trajopt.make_trajopt(
-                clear,
+                dist,
                 chk.lever,
                 model.robot.lower,
                 model.robot.upper,
                 chk.tau,
                 chk.margin,
                 cfg.trajopt_config(),
+                trajopt.make_fast_clearance(model.sdf_fn, cube, cfg.score_grid, 0),
             )
         )
         self.report.update(obstacle=cube.to_json(), max_goals=cfg.goals)
@@ -723,7 +742,7 @@ class AvoidPlanner:
         goals = trajopt.pad_goals(np.asarray(cands[:1]), self.cfg.goals)
         self.checker.edges_valid(np.repeat(self.home[None], len(goals), 0), goals)
         res = jax.block_until_ready(self._trajopt(jax.random.PRNGKey(0), self.home, goals))
-        self.checker.path_valid(np.asarray(res.paths[0]))
+        self.checker.paths_valid(np.asarray(res.paths)[: self.cfg.certify])
         return time.perf_counter() - t0
 
     def goals(self, centre, key) -> tuple[np.ndarray, float]:
@@ -782,17 +801,18 @@ class AvoidPlanner:
                 "plan_s": time.perf_counter() - t0,
             }
         res = self._trajopt(key, home, padded)
-        best = int(res.best)
-        path = np.asarray(res.paths[best])
         steps = int(res.steps)
-        if chk.path_valid(path):
-            gi = best // (1 + self.cfg.via_seeds)
+        order = np.asarray(res.order)[: self.cfg.certify]
+        paths = np.asarray(res.paths)[order]
+        ok = chk.paths_valid(paths)
+        if ok.any():
+            best = int(order[int(np.argmax(ok))])
             return {
                 **out,
-                "path": path,
+                "path": np.asarray(res.paths[best]),
                 "found": True,
                 "planner": "trajopt",
-                "goal_index": gi,
+                "goal_index": best // (1 + self.cfg.via_seeds),
                 "trajopt_steps": steps,
                 "plan_s": time.perf_counter() - t0,
             }

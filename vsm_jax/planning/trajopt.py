@@ -2,19 +2,21 @@
 self-model, then certified edge by edge before one is returned.
 
 A trajectory is T states x_0 = start, ..., x_{T-1} = goal joined by straight segments. Seeds:
-for each goal, the straight line and lines through a few sampled via-points (uniform in the
-joint box, or near the straight line's middle). All seeds of all goals descend together
+for each goal, the straight line and lines through the few best of a pool of one or two
+via-points (the corners that turn the base joint alone, first or last; sampled ones,
+uniform in the joint box or near the straight line's middle), scored in one batched
+forward pass by how far their states fall inside the obstacle. All seeds of all goals descend together
 (Adam, one `lax.while_loop` of fixed-size chunks, stopping once a seed is feasible) on
 
     w_col * sum_t max(need_t - c(x_t), 0)^2  +  w_len * (T - 1) * sum_t |x_{t+1} - x_t|^2,
 
 projected onto the joint box after every step. c(x) is the clearance (the SDF minimised over
-the obstacle's surface points). need_t is what conservative advancement (`rrt` module) asks
-of a state for both of its segments to be certified in one step: tau + margin plus half the
-largest body displacement sum_j r_j |dq_j| of its two segments, plus a slack that keeps the
-optimum off the boundary. A state meeting need_t (slack 0) certifies half of each segment
-beside it, so a trajectory whose states all meet it is certified by construction; the
-caller still runs the certifier on the chosen one. The energy term spreads the states evenly
+the obstacle's surface points). need_t comes from conservative advancement (`rrt` module): tau +
+margin plus speed_factor times half the largest body displacement sum_j r_j |dq_j| of its
+two segments, plus a slack that keeps the optimum off the boundary. With speed_factor 1 a
+state meeting it certifies half of each segment beside it (a trajectory whose states all
+meet it is certified in one step per edge); below 1 the certifier subdivides where states
+are closer. The caller runs the certifier on the best seeds before returning one. The energy term spreads the states evenly
 and shortens the path; near the obstacle the collision term pulls states together, where
 short segments are what certification needs.
 """
@@ -30,7 +32,6 @@ import numpy as np
 import optax
 
 from vsm_jax.core.safemath import safe_norm
-from vsm_jax.planning.targets import cube_surface_points
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,48 +44,120 @@ class TrajOptConfig:
     w_col: float = 1e4  # collision term weight
     w_len: float = 1.0  # path energy weight
     slack: float = 0.01  # metres of clearance above what certification needs, while optimising
+    speed_factor: float = 0.5  # share of the half-segment body motion a state's need includes (1: one-step certificates)
     via_spread: float = 0.8  # radians: std of the via-points drawn near the straight line
+    via_pool: int = 64  # via-points scored per goal before the best via_seeds are kept
+    score_states: int = 12  # states per seed path when scoring via-points
+    score_grid: int = 3  # lattice points per cube edge of the scoring clearance
 
 
 class TrajResult(NamedTuple):
     paths: jax.Array  # f32[N, T, J] every seed after the last step
-    feasible: jax.Array  # bool[N] all states meet what certification needs (slack 0)
+    feasible: jax.Array  # bool[N] every state meets its need (slack 0)
+    clear: jax.Array  # bool[N] every state clears tau + margin (the certifier may subdivide)
     length: jax.Array  # f32[N] joint-space length (radians)
-    best: jax.Array  # i32[] the shortest feasible seed (or the least violating)
+    order: (
+        jax.Array
+    )  # i32[N] seeds best first: feasible, then clear, by length; then the least short
     steps: jax.Array  # i32[] Adam steps taken
 
 
-def seed_paths(key, start, goals, lower, upper, cfg: TrajOptConfig):
-    """(G * (1 + via_seeds), T, J): per goal the straight line, then via-point lines (the
-    first half of the via-points uniform in the joint box, the rest near the middle)."""
+def _through(start, via, goals, t):
+    """Piecewise linear start -> via_1 -> via_2 -> goal at parameters 0, 1/3, 2/3, 1:
+    via (G, V, 2, J), goals (G, J), t (S, 1) in [0, 1] -> (G, V, S, J)."""
+    G, V = via.shape[:2]
+    knots = jnp.concatenate(
+        [
+            jnp.broadcast_to(start, (G, V, 1, start.shape[-1])),
+            via,
+            jnp.broadcast_to(goals[:, None, None], (G, V, 1, goals.shape[-1])),
+        ],
+        axis=2,
+    )  # (G, V, 4, J)
+    u = 3.0 * t[:, 0]
+    i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, 2)
+    w = (u - i)[None, None, :, None]
+    return knots[:, :, i] + w * (knots[:, :, i + 1] - knots[:, :, i])
+
+
+def via_pool(key, start, goals, lower, upper, cfg: TrajOptConfig):
+    """(G, via_pool, 2, J) via-point pairs per goal: the two corners that move the first
+    joint (an arm's base rotation) alone, first or last; then random single via-points
+    (both of a pair the same: half uniform in the joint box, half near the straight line's
+    middle) and random pairs (uniform)."""
+    G, J = goals.shape
+    first = jnp.broadcast_to(start, goals.shape).at[:, 0].set(goals[:, 0])
+    last = goals.at[:, 0].set(start[0])
+    n_rand = max(cfg.via_pool - 2, 0)
+    n_pair = n_rand // 2
+    n_single = n_rand - n_pair
+    k1, k2, k3 = jax.random.split(key, 3)
+    n_uni = (n_single + 1) // 2
+    uni = jax.random.uniform(k1, (G, n_uni, J), minval=lower, maxval=upper)
+    mid = 0.5 * (start + goals)[:, None]
+    near = mid + cfg.via_spread * jax.random.normal(k2, (G, n_single - n_uni, J))
+    single = jnp.concatenate([first[:, None], last[:, None], uni, near], axis=1)
+    pairs = jax.random.uniform(k3, (G, n_pair, 2, J), minval=lower, maxval=upper)
+    pool = jnp.concatenate([jnp.repeat(single[:, :, None], 2, axis=2), pairs], axis=1)
+    return jnp.clip(pool[:, : max(cfg.via_pool, 2)], lower, upper)
+
+
+def seed_paths(key, start, goals, lower, upper, cfg: TrajOptConfig, score_fn=None):
+    """(G * (1 + via_seeds), T, J): per goal the straight line, then the lines through the
+    via_seeds best via-point pairs of `via_pool` by `score_fn(states (..., S, J)) -> (...)`
+    (lower is better; e.g. how far the seed's states fall inside the obstacle; without
+    one, the pool's first ones)."""
     T = cfg.waypoints
     G, J = goals.shape
     t = jnp.linspace(0.0, 1.0, T)[:, None]
     straight = start + t[None] * (goals[:, None] - start)  # (G, T, J)
     if cfg.via_seeds == 0:
         return straight
-    k1, k2 = jax.random.split(key)
-    n_uni = (cfg.via_seeds + 1) // 2
-    uni = jax.random.uniform(k1, (G, n_uni, J), minval=lower, maxval=upper)
-    mid = 0.5 * (start + goals)[:, None]
-    near = mid + cfg.via_spread * jax.random.normal(k2, (G, cfg.via_seeds - n_uni, J))
-    via = jnp.clip(jnp.concatenate([uni, near], axis=1), lower, upper)  # (G, V, J)
-    # piecewise linear start -> via -> goal, the via-point half way
-    first = start + jnp.clip(2 * t, 0, 1)[None, None] * (via[..., None, :] - start)
-    second = via[..., None, :] + jnp.clip(2 * t - 1, 0, 1)[None, None] * (
-        goals[:, None, None] - via[..., None, :]
-    )
-    bent = jnp.where(t[None, None] <= 0.5, first, second)  # (G, V, T, J)
+    pool = via_pool(key, start, goals, lower, upper, cfg)
+    if score_fn is not None and pool.shape[1] > cfg.via_seeds:
+        ts = jnp.linspace(0.0, 1.0, cfg.score_states)[:, None]
+        score = score_fn(_through(start, pool, goals, ts))  # (G, V)
+        _, idx = jax.lax.top_k(-score, cfg.via_seeds)
+        via = jnp.take_along_axis(pool, idx[..., None, None], axis=1)
+    else:
+        via = pool[:, : cfg.via_seeds]
+    bent = _through(start, via, goals, t)  # (G, V, T, J)
     return jnp.concatenate([straight[:, None], bent], axis=1).reshape(-1, T, J)
 
 
-def make_trajopt(clearance_fn, lever, lower, upper, tau: float, margin: float, cfg: TrajOptConfig):
+def make_trajopt(
+    distances_fn,
+    lever,
+    lower,
+    upper,
+    tau: float,
+    margin: float,
+    cfg: TrajOptConfig,
+    score_clearance_fn=None,
+):
     """Returns the pure optimise(key, start f32[J], goals f32[G, J]) -> TrajResult.
-    `clearance_fn(q f32[J]) -> f32[]` (metres); `lever` f32[J] (`rrt.lever_arms`)."""
+    `distances_fn(q f32[J]) -> f32[K]`: the SDF at K obstacle points (metres; their minimum
+    is the clearance, each one below what a state needs is penalised:
+    `make_obstacle_distances`); `lever` f32[J] (`rrt.lever_arms`);
+    `score_clearance_fn(q) -> f32[]`, a cheap clearance for scoring via-points (forward
+    passes only; default: the minimum of distances_fn)."""
     lever = jnp.asarray(lever, jnp.float32)
     lower = jnp.asarray(lower, jnp.float32)
     upper = jnp.asarray(upper, jnp.float32)
-    batch_clear = jax.vmap(jax.vmap(clearance_fn))
+    batch_dist = jax.vmap(jax.vmap(distances_fn))
+
+    def clearance_fn(q):
+        return jnp.min(distances_fn(q))
+
+    cheap = score_clearance_fn or clearance_fn
+
+    def score_fn(states):
+        """How far a seed's states fall short of a clear state's clearance (forward only)."""
+        flat = jax.lax.stop_gradient(states.reshape(-1, states.shape[-1]))
+        c = jax.vmap(cheap)(flat).reshape(states.shape[:-1])
+        short = jnp.maximum(tau + margin + cfg.slack - c, 0.0)
+        return jnp.sum(short * short, axis=-1)
+
     opt = optax.adam(cfg.lr)
     chunks = max(1, -(-cfg.iters // cfg.check_every))
 
@@ -93,12 +166,12 @@ def make_trajopt(clearance_fn, lever, lower, upper, tau: float, margin: float, c
         speed = jnp.abs(full[:, 1:] - full[:, :-1]) @ lever  # (N, T-1) metres of body motion
         pad = jnp.zeros_like(speed[:, :1])
         half = 0.5 * jnp.maximum(jnp.concatenate([pad, speed], 1), jnp.concatenate([speed, pad], 1))
-        return tau + margin + half
+        return tau + margin + cfg.speed_factor * half
 
     def optimise(key, start, goals):
         start = jnp.asarray(start, jnp.float32)
         goals = jnp.asarray(goals, jnp.float32)
-        x0 = seed_paths(key, start, goals, lower, upper, cfg)
+        x0 = seed_paths(key, start, goals, lower, upper, cfg, score_fn)
         N, T, _ = x0.shape
         # the fixed ends' clearance, once (the goal differs per seed: G groups of seeds)
         c_start = clearance_fn(start)
@@ -108,22 +181,25 @@ def make_trajopt(clearance_fn, lever, lower, upper, tau: float, margin: float, c
             return jnp.concatenate([x0[:, :1], inner, x0[:, -1:]], axis=1)
 
         def violation(inner, slack):
+            """(N, T, K) shortfalls of each state's K obstacle distances below its need."""
             full = assemble(inner)
-            c = jnp.concatenate(
+            d = batch_dist(inner)  # (N, T - 2, K)
+            K = d.shape[-1]
+            d = jnp.concatenate(
                 [
-                    jnp.broadcast_to(c_start, (N, 1)),
-                    batch_clear(inner),
-                    c_goal[:, None],
+                    jnp.broadcast_to(c_start, (N, 1, K)),
+                    d,
+                    jnp.broadcast_to(c_goal[:, None, None], (N, 1, K)),
                 ],
                 axis=1,
             )
-            return jnp.maximum(need(full) + slack - c, 0.0), full
+            return jnp.maximum(need(full)[..., None] + slack - d, 0.0), full
 
         def cost(inner):
             v, full = violation(inner, cfg.slack)
             seg = full[:, 1:] - full[:, :-1]
             energy = (T - 1) * jnp.sum(seg * seg, axis=(1, 2))
-            return jnp.sum(cfg.w_col * jnp.sum(v * v, axis=1) + cfg.w_len * energy)
+            return jnp.sum(cfg.w_col * jnp.sum(v * v, axis=(1, 2)) + cfg.w_len * energy)
 
         grad = jax.grad(cost)
 
@@ -136,7 +212,7 @@ def make_trajopt(clearance_fn, lever, lower, upper, tau: float, margin: float, c
 
         def feasible_of(inner):
             v, _ = violation(inner, 0.0)
-            return jnp.all(v <= 0.0, axis=1)
+            return jnp.all(v <= 0.0, axis=(1, 2))
 
         def cond(s):
             inner, _, k, done = s
@@ -152,42 +228,67 @@ def make_trajopt(clearance_fn, lever, lower, upper, tau: float, margin: float, c
         inner, _, k, _ = jax.lax.while_loop(cond, body, init)
         full = assemble(inner)
         v, _ = violation(inner, 0.0)
-        ok = jnp.all(v <= 0.0, axis=1)
+        ok = jnp.all(v <= 0.0, axis=(1, 2))
+        c = jax.vmap(jax.vmap(clearance_fn))(full)
+        short = jnp.sum(jnp.maximum(tau + margin - c, 0.0), axis=1)
+        clear = short <= 0.0
         length = jnp.sum(jnp.linalg.norm(full[:, 1:] - full[:, :-1], axis=-1), axis=1)
-        score = jnp.where(ok, length, 1e6 + jnp.sum(v, axis=1))
-        return TrajResult(full, ok, length, jnp.argmin(score), k * cfg.check_every)
+        score = jnp.where(ok, length, jnp.where(clear, 1e3 + length, 1e6 + short))
+        return TrajResult(full, ok, clear, length, jnp.argsort(score), k * cfg.check_every)
 
     return optimise
 
 
-def make_fast_clearance(sdf_fn, cube, per_edge: int = 4, trace_steps: int = 0):
-    """clearance(q f32[J]) -> f32[] for the optimiser: the SDF minimised over a grid on the
-    cube's faces (`cube_surface_points(cube, per_edge)`), whose derivative in q flows only
-    through the minimising point (Danskin: the derivative of a minimum is the derivative at
-    its minimiser, so every other point needs a forward pass only), then optionally
-    `trace_steps` sphere-tracing steps from that point, x <- clip(x - f(x) grad_x f(x)),
-    towards the body's closest point while staying in the solid cube (positions held fixed
-    under the derivative in q too). The certifier keeps its own point set and threshold."""
-    pts = jnp.asarray(cube_surface_points(cube, per_edge), jnp.float32)
+def cube_lattice(cube, per_edge: int) -> np.ndarray:
+    """per_edge^3 points filling the solid cube (its faces and inside), (P, 3) metres."""
+    t = np.linspace(-1.0, 1.0, per_edge)
+    g = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
+    return (np.asarray(cube.center) + cube.half_size * g).astype(np.float32)
+
+
+def make_obstacle_distances(sdf_fn, cube, per_edge: int = 4, trace_steps: int = 3, k: int = 8):
+    """distances(q f32[J]) -> f32[k + 1] for the optimiser: the SDF at the k points of a
+    lattice filling the solid cube (`cube_lattice`) where it is lowest, and at one point
+    refined from the lowest. Their minimum is the clearance over the solid cube. Penalising
+    all k (not only the minimum) pushes a link that went through the cube out of all of it:
+    inside a body its SDF saturates at the link's half thickness, so the minimum alone
+    cannot tell a graze from a link through the middle. Which points are lowest is chosen
+    on forward passes only and held fixed under the derivative in q (Danskin: the derivative
+    of a minimum is its derivative at the minimiser), so only k + 1 points are
+    differentiated. The refinement: `trace_steps` steps x <- clip(x - (|f(x)| + 2 mm)
+    grad_x f(x)), downhill in f and kept where they lower it (outside the body a distance
+    field's step reaches its closest point; inside it goes deeper). The certifier keeps its
+    own point set and threshold."""
+    pts = jnp.asarray(cube_lattice(cube, per_edge), jnp.float32)
+    k = min(k, pts.shape[0])
     lo = jnp.asarray(cube.center, jnp.float32) - cube.half_size
     hi = jnp.asarray(cube.center, jnp.float32) + cube.half_size
     value_and_grad_x = jax.value_and_grad(sdf_fn, argnums=0)
 
-    def clearance(q):
-        d = jax.vmap(sdf_fn, in_axes=(0, None))(pts, jax.lax.stop_gradient(q))
-        x = pts[jnp.argmin(d)]
+    def distances(q):
+        q_sg = jax.lax.stop_gradient(q)
+        d = jax.vmap(sdf_fn, in_axes=(0, None))(pts, q_sg)
+        _, idx = jax.lax.top_k(-d, k)
+        x = pts[idx[0]]
         if trace_steps:
 
             def trace(x, _):
-                v, g = value_and_grad_x(x, q)
+                v, g = value_and_grad_x(x, q_sg)
                 g = g / jnp.maximum(safe_norm(g), 1e-6)
-                x2 = jnp.clip(x - v * g, lo, hi)
-                return jnp.where(sdf_fn(x2, q) < v, x2, x), None  # never worse
+                x2 = jnp.clip(x - (jnp.abs(v) + 0.002) * g, lo, hi)
+                return jnp.where(sdf_fn(x2, q_sg) < v, x2, x), None  # never worse
 
             x, _ = jax.lax.scan(trace, x, None, length=trace_steps)
-        return sdf_fn(jax.lax.stop_gradient(x), q)
+        chosen = jax.lax.stop_gradient(jnp.concatenate([pts[idx], x[None]]))
+        return jax.vmap(sdf_fn, in_axes=(0, None))(chosen, q)
 
-    return clearance
+    return distances
+
+
+def make_fast_clearance(sdf_fn, cube, per_edge: int = 4, trace_steps: int = 3):
+    """clearance(q) -> f32[]: the minimum of `make_obstacle_distances` (the solid cube)."""
+    dist = make_obstacle_distances(sdf_fn, cube, per_edge, trace_steps, k=1)
+    return lambda q: jnp.min(dist(q))
 
 
 def pad_goals(goals, num: int) -> np.ndarray:
