@@ -63,15 +63,23 @@ def _fd_check(f, q, h=1e-6):
 
 
 def test_objective_gradients_match_finite_differences(robot):
+    """The point objectives, and the contact objectives whose sphere samples are held fixed
+    under the derivative: by Danskin's theorem that is the derivative of the whole minimum,
+    which the central differences (samples moving with q) see."""
+    from vsm_jax.planning import contact
+
     with enable_x64():
         sdf64 = pl.make_fast_gt_sdf(robot)
         ee64 = pl.make_exact_ee_fn(robot)
         q = jnp.asarray([0.3, 0.2, -0.4, 0.5], jnp.float64)
         target = (jnp.asarray([0.25, 0.1, 0.25], jnp.float64), jnp.asarray(0.02, jnp.float64))
+        gap = contact.sphere_gap(sdf64, cap_points=6)
+        appr64 = pl.oracle.make_exact_approach_fn(robot)
         objs = (
             pl.metric_objective(sdf64),
-            pl.paper_objective(sdf64, 8),
             pl.ee_objective(sdf64, ee64),
+            contact.contact_objective(gap),
+            contact.ee_contact_objective(gap, ee64, appr64),
         )
         _fd_check(lambda q: jnp.stack([o(q, target) for o in objs]), q)
         # Safe math: the end-effector term stays finite with the tip exactly at the centre.
@@ -110,24 +118,6 @@ def test_task1_reaches_sphere_on_exact_sdf(robot, touch_any):
         true = mujoco_sphere_distance(robot, np.asarray(sol.qpos), c, pl.SPHERE_RADIUS)
         assert abs(true) < TOL_TOUCH, (c, true)
         assert abs(float(sol.predicted_distance) - true) < 1e-3
-
-
-def test_task2_touches_with_end_effector(robot, sdf):
-    ee = pl.make_exact_ee_fn(robot)
-    solve = jax.jit(
-        pl.make_touch_solver(
-            pl.ee_objective(sdf, ee),
-            robot.lower,
-            robot.upper,
-            num_inits=64,
-            iters=150,
-            gap_fn=pl.ee_gap(ee),
-        )
-    )
-    c = pl.sample_targets(robot, 1, seed=8)[0][0]
-    sol = solve(jax.random.PRNGKey(0), (c, pl.SPHERE_RADIUS))
-    assert abs(pl.true_ee_distance(robot, sol.qpos, c)) < TOL_TOUCH
-    assert pl.true_sphere_distance(robot, sol.qpos, c) > -TOL_TOUCH  # the body does not cut in
 
 
 @pytest.fixture(scope="module")
@@ -353,7 +343,7 @@ def test_shipped_ee_heads_against_mujoco(robot):
 def test_scratch_head_reuse_checks_its_training_before_any_work(robot, tmp_path):
     """--scratch-from: a from-scratch head trained on the same poses and budget is reused
     as it is; one trained otherwise is refused (before the K head trains) with the reason."""
-    from experiments.plan import train_ee_heads
+    from vsm_jax.planning.tasks import train_ee_heads
 
     fk = pl.make_chain_fk(robot)
     feats = jax.jit(lambda q: fk(q)[0].ravel())

@@ -146,10 +146,8 @@ def make_trajopt(
     upper = jnp.asarray(upper, jnp.float32)
     batch_dist = jax.vmap(jax.vmap(distances_fn))
 
-    def clearance_fn(q):
-        return jnp.min(distances_fn(q))
-
-    cheap = score_clearance_fn or clearance_fn
+    def cheap(q):
+        return score_clearance_fn(q) if score_clearance_fn else jnp.min(distances_fn(q))
 
     def score_fn(states):
         """How far a seed's states fall short of a clear state's clearance (forward only)."""
@@ -174,18 +172,17 @@ def make_trajopt(
         x0 = seed_paths(key, start, goals, lower, upper, cfg, score_fn)
         N, T, _ = x0.shape
         # the fixed ends' clearance, once (the goal differs per seed: G groups of seeds)
-        c_start = clearance_fn(start)
-        c_goal = jnp.repeat(jax.vmap(clearance_fn)(goals), N // goals.shape[0])
+        c_ends = jnp.min(jax.vmap(distances_fn)(jnp.concatenate([start[None], goals])), -1)
+        c_start, c_goal = c_ends[0], jnp.repeat(c_ends[1:], N // goals.shape[0])
 
         def assemble(inner):
             return jnp.concatenate([x0[:, :1], inner, x0[:, -1:]], axis=1)
 
-        def violation(inner, slack):
-            """(N, T, K) shortfalls of each state's K obstacle distances below its need."""
-            full = assemble(inner)
+        def distances(inner):
+            """(N, T, K) every state's K obstacle distances (the ends': their clearance)."""
             d = batch_dist(inner)  # (N, T - 2, K)
             K = d.shape[-1]
-            d = jnp.concatenate(
+            return jnp.concatenate(
                 [
                     jnp.broadcast_to(c_start, (N, 1, K)),
                     d,
@@ -193,47 +190,54 @@ def make_trajopt(
                 ],
                 axis=1,
             )
-            return jnp.maximum(need(full)[..., None] + slack - d, 0.0), full
 
         def cost(inner):
-            v, full = violation(inner, cfg.slack)
+            """(total, feasible (N,)): one evaluation of the field serves both."""
+            full = assemble(inner)
+            d = distances(inner)
+            n = need(full)[..., None]
+            v = jnp.maximum(n + cfg.slack - d, 0.0)
             seg = full[:, 1:] - full[:, :-1]
             energy = (T - 1) * jnp.sum(seg * seg, axis=(1, 2))
-            return jnp.sum(cfg.w_col * jnp.sum(v * v, axis=(1, 2)) + cfg.w_len * energy)
+            total = jnp.sum(cfg.w_col * jnp.sum(v * v, axis=(1, 2)) + cfg.w_len * energy)
+            return total, jnp.all(d >= n, axis=(1, 2))
 
-        grad = jax.grad(cost)
+        grad = jax.grad(cost, has_aux=True)
 
         def step(carry, _):
-            inner, state = carry
-            g = grad(inner)
+            inner, state, _ = carry
+            g, feasible = grad(inner)
             g = jnp.where(jnp.isfinite(g), g, 0.0)
             u, state = opt.update(g, state, inner)
-            return (jnp.clip(optax.apply_updates(inner, u), lower, upper), state), None
-
-        def feasible_of(inner):
-            v, _ = violation(inner, 0.0)
-            return jnp.all(v <= 0.0, axis=(1, 2))
+            inner = jnp.clip(optax.apply_updates(inner, u), lower, upper)
+            return (inner, state, jnp.any(feasible)), None
 
         def cond(s):
-            inner, _, k, done = s
+            _, _, k, done = s
             return (k < chunks) & ~done
 
         def body(s):
             inner, state, k, _ = s
-            (inner, state), _ = jax.lax.scan(step, (inner, state), None, length=cfg.check_every)
-            return inner, state, k + 1, jnp.any(feasible_of(inner))
+            (inner, state, done), _ = jax.lax.scan(
+                step, (inner, state, jnp.bool_(False)), None, length=cfg.check_every
+            )
+            return inner, state, k + 1, done
 
         inner0 = x0[:, 1:-1]
-        init = (inner0, opt.init(inner0), jnp.int32(0), jnp.any(feasible_of(inner0)))
+        init = (inner0, opt.init(inner0), jnp.int32(0), jnp.bool_(False))
         inner, _, k, _ = jax.lax.while_loop(cond, body, init)
         full = assemble(inner)
-        v, _ = violation(inner, 0.0)
-        ok = jnp.all(v <= 0.0, axis=(1, 2))
-        c = jax.vmap(jax.vmap(clearance_fn))(full)
-        short = jnp.sum(jnp.maximum(tau + margin - c, 0.0), axis=1)
-        clear = short <= 0.0
+        d = distances(inner)
+        c = jnp.min(d, -1)
+        ok = jnp.all(c >= need(full), axis=1)
+        clear = jnp.all(c >= tau + margin, axis=1)
+        # not feasible: the least shortfall below one-step certificates (what the certifier,
+        # which may subdivide, is least likely to reject)
+        speed = jnp.abs(full[:, 1:] - full[:, :-1]) @ lever
+        one_step = jnp.maximum(0.5 * (speed - (c[:, 1:] - tau) - (c[:, :-1] - tau)), 0.0)
+        short = jnp.sum(one_step, axis=1) + 10.0 * jnp.sum(jnp.maximum(tau + margin - c, 0), 1)
         length = jnp.sum(jnp.linalg.norm(full[:, 1:] - full[:, :-1], axis=-1), axis=1)
-        score = jnp.where(ok, length, jnp.where(clear, 1e3 + length, 1e6 + short))
+        score = jnp.where(ok, length, 1e3 + short)
         return TrajResult(full, ok, clear, length, jnp.argsort(score), k * cfg.check_every)
 
     return optimise
