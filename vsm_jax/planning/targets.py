@@ -162,11 +162,13 @@ def sample_targets(
     radius: float = SPHERE_RADIUS,
     cube: Cube | None = None,
     home_clearance: float = 0.01,
+    box=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """n sphere centres the end effector can touch: a random pose's end effector pushed out
     by one radius along the gripper's axis. Re-sampled when the home pose already touches the
     sphere, when the sphere would cut into the rest of the arm in that pose or dip below the
-    floor, and (with `cube`) when it or its pose collides with the cube. Returns (centres
+    floor, (with `cube`) when it or its pose collides with the cube, and (with `box`, a
+    self-model's scene box) when the sphere leaves the model's domain. Returns (centres
     (n, 3), the poses that touch them (n, J))."""
     rng = np.random.default_rng(seed)
     home = home_qpos(robot)
@@ -186,6 +188,10 @@ def sample_targets(
         axis = d.site_xmat[robot.ee_site].reshape(3, 3)[:, 0]
         c = d.site_xpos[robot.ee_site] + radius * axis
         if c[2] < radius:  # below the floor
+            continue
+        if box is not None and (
+            np.any(c - radius < np.asarray(box[0])) or np.any(c + radius > np.asarray(box[1]))
+        ):
             continue
         if mujoco_sphere_distance(robot, home, c, radius) <= home_clearance:
             continue

@@ -341,10 +341,11 @@ def check_targets(robot: Robot, centres, radius: float, scene_box=None) -> np.nd
 
 
 def seeded_targets(robot: Robot, cfg: PlanConfig, cube=None, scene_box=None) -> np.ndarray:
-    centres, _ = T.sample_targets(robot, cfg.num_targets, cfg.seed, cfg.radius, cube)
-    if scene_box is not None:
-        for i, c in enumerate(centres):
-            T.check_in_domain(c, cfg.radius, scene_box, f"seeded target {i}")
+    """`cfg.num_targets` seeded sphere centres the end effector can touch (inside the
+    model's domain where it has one; `targets.sample_targets`)."""
+    centres, _ = T.sample_targets(
+        robot, cfg.num_targets, cfg.seed, cfg.radius, cube, box=scene_box
+    )
     return centres
 
 
