@@ -95,6 +95,7 @@ class PlanConfig:
     )
     obstacle_k: int = 8  # Task 3 trajopt: lowest lattice points penalised per state
     trace_steps: int = 3  # Task 3 trajopt: steps refining the lowest point
+    fast_field: bool = False  # Task 3 trajopt: bf16 matmuls and the fast sine while optimising (the certifier stays float32)
     rrt_time_limit: float = 1.0  # Task 3: seconds per plan for OMPL's RRT* (fallback and baseline)
     fallback: bool = True  # Task 3 trajopt: run RRT* when no trajectory is certified
     num_pngs: int = 3  # solutions drawn as PNGs
@@ -343,9 +344,7 @@ def check_targets(robot: Robot, centres, radius: float, scene_box=None) -> np.nd
 def seeded_targets(robot: Robot, cfg: PlanConfig, cube=None, scene_box=None) -> np.ndarray:
     """`cfg.num_targets` seeded sphere centres the end effector can touch (inside the
     model's domain where it has one; `targets.sample_targets`)."""
-    centres, _ = T.sample_targets(
-        robot, cfg.num_targets, cfg.seed, cfg.radius, cube, box=scene_box
-    )
+    centres, _ = T.sample_targets(robot, cfg.num_targets, cfg.seed, cfg.radius, cube, box=scene_box)
     return centres
 
 
@@ -718,8 +717,13 @@ class AvoidPlanner:
             )
         solve = touch_solver("touch-ee", model, heads, cfg)
         self._goal = jax.jit(lambda k, c: solve(k, (c, jnp.float32(cfg.radius)))[3:])
+        opt_sdf = model.sdf_fn
+        if cfg.fast_field and model.params is not None:
+            opt_sdf = functools.partial(
+                query_sdf, model.params, matmul_dtype="bfloat16", sine="fast"
+            )
         dist = trajopt.make_obstacle_distances(
-            model.sdf_fn, cube, cfg.clearance_grid, cfg.trace_steps, cfg.obstacle_k
+            opt_sdf, cube, cfg.clearance_grid, cfg.trace_steps, cfg.obstacle_k
         )
         self._trajopt = jax.jit(
             trajopt.make_trajopt(
@@ -730,7 +734,7 @@ class AvoidPlanner:
                 chk.tau,
                 chk.margin,
                 cfg.trajopt_config(),
-                trajopt.make_fast_clearance(model.sdf_fn, cube, cfg.score_grid, 0),
+                trajopt.make_fast_clearance(opt_sdf, cube, cfg.score_grid, 0),
             )
         )
         self.report.update(obstacle=cube.to_json(), max_goals=cfg.goals)
