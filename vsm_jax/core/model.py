@@ -219,9 +219,22 @@ def sdf_from_features(params: dict, x, k, matmul_dtype: str | None = None, sine:
         {"params": params["net"]}, x_n, k, n["omega0"], method=SelfModel.sdf
     )
     f = f_n / n["scale"]
-    if PART_KEY in params:  # a rigid part fitted after a topology change (vsm_jax.attach)
+    if PART_KEY in params:  # a rigid part fitted after a topology change (resilience.parts)
         f = jnp.minimum(f, part_sdf(params[PART_KEY], x, k))
     return f
+
+
+def sdf_at_points(params: dict, x, k, matmul_dtype: str | None = None, sine: str | None = None):
+    """F at points x (P, 3) metres for one pose's kinematic features k -> (P,) metres."""
+    return jax.vmap(lambda xi: sdf_from_features(params, xi, k, matmul_dtype, sine))(x)
+
+
+def pose_field(params: dict, a, matmul_dtype: str | None = None, sine: str | None = None):
+    """The field of one pose as a function of points, x (P, 3) -> (P,) metres: features
+    first, then points, so the kinematic branch runs once for every point set it is
+    applied to."""
+    k = kinematic_features(params, a, matmul_dtype, sine)
+    return lambda x: sdf_at_points(params, x, k, matmul_dtype, sine)
 
 
 def query_sdf(params: dict, x, a, matmul_dtype: str | None = None, sine: str | None = None):

@@ -1,4 +1,4 @@
-"""Training: train state, jitted multi-step factory, device-resident data, sharding, loop.
+"""Training: the jitted multi-step (from `training.step`), device-resident data, sharding, loop.
 
 The whole dataset lives on the device(s) (replicated); each step draws its poses and points
 there, so the host only launches `steps_per_call` steps at a time (`lax.scan`) and logs.
@@ -15,9 +15,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,6 +29,7 @@ from vsm_jax.core.model import ModelConfig, config_from_params, init_params
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels.fused import PallasGemm, pallas_width
 from vsm_jax.training import checkpoint as ckpt
+from vsm_jax.training.step import TrainState, make_update_step, scan_steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +52,17 @@ class TrainConfig:
     grad_impl: str = "auto"
     kernel: KernelConfig = KernelConfig()  # the Pallas kernels' tiles (grad_impl "fused")
     gemm_out_f32: bool = False  # "manual": the backward GEMMs write f32 (fieldgrad.XlaGemm)
+    # Adam on one flattened vector of all the weights (optax.flatten): a few large update
+    # kernels instead of a few per weight array
+    adam_flat: bool = False
+    adam_mu_dtype: str | None = None  # Adam's first moment's dtype ("bfloat16"; None: f32)
 
 
 def gemm_step(cfg: TrainConfig, grad_impl: str):
     """The GEMM + elementwise step of the hand-written backward for a resolved grad_impl."""
-    return PallasGemm(cfg.kernel) if grad_impl == "fused" else XlaGemm(cfg.gemm_out_f32)
+    if grad_impl == "fused":
+        return PallasGemm(cfg.kernel)
+    return XlaGemm(cfg.gemm_out_f32, cfg.kernel.fuse_last)
 
 
 def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
@@ -83,14 +88,6 @@ def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
     return "fused" if fused else "manual"
 
 
-@flax.struct.dataclass
-class TrainState:
-    params: Any
-    opt_state: Any
-    step: jax.Array
-    rng: jax.Array
-
-
 def make_optimizer(cfg: TrainConfig):
     if cfg.schedule == "constant":
         lr = cfg.lr
@@ -104,7 +101,12 @@ def make_optimizer(cfg: TrainConfig):
         )
     else:
         raise ValueError(f"schedule must be 'cosine' or 'constant'; got {cfg.schedule!r}")
-    return optax.adam(lr)
+    if cfg.adam_mu_dtype not in (None, "float32", "bfloat16"):
+        raise ValueError(
+            f"adam_mu_dtype must be None, 'float32' or 'bfloat16'; got {cfg.adam_mu_dtype!r}"
+        )
+    opt = optax.adam(lr, mu_dtype=cfg.adam_mu_dtype and jnp.dtype(cfg.adam_mu_dtype))
+    return optax.flatten(opt) if cfg.adam_flat else opt
 
 
 def data_mesh(devices=None) -> jax.sharding.Mesh:
@@ -198,29 +200,14 @@ def make_train_step(
     gemm = gemm_step(cfg, grad_impl)
     impl = "autodiff" if grad_impl == "autodiff" else "manual"
 
-    def loss_fn(net, norm, batch):
-        params = {"net": net, "norm": norm}
-        return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
-
-    def one_step(state: TrainState, data):
-        rng, key = jax.random.split(state.rng)
+    def loss_fn(params, key, data):
         batch = draw_batch(key, data, cfg, need_obs)
         if shard is not None:  # shard the pose axis: data parallelism
             batch = jax.lax.with_sharding_constraint(batch, shard)
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params["net"], state.params["norm"], batch
-        )
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params["net"])
-        net = optax.apply_updates(state.params["net"], updates)
-        new = state.replace(
-            params={**state.params, "net": net}, opt_state=opt_state, step=state.step + 1, rng=rng
-        )
-        return new, {"loss": loss, **terms}
+        return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
 
-    def multi_step(state, data):
-        return jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=cfg.steps_per_call)
-
-    return jax.jit(multi_step, donate_argnums=0)
+    step = make_update_step(loss_fn, optimizer, has_aux=True, train_key="net")
+    return jax.jit(scan_steps(step, cfg.steps_per_call), donate_argnums=0)
 
 
 def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
