@@ -571,7 +571,8 @@ def touch_solver(task: str, model: SelfModel, heads: Heads | None, cfg: PlanConf
     else:
         ee = ee_fn or heads.ee_fn
         if cfg.objective == "contact":
-            appr = heads.approach_fn if (cfg.approach and ee_fn is None) else None
+            # the same approach head for the from-scratch baseline: only the position differs
+            appr = heads.approach_fn if cfg.approach else None
             objective = C.ee_contact_objective(gap, ee, appr, cfg.standoff, cfg.w_pen)
         else:
             objective = ik.ee_objective(sdf, ee)
