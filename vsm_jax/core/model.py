@@ -14,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import checkify
 
 from vsm_jax.core.parts import PART_KEY, part_sdf
 from vsm_jax.core.sine import sin as _sin
@@ -232,13 +233,111 @@ def query_sdf(params: dict, x, a, matmul_dtype: str | None = None, sine: str | N
     return sdf_from_features(params, x, k, matmul_dtype, sine)
 
 
+# The model's domain (where it was trained and may be trusted), stored in params["norm"]: the
+# scene box in metres and the joint box in radians. Trained and shipped models carry it.
+DOMAIN_KEYS = ("box_min", "box_max", "joint_lower", "joint_upper")
+DOMAIN_TOL = 1e-4  # metres / radians of slack at the boxes' faces (float rounding, grid ends)
+
+
+def with_domain(params: dict, scene_box, joint_lower, joint_upper) -> dict:
+    """params with the model's domain stored in params["norm"] (read by check_query and
+    query_sdf_checked): the scene box ((x,y,z)_min, (x,y,z)_max) in metres and the joint
+    box (lower, upper) f32[J] in radians."""
+    J = params["net"]["kin_0"]["kernel"].shape[0]
+    lo, hi = (np.asarray(b, np.float32) for b in scene_box)
+    jl, ju = np.asarray(joint_lower, np.float32), np.asarray(joint_upper, np.float32)
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+        raise ValueError(
+            f"scene box must be ((x,y,z)_min, (x,y,z)_max), max > min; got {scene_box}"
+        )
+    if jl.shape != (J,) or ju.shape != (J,) or not np.all(ju >= jl):
+        raise ValueError(
+            f"joint box must be lower, upper f32[{J}] radians with upper >= lower; got "
+            f"{jl.tolist()}, {ju.tolist()}"
+        )
+    dom = dict(zip(DOMAIN_KEYS, (lo, hi, jl, ju)))
+    return {**params, "norm": {**params["norm"], **{k: jnp.asarray(v) for k, v in dom.items()}}}
+
+
+def model_domain(params: dict) -> dict | None:
+    """The domain stored in params (DOMAIN_KEYS -> arrays), or None for params without one
+    (e.g. fresh from init_params)."""
+    n = params["norm"]
+    return {k: n[k] for k in DOMAIN_KEYS} if all(k in n for k in DOMAIN_KEYS) else None
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{float(t):.4g}" for t in np.ravel(v)) + ")"
+
+
 def check_query(params: dict, x, a) -> None:
-    """Eager shape/value checks for user-facing entry points (query_sdf itself stays pure)."""
+    """The checked door to the model, eager (concrete inputs): raises ValueError naming the
+    problem unless x f32[..., 3] is metres inside the model's scene box and a f32[..., J]
+    radians inside its joint box, both real numbers, finite. The boxes are checked when
+    params carry the domain (every trained or shipped model does). `query_sdf` itself stays
+    pure and unchecked; under jit use `query_sdf_checked` with jax.experimental.checkify."""
     J = params["net"]["kin_0"]["kernel"].shape[0]
     x, a = np.asarray(x), np.asarray(a)
+    for name, v in (("x", x), ("joint angles", a)):
+        if v.dtype == bool or not (
+            np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)
+        ):
+            raise ValueError(f"{name} must be real numbers (float32); got dtype {v.dtype}")
     if x.shape[-1:] != (3,):
         raise ValueError(f"x must have shape (..., 3) in metres; got {x.shape}")
     if a.shape[-1:] != (J,):
         raise ValueError(f"joint angles must have shape (..., {J}) in radians; got {a.shape}")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a))):
-        raise ValueError("x or joint angles contain NaN or infinite values")
+    for name, v in (("x", x), ("joint angles", a)):
+        if not np.all(np.isfinite(v)):
+            bad = np.argwhere(~np.isfinite(v))[0]
+            raise ValueError(f"{name} contain NaN or infinite values (at index {tuple(bad)})")
+    dom = model_domain(params)
+    if dom is None:
+        return
+    jl, ju = np.asarray(dom["joint_lower"]), np.asarray(dom["joint_upper"])
+    out = (a < jl - DOMAIN_TOL) | (a > ju + DOMAIN_TOL)
+    if np.any(out):
+        idx = tuple(np.argwhere(out)[0])
+        j = idx[-1]
+        hint = " (degrees passed as radians?)" if abs(float(a[idx])) > 2 * np.pi else ""
+        raise ValueError(
+            f"joint {j} angle {float(a[idx]):.4g} rad is outside the model's joint box "
+            f"[{float(jl[j]):.4g}, {float(ju[j]):.4g}] rad{hint}"
+        )
+    lo, hi = np.asarray(dom["box_min"]), np.asarray(dom["box_max"])
+    out = np.any((x < lo - DOMAIN_TOL) | (x > hi + DOMAIN_TOL), axis=-1)
+    if np.any(out):
+        idx = tuple(np.argwhere(out)[0])
+        raise ValueError(
+            f"x {_fmt(x[idx])} m is outside the model's scene box {_fmt(lo)}..{_fmt(hi)} m"
+        )
+
+
+def query_sdf_checked(params: dict, x, a, matmul_dtype: str | None = None, sine: str | None = None):
+    """`query_sdf` with its inputs checked inside the trace (jit/vmap-able), through
+    jax.experimental.checkify: shapes statically (ValueError), then finiteness, the joint box
+    and the scene box as checkify checks. Run it functionalised:
+
+        err, d = checkify.checkify(jax.jit(query_sdf_checked))(params, x, a); err.throw()
+    """
+    J = params["net"]["kin_0"]["kernel"].shape[0]
+    x, a = jnp.asarray(x), jnp.asarray(a)
+    if x.shape != (3,) or a.shape != (J,):
+        raise ValueError(
+            f"query_sdf takes x (3,) metres and a ({J},) radians (vmap for batches); got "
+            f"{x.shape} and {a.shape}"
+        )
+    for name, v in (("x", x), ("joint angles", a)):
+        if not (jnp.issubdtype(v.dtype, jnp.floating) or jnp.issubdtype(v.dtype, jnp.integer)):
+            raise ValueError(f"{name} must be real numbers (float32); got dtype {v.dtype}")
+    checkify.check(jnp.all(jnp.isfinite(x)), "x contains NaN or infinite values: {x}", x=x)
+    checkify.check(
+        jnp.all(jnp.isfinite(a)), "joint angles contain NaN or infinite values: {a}", a=a
+    )
+    dom = model_domain(params)
+    if dom is not None:
+        inside = (a >= dom["joint_lower"] - DOMAIN_TOL) & (a <= dom["joint_upper"] + DOMAIN_TOL)
+        checkify.check(jnp.all(inside), "joint angles {a} rad outside the model's joint box", a=a)
+        inside = (x >= dom["box_min"] - DOMAIN_TOL) & (x <= dom["box_max"] + DOMAIN_TOL)
+        checkify.check(jnp.all(inside), "x {x} m outside the model's scene box", x=x)
+    return query_sdf(params, x, a, matmul_dtype, sine)

@@ -27,10 +27,20 @@ from jax.sharding import PartitionSpec as P
 
 from vsm_jax.core.fieldgrad import XlaGemm
 from vsm_jax.core.losses import LossConfig, batch_loss
-from vsm_jax.core.model import ModelConfig, config_from_params, init_params
+from vsm_jax.core.model import (
+    ModelConfig,
+    config_from_params,
+    init_params,
+    model_domain,
+    with_domain,
+)
+from vsm_jax.data.locks import directory_lock
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels.fused import PallasGemm, pallas_width
+from vsm_jax.robot.description import load_robot
 from vsm_jax.training import checkpoint as ckpt
+
+GRAD_IMPLS = ("auto", "manual", "fused", "autodiff")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +63,31 @@ class TrainConfig:
     grad_impl: str = "auto"
     kernel: KernelConfig = KernelConfig()  # the Pallas kernels' tiles (grad_impl "fused")
     gemm_out_f32: bool = False  # "manual": the backward GEMMs write f32 (fieldgrad.XlaGemm)
+
+    def __post_init__(self):
+        # a bad value fails here, before any data is loaded or step compiled
+        for name in (
+            "steps",
+            "batch_poses",
+            "surface_points",
+            "offsurface_points",
+            "steps_per_call",
+            "val_every",
+            "ckpt_every",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a whole number >= 1; got {v!r}")
+        if not isinstance(self.warmup_steps, (int, np.integer)) or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be a whole number >= 0; got {self.warmup_steps!r}")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a finite number > 0; got {self.lr!r}")
+        if self.schedule not in ("cosine", "constant"):
+            raise ValueError(f"schedule must be 'cosine' or 'constant'; got {self.schedule!r}")
+        if self.grad_impl not in GRAD_IMPLS:
+            raise ValueError(
+                f"grad_impl must be one of {', '.join(map(repr, GRAD_IMPLS))}; got {self.grad_impl!r}"
+            )
 
 
 def gemm_step(cfg: TrainConfig, grad_impl: str):
@@ -285,6 +320,35 @@ def run_config(model_cfg: ModelConfig, cfg: TrainConfig, loss_cfg: LossConfig, d
     }
 
 
+def joint_box(dataset) -> tuple[np.ndarray, np.ndarray]:
+    """The joints' limits (radians) of the robot the dataset was collected on; the range its
+    poses span when that robot's file is not here."""
+    names = tuple(dataset.joint_names)
+    try:
+        rob = load_robot(dataset.meta.get("robot") or "widowx200", joint_names=names)
+        return np.asarray(rob.lower, np.float32), np.asarray(rob.upper, np.float32)
+    except (FileNotFoundError, ValueError, KeyError):
+        q = np.asarray(dataset.qpos, np.float32)
+        return q.min(axis=0), q.max(axis=0)
+
+
+def _check_resume_config(out: Path, config: dict) -> None:
+    """A run continues with the network and loss it started with (the compute dtype and
+    sine may change); anything else is a different run."""
+    old = ckpt.read_json(out / "config.json") if (out / "config.json").is_file() else None
+    if old is None:
+        return
+    for part, free in (("model", ("matmul_dtype", "sine")), ("loss", ())):
+        for k, v in config[part].items():
+            if k in free or k not in old.get(part, {}):
+                continue
+            if old[part][k] != json.loads(json.dumps(v)):
+                raise ValueError(
+                    f"--resume: {out} was trained with {part} {k}={old[part][k]!r}, now {v!r}; "
+                    "resume with the same settings, or train into another --out"
+                )
+
+
 def train(
     dataset,
     out_dir: str | os.PathLike,
@@ -297,15 +361,21 @@ def train(
     init_from: dict | None = None,
     callback=None,
     max_seconds: float | None = None,
+    overwrite: bool = False,
 ) -> tuple[dict, list[dict]]:
     """Trains a self-model on `dataset`; returns (params, history). Checkpoints go to
-    out_dir every `ckpt_every` steps and at the end; `resume` continues the latest one.
+    out_dir every `ckpt_every` steps and at the end, with the final model exported to
+    `out_dir/model`. One run per directory: a directory holding another run is refused unless
+    `resume` (continue its newest valid step; a corrupt newer one is skipped, saying so) or
+    `overwrite` (remove it first); the directory is locked while training.
     `init_from` starts from existing params (fine-tuning; the architecture is read from
     them); `callback(step, params, record)` runs on the host after every scanned call and
     may return True to stop early (e.g. converged); `max_seconds` stops (and checkpoints)
     once training has run that long."""
-    from tqdm.auto import tqdm
-
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other: continue a run or replace it")
+    if max_seconds is not None and not (max_seconds > 0):
+        raise ValueError(f"max_seconds must be > 0; got {max_seconds}")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -314,10 +384,44 @@ def train(
         probe.unlink()
     except OSError as e:
         raise OSError(f"output directory {out} is not writable: {e}") from e
+    with directory_lock(out, "training"):
+        return _train(
+            dataset,
+            out,
+            cfg,
+            model_cfg,
+            loss_cfg,
+            resume,
+            progress,
+            log,
+            init_from,
+            callback,
+            max_seconds,
+            overwrite,
+        )
+
+
+def _train(
+    dataset,
+    out: Path,
+    cfg,
+    model_cfg,
+    loss_cfg,
+    resume,
+    progress,
+    log,
+    init_from,
+    callback,
+    max_seconds,
+    overwrite,
+):
+    from tqdm.auto import tqdm  # the progress bar's import, only where it is drawn
+
     if loss_cfg.kind == "metric" and dataset.off_points is None:
         raise ValueError(
             f"loss 'metric' needs off_points/off_sdf in the dataset {dataset.path}; use --loss paper"
         )
+    loss_cfg.weights()  # an unknown loss kind fails here
     if init_from is not None:
         model_cfg = config_from_params(init_from, (model_cfg or ModelConfig()).matmul_dtype)
     model_cfg = model_cfg or ModelConfig(num_joints=dataset.qpos.shape[1])
@@ -325,6 +429,17 @@ def train(
         raise ValueError(
             f"model has {model_cfg.num_joints} joints, dataset {dataset.qpos.shape[1]}"
         )
+    if len(split_rows(dataset, "train")) == 0:
+        raise ValueError(f"the train split of {dataset.path} is empty: nothing to train on")
+    previous = ckpt.run_contents(out)
+    if previous and not resume:
+        if not overwrite:
+            raise FileExistsError(
+                f"{out} already holds a training run ({ckpt.describe_run(out)}); pass --resume "
+                "to continue it, --overwrite to replace it, or choose another --out"
+            )
+        log(f"--overwrite: removing the previous run in {out} ({ckpt.describe_run(out)})")
+        ckpt.clear_run(out)
     mesh = data_mesh()
     ndev = mesh.devices.size
     if cfg.batch_poses % ndev:
@@ -345,19 +460,34 @@ def train(
             params=params0,
             opt_state=jax.device_put(optimizer.init(params0["net"]), NamedSharding(mesh, P())),
         )
+    lower, upper = joint_box(dataset)
+    if model_domain(state.params) is None:  # the domain travels in params (check_query)
+        state = state.replace(
+            params=jax.device_put(
+                with_domain(state.params, dataset.scene_box, lower, upper),
+                NamedSharding(mesh, P()),
+            )
+        )
     config = run_config(model_cfg, cfg, loss_cfg, dataset)
+    config["joint_limits"] = {"lower": lower.tolist(), "upper": upper.tolist()}
     history: list[dict] = []
     if resume:
-        last = ckpt.latest_step_dir(out)
-        if last is None:
+        _check_resume_config(out, config)
+        found = ckpt.restore_latest_valid(out, target=_as_dict(state), log=log)
+        if found is None and ckpt.step_dirs(out):
+            raise ValueError(
+                f"--resume: no checkpoint step of {out} restores (see above); pass --overwrite "
+                "to start the run again"
+            )
+        if found is None:
             log(f"--resume: no checkpoint in {out}; starting from scratch")
         else:
-            restored = ckpt.restore_state(last, target=_as_dict(state))
+            restored, last = found
             state = TrainState(**restored)
             hist_path = out / "history.json"
             if hist_path.is_file():
                 history = [
-                    h for h in json.loads(hist_path.read_text()) if h["step"] <= int(state.step)
+                    h for h in ckpt.read_json_list(hist_path) if h["step"] <= int(state.step)
                 ]
             log(f"resumed from {last} at step {int(state.step)}")
     ckpt.atomic_write_json(out / "config.json", config)
@@ -370,6 +500,7 @@ def train(
     pts_per_step = cfg.batch_poses * (cfg.surface_points + cfg.offsurface_points)
 
     start = int(state.step)
+    saved = start if resume and start > 0 else None  # the newest step on disk of this run
     bar = tqdm(
         total=cfg.steps, initial=start, disable=not progress, unit="step", dynamic_ncols=True
     )
@@ -379,8 +510,13 @@ def train(
         step = int(state.step)
         m = {k: float(v[-1]) for k, v in jax.device_get(metrics).items()}
         if not math.isfinite(m["loss"]):
+            kept = (
+                f"the last checkpoint (step {saved}) is kept in {out}"
+                if saved
+                else ("no checkpoint was written")
+            )
             raise FloatingPointError(
-                f"loss became {m['loss']} at step {step}; last checkpoint kept in {out}"
+                f"loss became {m['loss']} at step {step}; {kept}. Try a lower --lr"
             )
         now = time.perf_counter()
         rate = (step - step_last) * pts_per_step / max(now - t_last, 1e-9)
@@ -404,15 +540,16 @@ def train(
         if stop or step % cfg.ckpt_every < cfg.steps_per_call or step >= cfg.steps:
             ckpt.save_state(out, step, _as_dict(state))
             ckpt.atomic_write_json(out / "history.json", history)
+            saved = step
         if stop:
             break
     bar.close()
     params = jax.device_get(state.params)
-    ckpt.export_model(params, out / "model", config)
+    ckpt.export_model(params, out / "model", {**config, "step": int(state.step)})
     if history:
-        plot_history(
-            history, out / "learning_curve.png", float(1.0 / np.asarray(params["norm"]["scale"]))
-        )
+        curve = out / "learning_curve.png"
+        with ckpt.writing(curve):
+            plot_history(history, curve, float(1.0 / np.asarray(params["norm"]["scale"])))
     return params, history
 
 

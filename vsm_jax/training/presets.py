@@ -1,0 +1,123 @@
+"""Named training presets as data: one frozen `TrainPreset` per machine class, each the model,
+loss and training configs plus the sizes of the dataset collected when none is given.
+
+    cpu    fits a 2-core machine in minutes (`make train`)
+    paper  the paper's network, batch (32 poses x 9,600 points) and constant lr 5e-5
+    gpu    the paper's network and batch, a faster schedule and bf16 matmuls (one GPU)
+
+The command line (`vsm-jax train`) is generated from these dataclasses' fields, so an option
+is defined once, by its field and the comment beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+from vsm_jax.core.losses import LossConfig
+from vsm_jax.core.model import ModelConfig
+from vsm_jax.training.loop import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectSizes:
+    """The dataset collected (MJX ray casting) when a training is given no dataset."""
+
+    poses: int = 1000  # poses to collect (split 90/5/5 into train/val/test)
+    width: int = 160  # depth image width of each of the five cameras
+    height: int = 120  # depth image height
+    points: int = 2048  # observed surface points kept per pose
+    off_points: int = 2048  # off-surface samples (with their distance) per pose
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{f.name} must be a whole number >= 1; got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainPreset:
+    model: ModelConfig
+    loss: LossConfig
+    train: TrainConfig
+    collect: CollectSizes
+
+
+PRESETS: dict[str, TrainPreset] = {
+    "cpu": TrainPreset(
+        # the polynomial sine: XLA's CPU sin and cos are the step's largest cost there once
+        # the backward is hand-written; the kinematic branch at omega 3 as the shipped model:
+        # at the paper's 30, 900 training poses do not generalise to held-out poses
+        model=ModelConfig(head_width=128, head_layers=2, sine="fast", kin_omega0=3.0),
+        loss=LossConfig(kind="metric"),
+        train=TrainConfig(
+            steps=1500,
+            batch_poses=8,
+            surface_points=512,
+            offsurface_points=512,
+            lr=3e-4,
+            steps_per_call=50,
+            val_every=250,
+            ckpt_every=500,
+        ),
+        collect=CollectSizes(poses=1000, width=160, height=120, points=2048, off_points=2048),
+    ),
+    "paper": TrainPreset(
+        model=ModelConfig(),
+        loss=LossConfig(kind="metric"),  # --loss-kind paper: SIREN's loss alone, as the paper
+        train=TrainConfig(
+            steps=200_000,
+            batch_poses=32,
+            surface_points=4800,
+            offsurface_points=4800,
+            lr=5e-5,
+            schedule="constant",
+            steps_per_call=100,
+            val_every=2000,
+            ckpt_every=10_000,
+        ),
+        collect=CollectSizes(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+    ),
+    "gpu": TrainPreset(
+        # bf16 matmuls: with grad_impl "auto" that is the Pallas step, at the f32 model's
+        # accuracy (1,000 poses, 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm)
+        model=ModelConfig(matmul_dtype="bfloat16"),
+        loss=LossConfig(kind="metric"),
+        train=TrainConfig(
+            steps=20_000,
+            batch_poses=32,
+            surface_points=4800,
+            offsurface_points=4800,
+            lr=1e-4,
+            schedule="cosine",
+            warmup_steps=200,
+            steps_per_call=100,
+            val_every=2000,
+            ckpt_every=5000,
+        ),
+        collect=CollectSizes(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+    ),
+}
+
+
+def get_preset(name: str) -> TrainPreset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]
+
+
+def default_data_dir(
+    sizes: CollectSizes, seed: int, robot: str = "widowx200", root: str | Path = "runs"
+) -> Path:
+    """Where a training collects its dataset when given none: one directory per dataset,
+    named by everything that defines it (robot, sizes, seed), so a training with another seed
+    or size collects its own instead of finding a different dataset in the way."""
+    key = json.dumps({"robot": str(robot), "seed": int(seed), **dataclasses.asdict(sizes)})
+    digest = hashlib.sha1(key.encode()).hexdigest()[:8]
+    name = Path(str(robot)).stem if str(robot).endswith((".xml", ".urdf")) else str(robot)
+    return (
+        Path(root) / f"data-{name}-{sizes.poses}p-{sizes.width}x{sizes.height}-seed{seed}-{digest}"
+    )
