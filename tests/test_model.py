@@ -194,7 +194,7 @@ def test_missing_and_corrupt_checkpoints(tmp_path):
 
 
 def test_fast_sine_matches_sine_and_model_outputs(params):
-    from vsm_jax.core.model import fast_sin
+    from vsm_jax.core.sine import fast_sin
 
     x = np.linspace(-300, 300, 200_001).astype(np.float32)
     assert (

@@ -2,13 +2,30 @@
 
 params = vsm_jax.load_checkpoint("runs/cpu")          # or vsm_jax.load_pretrained()
 d = vsm_jax.query_sdf(params, x, a)                     # metres, radians
+vsm_jax.check_query(params, x, a)                       # raises unless x, a are in the model's domain
 """
+
+import contextlib as _contextlib
+import io as _io
+
+# mujoco-mjx prints "Failed to import warp / mujoco_warp" when MuJoCo Warp (optional, a GPU
+# renderer) is absent: not the user's concern. Import it once here with those lines dropped.
+with _contextlib.redirect_stdout(_io.StringIO()) as _out:
+    try:
+        import mujoco.mjx as _mjx  # noqa: F401
+    except ImportError:
+        pass
+for _line in _out.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+        print(_line)
 
 from vsm_jax.core.fieldgrad import field_and_grad as field_and_grad
 from vsm_jax.core.model import ModelConfig as ModelConfig
+from vsm_jax.core.model import check_query as check_query
 from vsm_jax.core.model import init_params as init_params
 from vsm_jax.core.model import kinematic_features as kinematic_features
 from vsm_jax.core.model import query_sdf as query_sdf
+from vsm_jax.core.model import query_sdf_checked as query_sdf_checked
 from vsm_jax.data.pipeline import Dataset as Dataset
 from vsm_jax.data.pipeline import collect as collect
 from vsm_jax.data.pipeline import load_dataset as load_dataset

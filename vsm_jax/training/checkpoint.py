@@ -69,6 +69,7 @@ def atomic_write_json(path: str | os.PathLike, obj) -> None:
         try:
             with os.fdopen(fd, "w") as f:
                 json.dump(obj, f, indent=2)
+            os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide a run's files from its group
             os.replace(tmp, path)
         except BaseException:
             with contextlib.suppress(OSError):
@@ -114,6 +115,7 @@ def export_model(params: dict, out_dir: str | os.PathLike, config: dict | None =
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, **flat)
+            os.chmod(tmp, 0o644)
             os.replace(tmp, path)
         except BaseException:
             with contextlib.suppress(OSError):

@@ -51,11 +51,11 @@ class TrainConfig:
     offsurface_points: int = 1024  # off-surface points per pose (paper: 4800)
     lr: float = 3e-4  # peak learning rate (paper: 5e-5 constant)
     schedule: str = "cosine"  # "cosine" (warm-up + cosine decay) or "constant" (paper)
-    warmup_steps: int = 100
+    warmup_steps: int = 100  # steps of linear warm-up before the cosine decay
     steps_per_call: int = 50  # steps per host call, run in lax.scan
     val_every: int = 500  # steps between validation losses
     ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
-    seed: int = 0
+    seed: int = 0  # fixes the initialisation and the batches (and a collected dataset)
     # "manual": the field and x-gradient with a hand-written backward pass (vsm_jax.fieldgrad;
     # the same gradients, fewer HBM passes); "fused": the same with Pallas GEMM + epilogue
     # kernels (GPU); "autodiff": jax.grad of jax.grad; "auto": fused on GPUs with bf16
