@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv train test lint format collect evaluate plan damage clean \
+.PHONY: venv train test lint format collect evaluate plan damage view clean \
         bench-collect bench-train bench-query bench-eval bench-plan bench-damage bench-scaling
 
 venv: $(STAMP)
@@ -16,8 +16,12 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
+# Every command is `vsm-jax <command>` (vsm_jax/cli/, also `python -m experiments.<command>`);
+# `make train` writes runs/cpu.
+VSM := $(VPY) -m vsm_jax.cli.main
+
 train: venv
-	$(VPY) -m experiments.train $(ARGS)
+	$(VSM) train $(ARGS)
 
 test: venv
 	$(VPY) -m pytest tests $(ARGS)
@@ -34,7 +38,7 @@ collect: venv
 	$(VPY) -m experiments.collect $(ARGS)
 
 evaluate: venv
-	$(VPY) -m experiments.evaluate $(ARGS)
+	$(VSM) evaluate $(ARGS)
 
 plan: venv
 	$(VPY) -m experiments.plan $(ARGS)
@@ -42,21 +46,24 @@ plan: venv
 damage: venv
 	$(VPY) -m experiments.damage $(ARGS)
 
+view: venv
+	$(VSM) view $(ARGS)
+
 # Benchmarks write JSON under bench/ (named by the machine they ran on).
 bench-collect: venv
-	$(VPY) -m experiments.bench collect $(ARGS)
+	$(VSM) bench collect $(ARGS)
 bench-train: venv
-	$(VPY) -m experiments.bench train $(ARGS)
+	$(VSM) bench train $(ARGS)
 bench-query: venv
-	$(VPY) -m experiments.bench query $(ARGS)
+	$(VSM) bench query $(ARGS)
 bench-eval: venv
-	$(VPY) -m experiments.bench eval $(ARGS)
+	$(VSM) bench eval $(ARGS)
 bench-plan: venv
-	$(VPY) -m experiments.bench plan $(ARGS)
+	$(VSM) bench plan $(ARGS)
 bench-damage: venv
-	$(VPY) -m experiments.bench damage $(ARGS)
+	$(VSM) bench damage $(ARGS)
 bench-scaling: venv
-	$(VPY) -m experiments.bench scaling $(ARGS)
+	$(VSM) bench scaling $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

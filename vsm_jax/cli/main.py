@@ -25,13 +25,24 @@ def main(argv=None) -> None:
     """Entrypoint for use with pyproject scripts."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
-        print(usage())
+        print(usage(), file=sys.stdout if argv else sys.stderr)
         sys.exit(0 if argv else 2)
     cmd, rest = argv[0], argv[1:]
     if cmd not in COMMANDS:
-        print(f"vsm-jax: error: unknown command {cmd!r}\n\n{usage()}", file=sys.stderr)
+        print(
+            f"vsm-jax: error: unknown command {cmd!r}; choose one of {', '.join(COMMANDS)} "
+            "(see vsm-jax --help)",
+            file=sys.stderr,
+        )
         sys.exit(2)
-    importlib.import_module(f"vsm_jax.cli.{cmd}").entrypoint(rest)
+    try:
+        mod = importlib.import_module(f"vsm_jax.cli.{cmd}")
+    except ModuleNotFoundError as e:
+        if e.name != f"vsm_jax.cli.{cmd}":
+            raise
+        print(f"vsm-jax: error: the {cmd} command is not installed here", file=sys.stderr)
+        sys.exit(2)
+    mod.entrypoint(rest)
 
 
 if __name__ == "__main__":

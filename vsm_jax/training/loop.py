@@ -280,7 +280,9 @@ def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):
 
 def init_state(key, model_cfg: ModelConfig, optimizer, scene_box, mesh=None) -> TrainState:
     pkey, rkey = jax.random.split(key)
-    params = init_params(pkey, model_cfg, scene_box)
+    # one compiled init, not one compile per eager op (seconds on a CPU)
+    box = tuple(tuple(float(v) for v in b) for b in scene_box)
+    params = jax.jit(init_params, static_argnums=(1, 2))(pkey, model_cfg, box)
     state = TrainState(
         params=params,
         opt_state=optimizer.init(params["net"]),
