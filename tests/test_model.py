@@ -12,11 +12,15 @@ except ImportError:  # older jax
 
 from vsm_jax.core.losses import LossConfig, sdf_loss_terms
 from vsm_jax.core.model import (
+    PAPER_SCENE_BOX,
     ModelConfig,
     check_query,
     init_params,
+    model_domain,
     num_params,
     query_sdf,
+    query_sdf_checked,
+    with_domain,
 )
 from vsm_jax.training import checkpoint as ckpt
 
@@ -163,8 +167,73 @@ def test_bad_query_input_raises(params):
         check_query(params, np.zeros(2), np.zeros(4))
     with pytest.raises(ValueError, match="shape"):
         check_query(params, np.zeros(3), np.zeros(5))
+    with pytest.raises(ValueError, match="shape"):
+        check_query(params, np.zeros(1), np.zeros(4))  # would broadcast to three coordinates
     with pytest.raises(ValueError, match="NaN"):
         check_query(params, np.zeros(3), np.array([0, np.nan, 0, 0.0]))
+    with pytest.raises(ValueError, match="NaN"):
+        check_query(params, np.array([0.0, np.inf, 0.2]), np.zeros(4))
+    for bad in (np.array([True, False, True]), np.zeros(3, np.complex64), np.array(["a"] * 3)):
+        with pytest.raises(ValueError, match="real numbers"):
+            check_query(params, bad, np.zeros(4))
+
+
+LIMITS = (np.array([-3.14, -1.88, -1.88, -1.75]), np.array([3.14, 1.97, 1.62, 2.15]))
+
+
+@pytest.fixture(scope="module")
+def bounded():
+    return with_domain(init_params(jax.random.PRNGKey(1), TINY), PAPER_SCENE_BOX, *LIMITS)
+
+
+def test_check_query_holds_the_model_to_its_domain(bounded):
+    x, a = np.array([0.1, 0.0, 0.3]), np.array([0.3, -0.2, 0.5, 0.1])
+    check_query(bounded, x, a)  # inside both boxes
+    check_query(bounded, np.array(PAPER_SCENE_BOX[1]), LIMITS[0])  # on the faces
+    check_query(bounded, np.stack([x, x]), np.stack([a, a]))  # batched
+    with pytest.raises(ValueError, match=r"joint 2 angle 30 rad .*\[-1.88, 1.62\].*degrees"):
+        check_query(bounded, x, np.array([0.3, -0.2, 30.0, 0.1]))
+    with pytest.raises(ValueError, match=r"joint 0 angle 3.3 rad is outside"):
+        check_query(bounded, x, np.array([3.3, 0, 0, 0]))
+    with pytest.raises(ValueError, match=r"x \(0.1, 0, -0.15\) m is outside the model's scene"):
+        check_query(bounded, np.array([0.1, 0.0, -0.15]), a)
+    with pytest.raises(ValueError, match="scene box"):
+        check_query(bounded, np.stack([x, [0.6, 0, 0.3]]), a)
+    # params without a domain (fresh from init_params) are checked for shape and values only
+    check_query(init_params(jax.random.PRNGKey(1), TINY), np.array([0.1, 0.0, -0.15]), a * 100)
+
+
+def test_query_sdf_stays_pure_and_the_checked_path_runs_under_checkify(bounded):
+    from jax.experimental import checkify
+
+    x, a = jnp.array([0.1, 0.0, 0.3]), jnp.array([0.3, -0.2, 0.5, 0.1])
+    # query_sdf: unchecked, jit-able, NaN in -> NaN out (no host callback, no error)
+    assert np.isnan(float(jax.jit(query_sdf)(bounded, x.at[0].set(jnp.nan), a)))
+    checked = checkify.checkify(jax.jit(query_sdf_checked))
+    err, d = checked(bounded, x, a)
+    assert err.get() is None
+    assert float(d) == float(jax.jit(query_sdf)(bounded, x, a))  # the same computation
+    for xx, aa, msg in (
+        (x.at[1].set(jnp.nan), a, "x contains NaN"),
+        (x, a.at[2].set(30.0), "outside the model's joint box"),
+        (x.at[2].set(-0.2), a, "outside the model's scene box"),
+    ):
+        err, _ = checked(bounded, xx, aa)
+        assert err.get() is not None and msg in err.get(), msg
+        with pytest.raises(Exception, match=msg):
+            err.throw()
+    # batched under vmap: the failing element is found
+    xs = jnp.stack([x, x.at[0].set(0.9)])
+    err, ds = checkify.checkify(jax.jit(jax.vmap(query_sdf_checked, (None, 0, None))))(
+        bounded, xs, a
+    )
+    assert ds.shape == (2,) and "scene box" in err.get()
+    with pytest.raises(ValueError, match="vmap for batches"):
+        query_sdf_checked(bounded, xs, a)
+    assert (
+        model_domain(bounded) is not None
+        and model_domain(init_params(jax.random.PRNGKey(0))) is None
+    )
 
 
 def test_export_load_identical_outputs(tmp_path):

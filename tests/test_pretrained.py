@@ -61,3 +61,26 @@ def test_pretrained_gradients_are_finite_and_near_unit(params):
     n = np.linalg.norm(np.asarray(g), axis=1)
     assert np.all(np.isfinite(n)) and 0.7 < np.median(n) < 1.3  # a metric field: Eikonal holds
     del robot
+
+
+def test_pretrained_carries_its_domain(params):
+    """The shipped model's domain comes from its config.json (scene box) and its robot
+    (joint limits), so check_query refuses what it was never trained on."""
+    from vsm_jax.core.model import model_domain
+
+    robot = load_robot("widowx200")
+    cfg = json.loads((PRETRAINED / "widowx200" / "config.json").read_text())
+    d = model_domain(params)
+    np.testing.assert_array_equal(np.asarray(d["joint_lower"]), robot.lower)
+    np.testing.assert_array_equal(np.asarray(d["joint_upper"]), robot.upper)
+    np.testing.assert_allclose(np.asarray(d["box_min"]), cfg["scene_box"][0])
+    np.testing.assert_allclose(np.asarray(d["box_max"]), cfg["scene_box"][1])
+    x, q = np.array([0.1, 0.0, 0.3]), np.array([0.4, -0.3, 0.5, 0.2])
+    vsm_jax.check_query(params, x, q)
+    with pytest.raises(ValueError, match="degrees"):
+        vsm_jax.check_query(params, x, np.degrees(q))
+    with pytest.raises(ValueError, match="scene box"):
+        vsm_jax.check_query(params, np.array([0.3, 0.0, -0.15]), q)
+    # the domain does not change the field
+    bare = {**params, "norm": {k: v for k, v in params["norm"].items() if k not in d}}
+    assert float(vsm_jax.query_sdf(bare, x, q)) == float(vsm_jax.query_sdf(params, x, q))

@@ -168,3 +168,91 @@ def test_two_device_sharded_step_equals_one_device():
         timeout=300,
     )
     assert "SHARDED_OK" in r.stdout, r.stdout + r.stderr
+
+
+def _same(p, q) -> bool:
+    return all(
+        np.array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree_util.tree_leaves(p["net"]), jax.tree_util.tree_leaves(q["net"]))
+    )
+
+
+def test_a_run_directory_holds_one_run(synth, tmp_path):
+    """A second training into a used directory is refused; --overwrite replaces the old run
+    entirely (none of its steps left to be pruned into or loaded), and the directory then
+    loads the new run's final model."""
+    first, _ = T.train(synth, tmp_path, CFG, TINY, progress=False)  # steps 20, 40
+    short = dataclasses.replace(CFG, steps=20, seed=1)
+    with pytest.raises(FileExistsError, match="already holds a training run.*--overwrite"):
+        T.train(synth, tmp_path, short, TINY, progress=False)
+    assert _same(ckpt.load_checkpoint(tmp_path), first)  # the refused run changed nothing
+    second, hist = T.train(synth, tmp_path, short, TINY, progress=False, overwrite=True)
+    assert [p.name for p in ckpt.step_dirs(tmp_path)] == ["20"] and len(hist) == 1
+    assert not _same(first, second)
+    for path in (tmp_path, tmp_path / "model", tmp_path / "20"):
+        assert _same(ckpt.load_checkpoint(path), second), path
+    with pytest.raises(ValueError, match="exclude each other"):
+        T.train(synth, tmp_path, short, TINY, progress=False, overwrite=True, resume=True)
+
+
+def test_resume_refuses_another_network(synth, tmp_path):
+    T.train(synth, tmp_path, dataclasses.replace(CFG, steps=20), TINY, progress=False)
+    wider = dataclasses.replace(TINY, head_width=48)
+    with pytest.raises(ValueError, match="head_width=32, now 48"):
+        T.train(synth, tmp_path, CFG, wider, progress=False, resume=True)
+
+
+def test_pruning_keeps_the_step_just_written(tmp_path):
+    """Steps after the one written belong to an abandoned continuation (e.g. a corrupt step
+    that resume skipped): they go, the new step stays, then only the newest `keep`."""
+    state = {"step": np.int32(0), "w": np.zeros(3, np.float32)}
+    for s in (100, 200, 300):
+        ckpt.save_state(tmp_path, s, {**state, "step": np.int32(s)})
+    ckpt.save_state(tmp_path, 150, {**state, "step": np.int32(150)}, keep=2)
+    assert [p.name for p in ckpt.step_dirs(tmp_path)] == ["100", "150"]
+    assert int(ckpt.restore_state(tmp_path / "150")["step"]) == 150
+
+
+def test_training_parameters_are_checked_upfront():
+    for bad in (
+        dict(steps=0),
+        dict(batch_poses=0),
+        dict(surface_points=-1),
+        dict(lr=float("nan")),
+        dict(lr=0.0),
+        dict(schedule="linear"),
+        dict(grad_impl="fast"),
+        dict(steps_per_call=0),
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            dataclasses.replace(CFG, **bad)
+
+
+def test_a_failed_write_names_the_path(tmp_path, monkeypatch):
+    import errno
+
+    from vsm_jax.core.model import init_params
+
+    params = init_params(jax.random.PRNGKey(0), TINY)
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ckpt.np, "savez", full)
+    with pytest.raises(OSError, match=f"cannot write {tmp_path / 'm' / 'params.npz'}: No space"):
+        ckpt.export_model(params, tmp_path / "m")
+    assert not list((tmp_path / "m").glob("*.tmp"))
+
+
+def test_the_model_domain_travels_in_params(synth, tmp_path):
+    params, _ = T.train(synth, tmp_path, dataclasses.replace(CFG, steps=20), TINY, progress=False)
+    from vsm_jax.core.model import check_query, model_domain
+
+    robot = R.load_robot()
+    for p in (params, ckpt.load_checkpoint(tmp_path), ckpt.load_checkpoint(tmp_path / "model")):
+        d = model_domain(p)
+        np.testing.assert_array_equal(np.asarray(d["joint_lower"]), robot.lower)
+        np.testing.assert_array_equal(np.asarray(d["joint_upper"]), robot.upper)
+        np.testing.assert_allclose(np.asarray(d["box_min"]), synth.scene_box[0])
+        with pytest.raises(ValueError, match="outside the model's joint box"):
+            check_query(p, np.zeros(3) + [0, 0, 0.3], np.degrees(robot.upper) * 0.5)
