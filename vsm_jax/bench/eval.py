@@ -23,7 +23,7 @@ from vsm_jax.training.checkpoint import load_checkpoint
 @dataclasses.dataclass(frozen=True)
 class EvalBenchConfig:
     checkpoint: str | None = None  # trained model (None: untrained init_params)
-    grids: str = "128,256"  # comma list of grid resolutions
+    grids: tuple[int, ...] = (128, 256)  # grid resolutions (points along the longest side)
     repeats: int = 3  # steady-state meshes timed per grid (each a new pose)
     bf16: bool = False  # bf16 matmuls in the grid evaluation
     fused: bool = False  # the fused Pallas kernel (GPU)
@@ -36,10 +36,9 @@ class EvalBenchConfig:
 def run(c: EvalBenchConfig = EvalBenchConfig(), log=print) -> dict:
     if c.sdf_source not in ("model", "gt"):
         raise ValueError(f"sdf_source must be 'model' or 'gt'; got {c.sdf_source!r}")
-    try:
-        grids = [int(g) for g in c.grids.split(",")]
-    except ValueError:
-        raise ValueError(f"grids must be a comma list of whole numbers; got {c.grids!r}") from None
+    grids = [int(g) for g in c.grids]
+    if not grids or min(grids) < 8:
+        raise ValueError(f"grids must be resolutions >= 8; got {c.grids}")
     if c.repeats < 1:
         raise ValueError(f"repeats must be >= 1; got {c.repeats}")
     chunk = c.chunk or (1 << 18 if on_gpu() else 1 << 16)

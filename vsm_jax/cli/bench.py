@@ -71,7 +71,13 @@ def main(argv=None) -> dict | None:
         )
     mod, cls, _ = STAGES[stage]
     p = parser(f"{PROG} {stage}", mod.__doc__)
-    add_config_args(p, cls, defaults=cls(), title=f"{stage} benchmark ({cls.__name__})")
+    add_config_args(
+        p,
+        cls,
+        defaults=cls(),
+        choices={"sdf_source": ("model", "gt"), "loss": ("metric", "paper")},
+        title=f"{stage} benchmark ({cls.__name__})",
+    )
     cfg = config_from_args(p.parse_args(rest), cls())
     return mod.run(cfg)
 

@@ -93,6 +93,12 @@ def add_config_args(
         h = (f"{h} ({shown})" if h else shown).replace("%", "%%")
         if tp is bool:
             group.add_argument(name, dest=dest, action=argparse.BooleanOptionalAction, help=h)
+        elif typing.get_origin(tp) is tuple and _parser_type(typing.get_args(tp)[0]):
+            item = _parser_type(typing.get_args(tp)[0])  # tuple[int, ...]: --grids 128 256
+            group.add_argument(
+                name, dest=dest, type=item, nargs="+", default=None, help=h,
+                metavar=item.__name__.upper(),
+            )  # fmt: skip
         elif _parser_type(tp) is not None:
             group.add_argument(
                 name,
@@ -112,7 +118,7 @@ def config_from_args(args: argparse.Namespace, base, prefix: str = ""):
     for f in dataclasses.fields(base):
         v = getattr(args, (prefix + f.name).replace("-", "_"), None)
         if v is not None:
-            changes[f.name] = v
+            changes[f.name] = tuple(v) if isinstance(v, list) else v
     return dataclasses.replace(base, **changes)
 
 
