@@ -12,7 +12,6 @@ trained from scratch on the same poses.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -22,9 +21,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
+import vsm_jax
+from vsm_jax import planning as pl
+from vsm_jax.cli.common import parser, run
+from vsm_jax.core.model import kinematic_features
+from vsm_jax.robot.description import load_robot
+from vsm_jax.training.checkpoint import writing
+
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.ee_features")
+    p = parser("python -m experiments.ee_features", __doc__)
     p.add_argument("checkpoints", nargs="+")
     p.add_argument("--train", type=int, default=20000)
     p.add_argument("--test", type=int, default=2000)
@@ -43,11 +49,6 @@ def main(argv=None) -> dict:
     p.add_argument("--scratch-lr", type=float, default=3e-4)
     p.add_argument("--out", default="results/ee_features/compare.json")
     a = p.parse_args(argv)
-
-    import vsm_jax
-    from vsm_jax import planning as pl
-    from vsm_jax.core.model import kinematic_features
-    from vsm_jax.robot.description import load_robot
 
     robot = load_robot("widowx200")
     q, ee = pl.ee_dataset(robot, a.train + a.test, seed=a.seed)
@@ -94,13 +95,14 @@ def main(argv=None) -> dict:
             flush=True,
         )
     path = Path(a.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    os.replace(tmp, path)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out, indent=1))
+        os.replace(tmp, path)
     print(f"wrote {path}")
     return out
 
 
 if __name__ == "__main__":
-    main()
+    run(main, "python -m experiments.ee_features")

@@ -19,11 +19,9 @@ The reference files are only read from where they are; nothing is copied into th
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +30,9 @@ import mujoco
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+
+from vsm_jax.cli.common import parser, run
+from vsm_jax.training.checkpoint import writing
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MJCF = REPO / "assets" / "widowx200" / "robot.xml"
@@ -344,7 +345,7 @@ def print_table(res: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser("python -m experiments.fidelity", __doc__.split("\n\n")[0])
     ap.add_argument("--urdf", required=True, help="path to wx200_gripper.urdf (meshes/ next to it)")
     ap.add_argument("--mjcf", default=str(DEFAULT_MJCF), help="our primitive MJCF")
     ap.add_argument("--poses", type=int, default=20)
@@ -353,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="write results JSON here")
     args = ap.parse_args(argv)
     if not Path(args.urdf).is_file():
-        ap.error(f"--urdf {args.urdf!r} does not exist or is not a file")
+        raise FileNotFoundError(f"--urdf {args.urdf!r} does not exist or is not a file")
     t0 = time.perf_counter()
     res = evaluate(args.urdf, args.mjcf, args.poses, args.samples, args.seed)
     res["seconds"] = round(time.perf_counter() - t0, 2)
@@ -361,11 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"({res['seconds']:.1f} s)")
     if args.out:
         out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(res, indent=2) + "\n")
+        with writing(out):
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(res, indent=2) + "\n")
         print(f"wrote {out}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main, "python -m experiments.fidelity")

@@ -64,6 +64,7 @@ def main(argv=None) -> dict | None:
         return None
     stage, rest = argv[0], argv[1:]
     if stage in DELEGATED:
+        sys.argv[0] = f"{PROG} {stage}"  # its argparse usage line then names the command
         return importlib.import_module(DELEGATED[stage][0]).main(rest)
     if stage not in STAGES:
         raise ValueError(
