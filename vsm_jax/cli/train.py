@@ -13,7 +13,7 @@ where the checkpoint, learning curve and metrics are.
 
 from __future__ import annotations
 
-import dataclasses
+import jax
 
 from vsm_jax.cli.common import add_config_args, config_from_args, parser, run
 from vsm_jax.core.losses import LossConfig
@@ -99,13 +99,12 @@ def main(argv=None) -> dict:
     a = build_parser().parse_args(argv)
     preset = preset_from_args(a)
     out = a.out or f"runs/{a.preset}"
+    devs = jax.devices()
+    t = preset.train
     print(
-        f"{PROG}: preset {a.preset}"
-        + "".join(
-            f", {f.name}={getattr(preset.train, f.name)!r}"
-            for f in dataclasses.fields(TrainConfig)
-            if f.name in ("steps", "batch_poses", "lr")
-        )
+        f"{PROG}: preset {a.preset} on {len(devs)} {devs[0].platform} device(s) "
+        f"({devs[0].device_kind}): {t.steps} steps of {t.batch_poses} poses x "
+        f"{t.surface_points}+{t.offsurface_points} points, lr {t.lr:g} -> {out}"
     )
     report = train_run(
         preset,
