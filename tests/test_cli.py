@@ -233,3 +233,16 @@ def test_a_full_disk_names_the_path(data, tmp_path, monkeypatch, capsys):
     assert err.startswith("vsm-jax train: error: ") and len(err.strip().splitlines()) == 1
     assert f"cannot write {out / 'config.json'}: No space left on device" in err
     assert not list(out.glob("config.json*"))  # no half-written file left behind
+
+
+def test_directory_lock_is_exclusive_and_released(tmp_path):
+    from vsm_jax.data.locks import DirectoryLocked
+
+    with directory_lock(tmp_path / "d", "collecting"):
+        with pytest.raises(
+            DirectoryLocked, match=rf"in use by another process \(pid {os.getpid()} collecting"
+        ):
+            with directory_lock(tmp_path / "d"):
+                pass
+    with directory_lock(tmp_path / "d"):  # released on exit, the lock file reused
+        assert (tmp_path / "d" / ".lock").is_file()
