@@ -1,5 +1,5 @@
 """Benchmarks: `vsm-jax bench <stage> [options]`, stage one of collect, train, query, eval,
-plan, damage, scaling.
+plan, damage, scaling, e2e, torch, render.
 
 Each writes a JSON under bench/ (or --out) named after the stage and the machine (CPU model
 or GPU card), reports compile time apart from steady-state time, and prints a short table.
@@ -43,6 +43,9 @@ STAGES = {
 DELEGATED = {
     "plan": ("experiments.bench_plan", "the three planning tasks, timed"),
     "damage": ("experiments.bench_damage", "damage identification and recovery, timed"),
+    "e2e": ("experiments.bench_e2e", "empty directory to a checkpoint, each stage timed"),
+    "torch": ("experiments.bench_torch", "our train step beside the PyTorch reference"),
+    "render": ("experiments.bench_render", "MJX ray casting beside MuJoCo Warp's renderer"),
 }
 
 

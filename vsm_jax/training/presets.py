@@ -83,7 +83,8 @@ PRESETS: dict[str, TrainPreset] = {
     ),
     "gpu": TrainPreset(
         # bf16 matmuls: with grad_impl "auto" that is the Pallas step, at the f32 model's
-        # accuracy (1,000 poses, 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm)
+        # accuracy (1,000 poses, 2,000 steps: 3.1 / 18.9 mm against 2.8 / 18.9 mm;
+        # results/train-step-pallas-h200/)
         model=ModelConfig(matmul_dtype="bfloat16"),
         loss=LossConfig(kind="metric"),
         train=TrainConfig(
