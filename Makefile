@@ -17,8 +17,12 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
+# Every command is `vsm-jax <command>` (vsm_jax/cli/, also `python -m experiments.<command>`);
+# `make train` writes runs/cpu.
+VSM := $(VPY) -m vsm_jax.cli.main
+
 train: venv
-	$(VPY) -m experiments.train $(ARGS)
+	$(VSM) train $(ARGS)
 
 test: venv
 	$(VPY) -m pytest tests $(ARGS)
@@ -37,7 +41,7 @@ collect: venv
 	$(VPY) -m experiments.collect $(ARGS)
 
 evaluate: venv
-	$(VPY) -m experiments.evaluate $(ARGS)
+	$(VSM) evaluate $(ARGS)
 
 plan: venv
 	$(VPY) -m experiments.plan $(ARGS)
@@ -46,7 +50,7 @@ damage: venv
 	$(VPY) -m experiments.damage $(ARGS)
 
 view: venv
-	$(VPY) -m experiments.view $(ARGS)
+	$(VSM) view $(ARGS)
 
 # One PNG per viewer panel in docs/img/, through headless chromium (the browser test's code
 # path), over a small dataset for the cameras panel (collected once, resumed after).
@@ -57,27 +61,27 @@ screenshots: venv
 
 # Benchmarks write JSON under bench/ (named by the machine they ran on).
 bench-collect: venv
-	$(VPY) -m experiments.bench collect $(ARGS)
+	$(VSM) bench collect $(ARGS)
 bench-train: venv
-	$(VPY) -m experiments.bench train $(ARGS)
+	$(VSM) bench train $(ARGS)
 bench-query: venv
-	$(VPY) -m experiments.bench query $(ARGS)
+	$(VSM) bench query $(ARGS)
 bench-eval: venv
-	$(VPY) -m experiments.bench eval $(ARGS)
+	$(VSM) bench eval $(ARGS)
 bench-plan: venv
-	$(VPY) -m experiments.bench plan $(ARGS)
+	$(VSM) bench plan $(ARGS)
 bench-damage: venv
-	$(VPY) -m experiments.bench damage $(ARGS)
+	$(VSM) bench damage $(ARGS)
 bench-scaling: venv
-	$(VPY) -m experiments.bench scaling $(ARGS)
+	$(VSM) bench scaling $(ARGS)
 bench-e2e: venv
-	$(VPY) -m experiments.bench e2e $(ARGS)
+	$(VSM) bench e2e $(ARGS)
 bench-torch: venv
-	$(VPY) -m experiments.bench torch $(ARGS)
+	$(VSM) bench torch $(ARGS)
 bench-render: venv
-	$(VPY) -m experiments.bench render $(ARGS)
+	$(VSM) bench render $(ARGS)
 bench-view: venv
-	$(VPY) -m experiments.bench view $(ARGS)
+	$(VSM) bench view $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

@@ -69,7 +69,7 @@ def top_kernels(fn, label, n=14):
 
 
 def main():
-    from experiments.bench_train import fake_dataset
+    from vsm_jax.bench.util import fake_dataset
     from vsm_jax.core.losses import LossConfig
     from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
     from vsm_jax.training import loop as T
