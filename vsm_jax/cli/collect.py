@@ -15,7 +15,7 @@ import warnings
 
 from vsm_jax.cli.common import add_config_args, config_from_args, run
 from vsm_jax.data.collect import PRESETS, CollectConfig, collect
-from vsm_jax.robot.description import load_robot
+from vsm_jax.robot.description import clipping_message, load_robot
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -64,8 +64,6 @@ def main(argv=None) -> None:
             scene_box=a.scene_box,
             cameras=a.cameras,
         )
-    for w in caught:
-        print(f"vsm-jax collect: warning: {w.message}")
     box = robot.scene_box
     print(
         f"robot {robot.path}: {robot.num_joints} joints {','.join(robot.joint_names)}; "
@@ -73,7 +71,12 @@ def main(argv=None) -> None:
         f"({robot.source['scene_box_from']}); cameras {','.join(robot.camera_names)} "
         f"({robot.source['cameras'] if isinstance(robot.source['cameras'], str) else 'json'})"
     )
-    out = collect(a.out, robot=robot, progress=not a.no_progress, **dataclasses.asdict(cfg))
+    clipped = clipping_message(robot)
+    for msg in [str(w.message) for w in caught] + ([clipped] if clipped else []):
+        print(f"vsm-jax collect: warning: {msg}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # said above
+        out = collect(a.out, robot=robot, progress=not a.no_progress, **dataclasses.asdict(cfg))
     print(f"dataset in {out}")
 
 

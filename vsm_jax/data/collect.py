@@ -11,6 +11,7 @@ import concurrent.futures
 import dataclasses
 import json
 import time
+import warnings
 from collections import deque
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import (
     Robot,
     check_qpos,
+    clipping_message,
     full_qpos,
     get_robot,
     robot_cameras,
@@ -298,6 +300,9 @@ def collect(
         raise ValueError(f"poses and shard_size must be >= 1, got {poses}, {shard_size}")
     rob = get_robot(robot)
     out = store.prepare_out(out)
+    clipped = clipping_message(rob)
+    if clipped:
+        warnings.warn(clipped, stacklevel=2)
     if batch is None:
         batch = default_batch(width, height, len(rob.camera_names))
     batch = max(1, min(int(batch), shard_size))

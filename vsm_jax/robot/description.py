@@ -473,17 +473,11 @@ def load_robot(
         n_poses = min(64, len(poses))
         frac, below = outside_fraction(robot, poses[:n_poses])
         robot.source["outside_box_fraction"] = frac
+        robot.source["below_floor_fraction"] = below
         if frac >= 0.5 and box_from != "derived":
             raise ValueError(
                 f"robot larger than the scene box {box.lo}..{box.hi}: {frac:.0%} of its surface "
                 f"over {n_poses} sampled poses lies outside it"
-            )
-        if frac > 1e-3:
-            warnings.warn(
-                f"{frac:.1%} of the surface of {path.name} ({below:.1%} below the floor; over "
-                f"{n_poses} sampled poses) lies outside its {box_from} scene box "
-                f"{_fmt(box.lo)}..{_fmt(box.hi)} m and is clipped from every observation",
-                stacklevel=2,
             )
     return robot
 
@@ -665,6 +659,20 @@ def _check_record(robot: Robot, rec: dict) -> None:
 
 def _fmt(v) -> str:
     return "(" + ", ".join(f"{x:.3f}" for x in v) + ")"
+
+
+def clipping_message(robot: Robot) -> str | None:
+    """What observations of the robot lose to its scene box (None when nothing to speak of)."""
+    frac = robot.source.get("outside_box_fraction", 0.0)
+    if frac <= 1e-3:
+        return None
+    box = robot.scene_box
+    return (
+        f"{frac:.1%} of the surface of {Path(robot.path).name} "
+        f"({robot.source.get('below_floor_fraction', 0.0):.1%} below the floor; over sampled "
+        f"poses) lies outside its {robot.source.get('scene_box_from', '')} scene box "
+        f"{_fmt(box.lo)}..{_fmt(box.hi)} m and is clipped from every observation"
+    )
 
 
 def outside_fraction(robot: Robot, poses, n: int = 4000, seed: int = 0) -> tuple[float, float]:
