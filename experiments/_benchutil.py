@@ -1,4 +1,4 @@
-"""The benchmark helpers now live in vsm_jax.bench.util (kept importable here)."""
+"""Benchmark utilities: they live in vsm_jax.bench.util (kept importable here)."""
 
 from vsm_jax.bench.util import fake_dataset, machine_name, timed, write_json
 

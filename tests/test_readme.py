@@ -1,5 +1,5 @@
 """Every ```python block of README.md runs, in order, in one fresh interpreter (as a reader
-pasting them into one session would). A block that needs a GPU is marked by the line
+pasting them into one interpreter would). A block that needs a GPU is marked by the line
 `<!-- no-test -->` just before its fence and skipped; nothing else is.
 
 The blocks run in an empty directory holding `runs/cpu`, the run directory that `make train`
@@ -105,4 +105,4 @@ def test_readme_python_blocks_run(tmp_path):
     shutil.copytree(PRETRAINED / "widowx200", tmp_path / "runs" / "cpu")
     rc, so, se = run_blocks(blocks, tmp_path)
     last = [ln for ln in so.splitlines() if ln.startswith("--- block at")]
-    assert rc == 0, f"{last[-1] if last else 'before the first block'} failed:\n{se[-3000:]}"
+    assert rc == 0, f"{last[-1] if last else 'the set-up'} failed:\n{se[-3000:]}"

@@ -37,9 +37,9 @@ def _ring(num: int, angle: float) -> np.ndarray:
 
 def _frame_from(n):
     """A rotation whose -z axis is -n (columns x, y, z; z = n), built without branches that
-    break gradients: pick the helper axis least aligned with n."""
-    helper = jnp.where(jnp.abs(n[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-    x = jnp.cross(helper, n)
+    break gradients: pick the reference axis least aligned with n."""
+    ref = jnp.where(jnp.abs(n[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+    x = jnp.cross(ref, n)
     x = x / safe_norm(x)
     y = jnp.cross(n, x)
     return jnp.stack([x, y, n], axis=-1)

@@ -185,7 +185,7 @@ def run_contents(run_dir: str | os.PathLike) -> list[Path]:
 
 
 def clear_run(run_dir: str | os.PathLike) -> None:
-    """Removes a previous run's entries (only those a run writes; the lock file stays)."""
+    """Removes an existing run's entries (only those a run writes; the lock file stays)."""
     for p in run_contents(run_dir):
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)

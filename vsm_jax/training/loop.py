@@ -417,7 +417,7 @@ def _train(
                 f"{out} already holds a training run ({ckpt.describe_run(out)}); pass --resume "
                 "to continue it, --overwrite to replace it, or choose another --out"
             )
-        log(f"--overwrite: removing the previous run in {out} ({ckpt.describe_run(out)})")
+        log(f"--overwrite: removing the existing run in {out} ({ckpt.describe_run(out)})")
         ckpt.clear_run(out)
     mesh = data_mesh()
     ndev = mesh.devices.size
