@@ -8,6 +8,7 @@ persistent compilation cache, so only the first training compiles."""
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import os
@@ -19,11 +20,12 @@ from pathlib import Path
 import pytest
 
 from tests._synth import make_synth
+from vsm_jax.data.collect import PRESETS as COLLECT_PRESETS
 from vsm_jax.data.locks import directory_lock
 from vsm_jax.data.store import write_dataset
 from vsm_jax.robot import description as R
 from vsm_jax.training import checkpoint as ckpt
-from vsm_jax.training.presets import PRESETS, CollectSizes, default_data_dir
+from vsm_jax.training.presets import PRESETS, default_data_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [
@@ -206,15 +208,21 @@ def test_import_prints_nothing(env):
 
 def test_default_dataset_directory_is_keyed_by_what_defines_the_data():
     c = PRESETS["cpu"].collect
+    # one definition of the collected sizes: the collection stage's preset of the same name
+    for name, pre in PRESETS.items():
+        assert pre.collect is COLLECT_PRESETS[name]
+    assert (c.poses, c.width, c.height, c.points, c.off_points) == (1000, 160, 120, 2048, 2048)
     d0 = default_data_dir(c, 0)
-    assert d0 == default_data_dir(CollectSizes(**vars(c)), 0)  # the same data, the same place
+    same = dataclasses.replace(c, shard_size=100, batch=8)  # laid out otherwise: the same data
+    assert d0 == default_data_dir(same, 0)
     others = {
         default_data_dir(c, 1),
-        default_data_dir(CollectSizes(**{**vars(c), "poses": 500}), 0),
-        default_data_dir(CollectSizes(**{**vars(c), "points": 1024}), 0),
+        default_data_dir(dataclasses.replace(c, poses=500), 0),
+        default_data_dir(dataclasses.replace(c, points=1024), 0),
+        default_data_dir(dataclasses.replace(c, noise=True), 0),
         default_data_dir(c, 0, robot="widowx200_extended"),
     }
-    assert d0 not in others and len(others) == 4
+    assert d0 not in others and len(others) == 5
     assert d0.parent == Path("runs") and "seed0" in d0.name
 
 

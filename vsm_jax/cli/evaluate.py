@@ -23,7 +23,11 @@ def build_parser():
     p = parser(PROG, __doc__)
     p.add_argument("--checkpoint", help="run or exported model directory (load_checkpoint)")
     p.add_argument("--data", help="dataset directory (default: the run's, from its config.json)")
-    p.add_argument("--robot", default="widowx200", help="robot scene name or MJCF path")
+    p.add_argument(
+        "--robot",
+        help="robot file (MJCF or URDF) or shipped scene name (default: the robot the checkpoint "
+        "records; widowx200 without a checkpoint)",
+    )
     p.add_argument("--out", help="output directory (default: <checkpoint>/eval or runs/eval_gt)")
     add_config_args(
         p,

@@ -20,7 +20,8 @@ from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
 from vsm_jax.evaluation.runs import summary_lines, train_run
 from vsm_jax.training.loop import GRAD_IMPLS, TrainConfig
-from vsm_jax.training.presets import PRESETS, CollectSizes, TrainPreset
+from vsm_jax.data.collect import CollectConfig
+from vsm_jax.training.presets import PRESETS, TrainPreset
 
 PROG = "vsm-jax train"
 
@@ -76,11 +77,13 @@ def build_parser():
     )
     add_config_args(
         p,
-        CollectSizes,
+        CollectConfig,
         prefix="collect-",
+        skip=("seed",),  # the training's seed
         names={"poses": "poses"},
         defaults={k: v.collect for k, v in presets.items()},
-        title="dataset collected when no --data is given (CollectSizes)",
+        choices={"backend": ("auto", "mjx", "opengl")},
+        title="dataset collected when no --data is given (CollectConfig)",
     )
     return p
 

@@ -21,7 +21,13 @@ import numpy as np
 
 from vsm_jax.data import store
 from vsm_jax.data.observe import NoiseConfig, ObserveConfig, add_depth_noise, observe_depth
-from vsm_jax.data.render import GLDepth, choose_backend, make_mjx_depth, stack_cameras
+from vsm_jax.data.render import (
+    BACKENDS,
+    GLDepth,
+    choose_backend,
+    make_mjx_depth,
+    stack_cameras,
+)
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import (
     Robot,
@@ -49,7 +55,19 @@ class CollectConfig:
     batch: int | None = None  # poses per device call (default: by resolution and device)
     noise: bool = False  # simulate depth noise and per-camera extrinsic error
 
+    def __post_init__(self):
+        for k in ("poses", "width", "height", "points", "off_points", "shard_size", "batch"):
+            v = getattr(self, k)
+            if v is None and k == "batch":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{k} must be a whole number >= 1; got {v!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}; got {self.backend!r}")
 
+
+# The collection presets, one per machine class (`vsm-jax collect --preset`); a training
+# given no dataset collects its preset's (`vsm_jax.training.presets`).
 PRESETS = {
     "cpu": CollectConfig(poses=1000, width=160, height=120, points=2048, off_points=2048),
     "paper": CollectConfig(poses=10_000, width=640, height=480, points=8192, off_points=8192),

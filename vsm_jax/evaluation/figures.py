@@ -20,6 +20,23 @@ GT_RGBA = (0.35, 0.55, 0.85, 1.0)
 DEFAULT_VIEW = {"lookat": (0.0, 0.0, 0.22), "distance": 1.0, "azimuth": 135.0, "elevation": -20.0}
 
 
+def robot_view(robot) -> dict:
+    """DEFAULT_VIEW's angles on `robot`'s scene box: looking at a point a quarter of the way
+    up the box above its centre, from 1.1 times its longest side (the paper's box gives
+    DEFAULT_VIEW); the floor where the robot's is."""
+    box = robot.scene_box
+    lo, hi = np.asarray(box.lo, np.float64), np.asarray(box.hi, np.float64)
+    centre = (lo + hi) / 2
+    lookat = (float(centre[0]), float(centre[1]), float(lo[2] + 0.26 * (hi[2] - lo[2])))
+    return {
+        **DEFAULT_VIEW,
+        "lookat": lookat,
+        "distance": 1.1 * box.longest_side,
+        "floor_z": float(robot.floor_z),
+        "floor_size": 1.7 * box.longest_side,
+    }
+
+
 def _as_vf(mesh):
     """(vertices, faces) of a vsm_jax.mesh.Mesh or a trimesh.Trimesh."""
     return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
@@ -28,12 +45,14 @@ def _as_vf(mesh):
 def render_meshes(
     meshes, rgbas=None, view: dict | None = None, size=(480, 480), floor: bool = True
 ) -> np.ndarray:
-    """Renders meshes (metres, base frame) together into one RGB image."""
+    """Renders meshes (metres, base frame) together into one RGB image. `view`: camera
+    (lookat, distance, azimuth, elevation) and floor (floor_z, floor_size) over
+    DEFAULT_VIEW's; `robot_view(robot)` frames a robot's scene box."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
 
     rgbas = rgbas or [PRED_RGBA] * len(meshes)
-    view = {**DEFAULT_VIEW, **(view or {})}
+    view = {"floor_z": 0.0, "floor_size": 1.5, **DEFAULT_VIEW, **(view or {})}
     spec = mujoco.MjSpec()
     spec.visual.global_.offwidth, spec.visual.global_.offheight = int(size[1]), int(size[0])
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
@@ -47,11 +66,17 @@ def render_meshes(
         width=64,
         height=64,
     )
-    spec.worldbody.add_light(pos=[0.5, -0.5, 1.8], dir=[-0.3, 0.3, -1.0], diffuse=[0.5, 0.5, 0.5])
+    la, d = np.asarray(view["lookat"], np.float64), float(view["distance"])
+    spec.worldbody.add_light(  # above and to one side, at the paper's box's proportions
+        pos=(la + d * np.array([0.5, -0.5, 1.58])).tolist(),
+        dir=[-0.3, 0.3, -1.0],
+        diffuse=[0.5, 0.5, 0.5],
+    )
     if floor:
         spec.worldbody.add_geom(
             type=mujoco.mjtGeom.mjGEOM_PLANE,
-            size=[1.5, 1.5, 0.01],
+            size=[view["floor_size"], view["floor_size"], 0.01],
+            pos=[view["lookat"][0], view["lookat"][1], view["floor_z"]],
             rgba=[0.92, 0.92, 0.9, 1],
             contype=0,
             conaffinity=0,
@@ -81,8 +106,9 @@ def render_meshes(
 
 
 def render_robot(robot, q, rgba=GT_RGBA, **kw) -> np.ndarray:
-    """The exact posed robot (its primitives) in the same look as a predicted mesh."""
-
+    """The exact posed robot (its primitives) in the same look as a predicted mesh, framed
+    by `robot_view(robot)` unless a `view` is given."""
+    kw.setdefault("view", robot_view(robot))
     return render_meshes([posed_mesh(robot, q)], [rgba], **kw)
 
 

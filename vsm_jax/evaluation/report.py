@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vsm_jax.core.box import SceneBox
+from vsm_jax.core.model import config_from_params
 from vsm_jax.data.store import load_dataset
 from vsm_jax.evaluation import figures as viz
 from vsm_jax.evaluation import mesh as M
@@ -51,15 +53,6 @@ class EvalConfig:
             raise ValueError(f"sdf_source must be 'model' or 'gt'; got {self.sdf_source!r}")
 
 
-def run_config(checkpoint: Path) -> dict:
-    """The training config recorded with a checkpoint (in it or in its run directory);
-    {} when none; ValueError naming the file when it is not valid JSON."""
-    for p in (checkpoint / "config.json", checkpoint.parent / "config.json"):
-        if p.is_file():
-            return ckpt.read_json(p)
-    return {}
-
-
 def _dataset(config: dict, data: Path | None, robot, seed: int, log):
     """The dataset the model is scored on: the one given, else the run's (rebuilt from its
     seed when it is not on this machine: exact-mesh metrics only), else synthetic poses."""
@@ -88,6 +81,15 @@ def _dataset(config: dict, data: Path | None, robot, seed: int, log):
     return metrics.synthetic_dataset(robot, 9000, 100, seed), None
 
 
+def _scene_box(dataset, robot) -> SceneBox:
+    """The dataset's scene box, else (poses-only and synthetic datasets) the robot's."""
+    box = getattr(dataset, "scene_box", None)
+    meta = getattr(dataset, "meta", None)
+    if box is None and isinstance(meta, dict):
+        box = meta.get("scene_box")
+    return robot.scene_box if box is None else SceneBox.of(box)
+
+
 def _bars(results: dict) -> dict:
     """groups -> method -> (mean mm, std mm) over test poses."""
     labels = {"ours": "ours", "nearest": "nearest neighbour", "random": "random"}
@@ -110,31 +112,43 @@ def evaluate_run(
     checkpoint: str | Path | None,
     cfg: EvalConfig = EvalConfig(),
     data: str | Path | None = None,
-    robot: str = "widowx200",
+    robot: str | None = None,
     out: str | Path | None = None,
     command: str = "",
     log: Callable[[str], None] = print,
 ) -> dict:
     """Scores a checkpoint (or, with cfg.sdf_source "gt", the exact SDF as an oracle) and
     writes results.json (and the figures) under `out` (default <checkpoint>/eval or
-    runs/eval_gt); returns the results."""
+    runs/eval_gt); returns the results. `robot` (a scene name or an MJCF/URDF path)
+    replaces the robot the checkpoint records; without a checkpoint it is the WidowX."""
     if cfg.sdf_source == "model" and checkpoint is None:
         raise ValueError("--checkpoint is required unless --sdf-source gt")
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if checkpoint is not None and not checkpoint.exists():
         raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
-    config = run_config(checkpoint) if checkpoint is not None else {}
-    rob = load_robot(robot)
+    if checkpoint is None:
+        config, rob = {}, load_robot(robot or ckpt.DEFAULT_ROBOT)
+    else:
+        config = ckpt.checkpoint_config(checkpoint)
+        rob = ckpt.checkpoint_robot(config, robot, f"checkpoint {checkpoint}")
+    params = None
+    if cfg.sdf_source == "model":
+        params = ckpt.load_checkpoint(checkpoint)
+        J = config_from_params(params).num_joints
+        if J != rob.num_joints:
+            raise ValueError(
+                f"checkpoint {checkpoint} takes {J} joint angles but robot "
+                f"{Path(rob.path).name} moves {rob.num_joints} ({', '.join(rob.joint_names)}): "
+                "pass the robot it was trained on"
+            )
     dataset, data_dir = _dataset(config, Path(data) if data else None, rob, cfg.seed, log)
-    scene_box = config.get("scene_box") or metrics.dataset_scene_box(dataset)
-    if isinstance(scene_box, dict):
-        scene_box = (scene_box["min"], scene_box["max"])
+    scene_box = config.get("scene_box") or _scene_box(dataset, rob)
+    scene_box = SceneBox.of(scene_box)
 
     if cfg.sdf_source == "gt":
         field_fn = lambda q: M.gt_field(rob, q)  # noqa: E731
         out = Path(out or "runs/eval_gt")
     else:
-        params = ckpt.load_checkpoint(checkpoint)
         dtype = "bfloat16" if cfg.bf16 else "float32"
         field_fn = lambda q: M.model_field(params, q, dtype)  # noqa: E731
         out = Path(out or checkpoint / "eval")
@@ -152,6 +166,7 @@ def evaluate_run(
         n_sdf_poses=cfg.sdf_poses,
         scene_box=scene_box,
         seed=cfg.seed,
+        floor_z=rob.floor_z + metrics.FLOOR_Z,
         min_component=cfg.min_component,
         log=log,
     )
@@ -206,6 +221,7 @@ def write_figures(res, field_fn, dataset, robot, scene_box, cfg: EvalConfig, out
         path=out / "fig4a_chamfer.png",
     )
     qpos = np.asarray(dataset.qpos, np.float32)
+    view = viz.robot_view(robot)  # predicted and true meshes framed alike
 
     def mesh(q):
         return M.extract_mesh(field_fn(q), scene_box, cfg.grid, min_component=cfg.min_component)
@@ -215,7 +231,7 @@ def write_figures(res, field_fn, dataset, robot, scene_box, cfg: EvalConfig, out
         m = mesh(qpos[i])
         if k == 0:
             M.export_mesh(m, out / f"pose_{i}.ply")
-        pred_imgs.append(viz.render_meshes([m], size=(320, 320)))
+        pred_imgs.append(viz.render_meshes([m], view=view, size=(320, 320)))
         gt_imgs.append(viz.render_robot(robot, qpos[i], size=(320, 320)))
         c = res["per_pose"][k]["ours"]["exact"]
         labels.append(f"test #{i}: {c['chamfer'] * 1e3:.1f} mm" if c else f"test #{i}")
@@ -233,7 +249,7 @@ def write_figures(res, field_fn, dataset, robot, scene_box, cfg: EvalConfig, out
         qs = [((1 - t) * a + t * b).astype(np.float32) for t in steps]
         viz.image_grid(
             [
-                [viz.render_meshes([mesh(q)], size=(320, 320)) for q in qs],
+                [viz.render_meshes([mesh(q)], view=view, size=(320, 320)) for q in qs],
                 [viz.render_robot(robot, q, size=(320, 320)) for q in qs],
             ],
             ["predicted", "ground truth"],

@@ -61,17 +61,7 @@ def train_run(
         c = preset.collect
         data = default_data_dir(c, seed, robot, data_root)
         log(f"no --data given: collecting {c.poses} poses at {c.width}x{c.height} into {data}")
-        collect(
-            data,
-            robot=robot,
-            poses=c.poses,
-            width=c.width,
-            height=c.height,
-            points=c.points,
-            off_points=c.off_points,
-            seed=seed,
-            progress=progress,
-        )
+        collect(data, robot=robot, progress=progress, **{**dataclasses.asdict(c), "seed": seed})
     dataset = load_dataset(data)
     split = report_split(dataset) if eval_poses else None
     if eval_poses and split != "test":

@@ -29,8 +29,15 @@ from vsm_jax.planning import contact as C
 from vsm_jax.planning import ee_head as E
 from vsm_jax.planning import ik, oracle, rrt, trajopt
 from vsm_jax.planning import targets as T
-from vsm_jax.robot.description import ASSETS, Robot, load_robot, posed_geom_meshes, sample_qpos
-from vsm_jax.training.checkpoint import PRETRAINED, load_checkpoint, load_pretrained
+from vsm_jax.robot.description import Robot, load_robot, posed_geom_meshes, sample_qpos
+from vsm_jax.training.checkpoint import (
+    DEFAULT_ROBOT,
+    PRETRAINED,
+    checkpoint_config,
+    checkpoint_robot,
+    load_checkpoint,
+    load_pretrained,
+)
 
 TASKS = ("touch-any", "touch-ee", "avoid")
 SHIPPED_HEADS = PRETRAINED / "widowx200"
@@ -203,53 +210,6 @@ class SelfModel(NamedTuple):
     params: dict | None
 
 
-def checkpoint_config(path) -> dict:
-    """The training config recorded beside a checkpoint (config.json in the directory, or in
-    the run directory above a step directory or params file); {} if there is none."""
-    p = Path(path)
-    for d in ([p] if p.is_dir() else []) + [p.parent]:
-        f = d / "config.json"
-        if f.is_file():
-            try:
-                return json.loads(f.read_text())
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{f} is not valid JSON ({e})") from e
-    return {}
-
-
-def _recorded_robot(config: dict, where: str):
-    """(scene path or name, joint names or None) from a checkpoint's config."""
-    rec = config.get("robot")
-    names = config.get("joint_names")
-    if isinstance(rec, dict):  # {path/file, joint_names, ...}
-        names = rec.get("joint_names", names)
-        rec = rec.get("path") or rec.get("file")
-    if rec is None:
-        return None, names
-    p = Path(str(rec))
-    if not p.is_file() and "assets" in p.parts:  # recorded on another machine: the shipped copy
-        tail = p.parts[p.parts.index("assets") + 1 :]
-        local = ASSETS.joinpath(*tail)
-        if local.is_file():
-            p = local
-    if not p.is_file() and str(rec) not in ("widowx200", "widowx200_extended"):
-        raise FileNotFoundError(
-            f"{where} was trained on robot {rec!r}, which is not here: pass --robot FILE"
-        )
-    return (str(p) if p.is_file() else str(rec)), names
-
-
-def robot_for(config: dict, override: str | None = None, where: str = "the checkpoint") -> Robot:
-    """The robot a checkpoint was trained on (its recorded file and joints), unless
-    `override` names one (a scene name or an MJCF/URDF path)."""
-    scene, names = _recorded_robot(config, where) if override is None else (override, None)
-    if scene is None:
-        scene = "widowx200"  # checkpoints that record no robot were all trained on it
-    if names:
-        return load_robot(scene, joint_names=tuple(names))
-    return load_robot(scene)
-
-
 def model_domain(params: dict | None, config: dict) -> tuple:
     """The self-model's domain: the scene box it was trained in (metres), from the params
     where they carry it, else from the checkpoint's config, else the paper's."""
@@ -270,7 +230,7 @@ def load_self_model(
     if sdf_source not in ("model", "gt"):
         raise ValueError(f"sdf source must be 'model' or 'gt'; got {sdf_source!r}")
     if sdf_source == "gt":
-        r = load_robot(robot or "widowx200")
+        r = load_robot(robot or DEFAULT_ROBOT)
         return SelfModel(
             oracle.make_fast_gt_sdf(r), None, r, None, "exact ground-truth SDF", None, None
         )
@@ -282,7 +242,7 @@ def load_self_model(
         params = load_pretrained()
         config = checkpoint_config(SHIPPED_HEADS)
         where = "the pretrained model"
-    r = robot_for(config, robot, where)
+    r = checkpoint_robot(config, robot, where)
     J = int(params["net"]["kin_0"]["kernel"].shape[0])
     if J != r.num_joints:
         raise ValueError(

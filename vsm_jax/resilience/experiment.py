@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import json
 import math
 import time
@@ -21,7 +20,8 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from vsm_jax.core.model import PAPER_SCENE_BOX, config_from_params, kinematic_features
+from vsm_jax.core.box import SceneBox
+from vsm_jax.core.model import config_from_params, kinematic_features
 from vsm_jax.planning import ee_head as E
 from vsm_jax.resilience import figures
 from vsm_jax.resilience import parts as A
@@ -175,82 +175,36 @@ def default_preset() -> tuple[str, str]:
 # --------------------------------------------------------------------------- model and robot
 
 
-def checkpoint_config(path) -> dict | None:
-    """The run configuration recorded beside a checkpoint (model dir, run dir, step dir or
-    params file), or None when there is none."""
-    p = Path(path)
-    base = p if p.is_dir() else p.parent
-    for c in (base / "config.json", base.parent / "config.json"):
-        if c.is_file():
-            try:
-                cfg = json.loads(c.read_text())
-            except (OSError, ValueError) as e:
-                raise ValueError(f"corrupt checkpoint config {c}: {e}") from e
-            if not isinstance(cfg, dict):
-                raise ValueError(f"corrupt checkpoint config {c}: not a JSON object")
-            return cfg
-    return None
-
-
-def _robot_file(named) -> Path | None:
-    """The robot file a checkpoint names, here: as recorded, or the same file of this
-    checkout's assets when it was recorded on another machine."""
-    if isinstance(named, dict):  # {"path": ..., ...}
-        named = named.get("path")
-    if not named:
-        return None
-    p = Path(str(named))
-    if p.is_file():
-        return p
-    if str(named) in R.SCENES:
-        return R.SCENES[str(named)]
-    parts = p.parts
-    if "assets" in parts:
-        local = R.ASSETS.joinpath(*parts[len(parts) - parts[::-1].index("assets") :])
-        if local.is_file():
-            return local
-    raise FileNotFoundError(
-        f"the checkpoint was trained on robot {named}, which is not here; pass --robot FILE"
-    )
-
-
 def model_robot(
-    config: dict | None, robot: str | None, num_joints: int | None = None
+    config: dict | None,
+    robot: str | None,
+    num_joints: int | None = None,
+    where: str = "the checkpoint",
 ) -> tuple[R.Robot, str]:
     """The robot of a model: `robot` (a file or scene name) when given, else the one its
-    checkpoint config names, else the default robot; (Robot, where it came from). The moved
-    joints are the checkpoint's; `num_joints` (the model's) must match them."""
+    checkpoint config records, else the default robot; (Robot, where it came from). The
+    moved joints are the checkpoint's; `num_joints` (the model's) must match them."""
     named = (config or {}).get("robot")
-    kw = _load_kwargs(config or {})
+    shown = named.get("path") if isinstance(named, dict) else named
     if robot is not None:
-        path, source = R.resolve_scene(robot), "--robot"
+        source = "--robot"
         try:
-            own = _robot_file(named)
+            own = R.resolve_scene(ckpt.robot_file(shown)) if shown else None
         except FileNotFoundError:
             own = None
-        if named and (own is None or own.resolve() != path.resolve()):
-            shown = named.get("path") if isinstance(named, dict) else named
+        if shown and (own is None or own.resolve() != R.resolve_scene(robot).resolve()):
             source = f"--robot (the checkpoint names {shown})"
     elif named:
-        path, source = _robot_file(named), "the checkpoint's config"
+        source = "the checkpoint's config"
     else:
-        path, source = None, "the default robot: no checkpoint config names one"
-    r = R.load_robot(**kw) if path is None else R.load_robot(path, **kw)
+        source = "the default robot: no checkpoint config names one"
+    r = ckpt.checkpoint_robot(config, robot, where)
     if num_joints is not None and r.num_joints != num_joints:
         raise ValueError(
             f"the model has {num_joints} joint inputs but robot {r.path} moves {r.num_joints} "
             f"joints {r.joint_names}"
         )
     return r, source
-
-
-def _load_kwargs(config: dict) -> dict:
-    """`load_robot`'s arguments a checkpoint records: its joint names, and what a robot
-    record {"path", ...} holds of the other arguments (end effector, travelling links)."""
-    rec = config.get("robot") if isinstance(config.get("robot"), dict) else {}
-    known = inspect.signature(R.load_robot).parameters
-    kw = {k: v for k, v in {**rec, **config}.items() if k in known and k != "scene"}
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in kw.items()}
 
 
 def load_model(checkpoint=None, oracle: bool = False, robot: str | None = None):
@@ -267,16 +221,17 @@ def load_model(checkpoint=None, oracle: bool = False, robot: str | None = None):
         params, name = (None, "exact-gt-sdf") if oracle else (ckpt.load_checkpoint(src), str(src))
     else:
         src, params, name = None, None, "exact-gt-sdf"
-    cfg = checkpoint_config(src) if src is not None else None
+    cfg = ckpt.checkpoint_config(src) if src is not None else None
     n = config_from_params(params).num_joints if params is not None else None
-    r, source = model_robot(cfg, robot, n)
+    where = "the pretrained model" if checkpoint is None else f"checkpoint {checkpoint}"
+    r, source = model_robot(cfg, robot, n, where)
     box = (cfg or {}).get("scene_box")
     info = {
         "model": name,
         "robot": r.path,
         "robot_from": source,
         "dir": None if src is None else (src if src.is_dir() else src.parent),
-        "scene_box": tuple(map(tuple, box)) if box else PAPER_SCENE_BOX,
+        "scene_box": SceneBox.of(box) if box else r.scene_box,  # the robot's when unrecorded
         "config": cfg,
     }
     return (R.make_gt_sdf(r) if oracle else params), r, info
@@ -336,7 +291,7 @@ def run_damage(
     Writes OUT/results.json, OUT/belief.png, OUT/resilience.png; returns the results."""
     cfg.validate()
     info = info or {}
-    box = info.get("scene_box", PAPER_SCENE_BOX)
+    box = info.get("scene_box", robot.scene_box)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bar = _Bar(progress)
@@ -463,7 +418,7 @@ def run_damage(
 
 def _recover(model, robot, scenario, cfg, diag, intact, held, seeds, see, bar, info, out, log):
     dcfg = cfg.detect
-    box = info.get("scene_box", PAPER_SCENE_BOX)
+    box = info.get("scene_box", robot.scene_box)
     intact_err = summary_error(observation_errors(model, intact, dcfg))
     before_err = summary_error(observation_errors(model, held, dcfg))
     qn = R.sample_qpos(robot, cfg.recover_poses, int(seeds[3]))

@@ -101,6 +101,7 @@ class ExtendedLink:
                 raise ValueError(
                     f"extended link: {name} must be a positive number of metres; got {v}"
                 )
+        _travelling_joint(robot)  # the extended body keeps the robot's travelling links
 
     def actual(self, robot: R.Robot, commands) -> np.ndarray:
         return R.check_qpos(robot, commands, "commands")

@@ -22,9 +22,10 @@ import numpy as np
 
 from vsm_jax.core.model import config_from_params, model_domain, with_domain
 from vsm_jax.core.parts import PART_KEY, check_part
-from vsm_jax.robot.description import load_robot
+from vsm_jax.robot.description import ASSETS, SCENES, Robot, load_robot
 
 PRETRAINED = Path(__file__).resolve().parents[2] / "assets" / "pretrained"
+DEFAULT_ROBOT = "widowx200"  # checkpoints that record no robot were all trained on it
 
 
 def _flatten(tree, prefix=""):
@@ -256,6 +257,72 @@ def _with_config_domain(params: dict, config_path: Path, robot: str | None = Non
     if box is None:
         return params
     return with_domain(params, box, lower, upper)
+
+
+def checkpoint_config(path: str | os.PathLike) -> dict:
+    """The training config recorded with a checkpoint: config.json in an exported model or
+    run directory, or in the run directory above a step directory or a params file; {} when
+    there is none; ValueError naming the file when it is not a JSON object."""
+    p = Path(path)
+    for d in ([p] if p.is_dir() else []) + [p.parent]:
+        if (d / "config.json").is_file():
+            return read_json(d / "config.json")
+    return {}
+
+
+def robot_file(path: str, where: str = "the checkpoint") -> str:
+    """A recorded robot file, here: a shipped scene's name as it is; the file where it was
+    recorded; else the same file of this checkout's assets/ (configs record absolute paths
+    of the checkout they were made in). A file that is not here is a FileNotFoundError
+    telling the user to pass --robot."""
+    if str(path) in SCENES:
+        return str(path)
+    p = Path(str(path))
+    if p.is_file():
+        return str(p)
+    if "assets" in p.parts:
+        last = len(p.parts) - 1 - p.parts[::-1].index("assets")
+        local = ASSETS.joinpath(*p.parts[last + 1 :])
+        if local.is_file():
+            return str(local)
+    raise FileNotFoundError(
+        f"{where} was trained on robot {str(path)!r}, which is not here: pass --robot FILE"
+    )
+
+
+_RECORD_KEYS = {
+    "file": "path",
+    "joint_names": "joints",
+    "ee_site": "ee",
+    "travelling_from": "travelling",
+}
+
+
+def checkpoint_robot(
+    config: dict | None, override: str | None = None, where: str = "the checkpoint"
+) -> Robot:
+    """The robot a checkpoint was trained on, from its config: the recorded robot (its file,
+    joints, end effector, travelling links, scene box, cameras), or for a config that records
+    only a file or scene name, that file with the recorded joint names; the WidowX for
+    configs that record no robot (older checkpoints, the shipped model). `override` (a scene
+    name or an MJCF/URDF path) replaces the file; the recorded joint names still choose its
+    moved joints."""
+    config = config or {}
+    rec = config.get("robot")
+    if isinstance(rec, dict):  # older records use load_robot's older argument names
+        rec = {_RECORD_KEYS.get(k, k): v for k, v in rec.items()}
+        rec.setdefault("joints", config.get("joint_names"))
+        names = rec["joints"]
+    else:
+        names = config.get("joint_names")
+    names = tuple(names) if names else None
+    if override is not None:
+        return load_robot(override, joints=names)
+    if isinstance(rec, dict):
+        if not rec.get("path"):
+            raise ValueError(f"{where} records a robot without a file (keys {sorted(rec)})")
+        return load_robot({**rec, "path": robot_file(rec["path"], where)})
+    return load_robot(robot_file(rec, where) if rec else DEFAULT_ROBOT, joints=names)
 
 
 def restore_state(step_dir: Path, target=None) -> dict:

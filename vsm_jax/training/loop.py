@@ -532,10 +532,11 @@ def _train(
     return params, history
 
 
-def plot_history(history: list[dict], path, scale_m: float = 0.45) -> None:
+def plot_history(history: list[dict], path, scale_m: float) -> None:
     """Learning curve PNG: training loss and the validation split's mean on-surface |SDF| and
     observed off-surface error (mm) against wall-clock seconds. `scale_m` converts the
-    normalised loss units to metres (the scene box's largest half-extent)."""
+    normalised loss units to metres (the run's scene box's largest half-extent, 1 / the
+    params' norm scale)."""
     import matplotlib
 
     matplotlib.use("Agg")

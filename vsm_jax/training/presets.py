@@ -1,5 +1,6 @@
 """Named training presets as data: one frozen `TrainPreset` per machine class, each the model,
-loss and training configs plus the sizes of the dataset collected when none is given.
+loss and training configs plus the dataset collected when none is given (the collection
+stage's preset of the same name, `vsm_jax.data.collect.PRESETS`).
 
     cpu    fits a 2-core machine in minutes (`make train`)
     paper  the paper's network, batch (32 poses x 9,600 points) and constant lr 5e-5
@@ -18,24 +19,9 @@ from pathlib import Path
 
 from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
+from vsm_jax.data.collect import PRESETS as COLLECT_PRESETS
+from vsm_jax.data.collect import CollectConfig
 from vsm_jax.training.loop import TrainConfig
-
-
-@dataclasses.dataclass(frozen=True)
-class CollectSizes:
-    """The dataset collected (MJX ray casting) when a training is given no dataset."""
-
-    poses: int = 1000  # poses to collect (split 90/5/5 into train/val/test)
-    width: int = 160  # depth image width of each of the five cameras
-    height: int = 120  # depth image height
-    points: int = 2048  # observed surface points kept per pose
-    off_points: int = 2048  # off-surface samples (with their distance) per pose
-
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{f.name} must be a whole number >= 1; got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +29,7 @@ class TrainPreset:
     model: ModelConfig
     loss: LossConfig
     train: TrainConfig
-    collect: CollectSizes
+    collect: CollectConfig  # the dataset collected when none is given (its seed: train.seed)
 
 
 PRESETS: dict[str, TrainPreset] = {
@@ -63,7 +49,7 @@ PRESETS: dict[str, TrainPreset] = {
             val_every=250,
             ckpt_every=500,
         ),
-        collect=CollectSizes(poses=1000, width=160, height=120, points=2048, off_points=2048),
+        collect=COLLECT_PRESETS["cpu"],
     ),
     "paper": TrainPreset(
         model=ModelConfig(),
@@ -79,7 +65,7 @@ PRESETS: dict[str, TrainPreset] = {
             val_every=2000,
             ckpt_every=10_000,
         ),
-        collect=CollectSizes(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+        collect=COLLECT_PRESETS["paper"],
     ),
     "gpu": TrainPreset(
         # bf16 matmuls: with grad_impl "auto" that is the Pallas step, at the f32 model's
@@ -99,7 +85,7 @@ PRESETS: dict[str, TrainPreset] = {
             val_every=2000,
             ckpt_every=5000,
         ),
-        collect=CollectSizes(poses=10_000, width=640, height=480, points=8192, off_points=8192),
+        collect=COLLECT_PRESETS["gpu"],
     ),
 }
 
@@ -110,14 +96,22 @@ def get_preset(name: str) -> TrainPreset:
     return PRESETS[name]
 
 
+# What defines a collected dataset besides its robot and seed: the sizes always, and the
+# rendering settings where they are not the defaults (shards and batches only lay it out).
+_DATA_FIELDS = ("poses", "width", "height", "points", "off_points")
+_DATA_SETTINGS = ("backend", "noise")
+
+
 def default_data_dir(
-    sizes: CollectSizes, seed: int, robot: str = "widowx200", root: str | Path = "runs"
+    sizes: CollectConfig, seed: int, robot: str = "widowx200", root: str | Path = "runs"
 ) -> Path:
     """Where a training collects its dataset when given none: one directory per dataset,
     named by everything that defines it (robot, sizes, seed), so a training with another seed
     or size collects its own instead of finding a different dataset in the way."""
-    key = json.dumps({"robot": str(robot), "seed": int(seed), **dataclasses.asdict(sizes)})
-    digest = hashlib.sha1(key.encode()).hexdigest()[:8]
+    base = CollectConfig()
+    key = {"robot": str(robot), "seed": int(seed), **{k: getattr(sizes, k) for k in _DATA_FIELDS}}
+    key.update({k: getattr(sizes, k) for k in _DATA_SETTINGS if getattr(sizes, k) != getattr(base, k)})
+    digest = hashlib.sha1(json.dumps(key).encode()).hexdigest()[:8]
     name = Path(str(robot)).stem if str(robot).endswith((".xml", ".urdf")) else str(robot)
     return (
         Path(root) / f"data-{name}-{sizes.poses}p-{sizes.width}x{sizes.height}-seed{seed}-{digest}"

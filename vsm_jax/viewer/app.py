@@ -334,10 +334,11 @@ class Viewer:
             g["play"].on_click(lambda _: self._request_animation())
 
         with tabs.add_tab("Damage"):
-            if not T.damage_available(m):
-                gui.add_markdown("Damage scenarios are defined on the shipped WidowX scenes.")
-            else:
-                g["scenario"] = gui.add_dropdown("scenario", T.DAMAGE_SCENARIOS)
+            offered, why_not = T.damage_scenarios(m)
+            if why_not is not None:
+                gui.add_markdown(f"Not offered: {why_not}.")
+            if offered:
+                g["scenario"] = gui.add_dropdown("scenario", offered)
                 g["joint"] = gui.add_dropdown(
                     "broken joint", rob.joint_names, initial_value=rob.joint_names[-1]
                 )
@@ -607,7 +608,10 @@ class Viewer:
     def _run_damage(self) -> None:
         g = self._gui
         scen = T.make_damage(
-            g["scenario"].value, g["joint"].value, math.radians(float(g["angle"].value))
+            g["scenario"].value,
+            g["joint"].value,
+            math.radians(float(g["angle"].value)),
+            self.model.robot,
         )
         cfg = dataclasses.replace(
             self.damage_cfg, method=g["method"].value, recover_anyway=bool(g["anyway"].value)
@@ -644,7 +648,7 @@ class Viewer:
                 visible=g["d_before"].value,
                 **NO_SHADOW,
             )
-        tv, tf = T.true_damaged_body(scen, cmd)
+        tv, tf = T.true_damaged_body(scen, cmd, self.model.robot)
         self._add(
             "mesh_simple",
             "/damage/truth",

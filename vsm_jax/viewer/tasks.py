@@ -228,21 +228,32 @@ class DamageConfig:
     seed: int = 0
 
 
-def damage_available(model: Model) -> bool:
-    """The scenarios are built on the shipped WidowX scenes: offered for a model of that robot."""
-    return R.resolve_scene("widowx200").resolve() == R.resolve_scene(model.robot.path).resolve()
+def damage_scenarios(model: Model) -> tuple[tuple[str, ...], str | None]:
+    """The damage scenarios offered for the model's robot, and why any other is not (None
+    when all are): a broken motor at any moved joint; a stick on the end-effector link
+    where the robot's travelling links start at a moved joint's body (the changed body is
+    rebuilt with the same travelling links)."""
+    if not isinstance(model.params, dict):
+        return (), "damage runs need self-model params"
+    try:
+        D.ExtendedLink().validate(model.robot)
+    except ValueError as e:
+        return ("broken-motor",), f"extended link: not on this robot ({e})"
+    return DAMAGE_SCENARIOS, None
 
 
-def make_damage(scenario: str, joint: str | None = None, angle_rad: float | None = None):
+def make_damage(scenario: str, joint: str | None, angle_rad: float | None, robot: R.Robot):
+    """The scenario the panel asks for on `robot` (the model's), checked against it."""
     if scenario == "broken-motor":
         if joint is None or angle_rad is None:
             raise ValueError("a broken motor needs a joint and its stuck angle")
         s = D.BrokenMotor(joint, float(angle_rad))
-        s.validate(D.scene_robot("widowx200"))
-        return s
-    if scenario == "extended-link":
-        return D.ExtendedLink()
-    raise ValueError(f"scenario must be one of {DAMAGE_SCENARIOS}; got {scenario!r}")
+    elif scenario == "extended-link":
+        s = D.ExtendedLink()
+    else:
+        raise ValueError(f"scenario must be one of {DAMAGE_SCENARIOS}; got {scenario!r}")
+    s.validate(robot)
+    return s
 
 
 def run_damage(
@@ -254,8 +265,14 @@ def run_damage(
     diagnosis, the identified pose and the recovered params, with timings."""
     if not isinstance(model.params, dict):
         raise ValueError("damage runs need self-model params")
-    robot = D.scene_robot("widowx200")
-    kw = dict(n_points=cfg.points, n_off=cfg.points, method=cfg.method)
+    robot = model.robot
+    kw = dict(
+        n_points=cfg.points,
+        n_off=cfg.points,
+        method=cfg.method,
+        robot=robot,
+        scene_box=model.scene_box,
+    )
     if cfg.method == "cameras":
         kw.update(width=cfg.width, height=cfg.width * 3 // 4)
     seeds = [int(s) for s in np.random.SeedSequence(cfg.seed).generate_state(4)]
@@ -318,7 +335,16 @@ def run_damage(
         )
         log(f"recovering: fine-tuning from {diag['joint']} clamped at {diag['angle_deg']:.1f}°…")
         rec = D.recover(
-            start, new, held, None, robot, rcfg, dcfg, frozen_joints=(j,), log=lambda *a: None
+            start,
+            new,
+            held,
+            None,
+            robot,
+            rcfg,
+            dcfg,
+            frozen_joints=(j,),
+            scene_box=model.scene_box,
+            log=lambda *a: None,
         )
         method = "fine-tune from the clamped repair"
     elif head_file is not None and head_file.is_file():
@@ -339,7 +365,17 @@ def run_damage(
             val_poses=cfg.val_poses,
         )
         log("recovering: fine-tuning (no frame head beside this checkpoint)…")
-        rec = D.recover(model.params, new, held, None, robot, rcfg, dcfg, log=lambda *a: None)
+        rec = D.recover(
+            model.params,
+            new,
+            held,
+            None,
+            robot,
+            rcfg,
+            dcfg,
+            scene_box=model.scene_box,
+            log=lambda *a: None,
+        )
         method = "fine-tune"
     out["recovery"] = {
         "method": method,
@@ -354,10 +390,10 @@ def run_damage(
     return out
 
 
-def true_damaged_body(scen, commands) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices, faces) of the changed body as MuJoCo poses it at the commanded angles: a
-    broken motor's joint at its stuck angle, the extended arm with its stick."""
-    intact = D.scene_robot("widowx200")
+def true_damaged_body(scen, commands, robot: R.Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of `robot`'s changed body as MuJoCo poses it at the commanded
+    angles: a broken motor's joint at its stuck angle, the arm with its stick."""
+    intact = robot
     q = scen.actual(intact, np.atleast_2d(commands))[0]
     m = R.posed_mesh(scen.body(intact), q)
     return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
@@ -369,7 +405,8 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     truth = (
         f"{scen.joint} stuck at {math.degrees(scen.angle_rad):.1f}°"
         if isinstance(scen, D.BrokenMotor)
-        else "a 10 cm stick on the gripper"
+        else f"a {100 * scen.length:.0f} cm stick on the end-effector link "
+        f"({robot.body_name(robot.model.site_bodyid[robot.ee_site])})"
     )
     lines = [
         f"**truth**: {truth}",

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vsm_jax.core.model import PAPER_SCENE_BOX, kinematic_features, sdf_from_features
+from vsm_jax.core.box import SceneBox
+from vsm_jax.core.model import kinematic_features, sdf_from_features
 from vsm_jax.evaluation import mesh as M
 from vsm_jax.robot import description as R
 from vsm_jax.robot.cameras import Camera, cameras_from_model
@@ -73,34 +74,6 @@ def _config_path(path: Path) -> Path | None:
     return None
 
 
-def find_scene(scene: str) -> Path:
-    """The MJCF a checkpoint names: a shipped scene name; a path under some checkout's
-    assets/ that this package ships too (configs record absolute paths); any other path."""
-    if scene in R.SCENES:
-        return R.SCENES[scene]
-    p = Path(scene)
-    if "assets" in p.parts:
-        last = len(p.parts) - 1 - p.parts[::-1].index("assets")
-        ours = R.ASSETS.joinpath(*p.parts[last + 1 :])
-        if ours.is_file():
-            return ours
-    if p.is_file():
-        return p
-    raise FileNotFoundError(f"robot scene {scene!r} not found; pass --robot SCENE_OR_MJCF")
-
-
-def robot_from_config(config: dict, scene: str | None = None) -> R.Robot:
-    """The robot a checkpoint was trained on (its config's MJCF and joint names); `scene`
-    overrides the file, e.g. for a checkpoint whose config predates the robot field."""
-    scene = scene or config.get("robot")
-    if not scene:
-        raise ValueError("the checkpoint's config names no robot; pass --robot SCENE_OR_MJCF")
-    if isinstance(scene, dict):  # a robot record (datasets and checkpoints hold one)
-        return R.load_robot({**scene, "path": str(find_scene(str(scene["path"])))})
-    joints = tuple(config.get("joint_names") or R.MOVED_JOINTS)
-    return R.load_robot(find_scene(str(scene)), joint_names=joints)
-
-
 def load_model(checkpoint: str | Path | None = None, robot: str | None = None) -> Model:
     """A checkpoint (run dir, step dir, exported model dir or params.npz; None: the shipped
     model) with its robot. Raises FileNotFoundError / ValueError naming the problem."""
@@ -109,16 +82,16 @@ def load_model(checkpoint: str | Path | None = None, robot: str | None = None) -
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     params = ckpt.load_checkpoint(path)
     cfg_file = _config_path(path)
-    config = json.loads(cfg_file.read_text()) if cfg_file else {}
-    rob = robot_from_config(config, robot)
+    config = ckpt.read_json(cfg_file) if cfg_file else {}
+    where = "the shipped model" if checkpoint is None else f"checkpoint {path}"
+    rob = ckpt.checkpoint_robot(config, robot, where)
     J = int(params["net"]["kin_0"]["kernel"].shape[0])
     if J != rob.num_joints:
         raise ValueError(
             f"checkpoint {path} takes {J} joint angles but robot {rob.path} moves "
             f"{rob.num_joints} ({rob.joint_names})"
         )
-    box = config.get("scene_box") or PAPER_SCENE_BOX
-    box = (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
+    box = SceneBox.of(config["scene_box"]) if config.get("scene_box") else rob.scene_box
     src = "shipped model (vsm_jax.load_pretrained)" if checkpoint is None else str(path)
     directory = cfg_file.parent if cfg_file else (path if path.is_dir() else path.parent)
     return Model(params, config, rob, box, src, directory)
