@@ -149,3 +149,35 @@ def write_urdf(folder: Path) -> Path:
     p = folder / "two_link.urdf"
     p.write_text(URDF)
     return p
+
+
+# A 3-joint arm none of the damage code knows: its last link is rotated against its parent and
+# carries the end-effector site along its own x axis.
+ARM3 = """
+<mujoco model="arm3">
+  <compiler angle="radian"/>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <body name="base"><geom name="base" type="box" size=".05 .05 .02" pos="0 0 .02"/>
+      <body name="l1" pos="0 0 .04"><joint name="j1" axis="0 0 1" range="-3 3"/>
+        <geom name="g1" type="capsule" fromto="0 0 0 0 0 .2" size=".02"/>
+        <body name="l2" pos="0 0 .2"><joint name="j2" axis="0 1 0" range="-1.5 1.5"/>
+          <geom name="g2" type="box" size=".1 .015 .015" pos=".1 0 0"/>
+          <body name="l3" pos=".2 0 0" quat="0.9238795 0 -0.3826834 0">
+            <joint name="j3" axis="0 1 0" range="-1.5 1.5"/>
+            <geom name="g3" type="box" size=".05 .01 .01" pos=".05 0 0"/>
+            <site name="tip" pos=".1 0 0"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def write_arm3(folder: Path, name: str = "arm3.xml") -> Path:
+    """The 3-joint primitive arm (j1, j2, j3; end-effector site `tip`) as an MJCF file."""
+    p = Path(folder) / name
+    p.write_text(ARM3)
+    return p

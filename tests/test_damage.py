@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from tests import _robots
 from vsm_jax import resilience as D
 from vsm_jax.cli import damage as C
 from vsm_jax.core.model import ModelConfig, init_params
@@ -246,35 +247,10 @@ def test_threshold_compares_a_set_with_the_worst_intact_set_of_its_size():
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# A 3-joint arm none of the damage code knows: its last link is rotated against its parent and
-# carries the end-effector site along its own x axis.
-ARM3 = """
-<mujoco model="arm3">
-  <compiler angle="radian"/>
-  <default><geom contype="0" conaffinity="0"/></default>
-  <worldbody>
-    <body name="base"><geom name="base" type="box" size=".05 .05 .02" pos="0 0 .02"/>
-      <body name="l1" pos="0 0 .04"><joint name="j1" axis="0 0 1" range="-3 3"/>
-        <geom name="g1" type="capsule" fromto="0 0 0 0 0 .2" size=".02"/>
-        <body name="l2" pos="0 0 .2"><joint name="j2" axis="0 1 0" range="-1.5 1.5"/>
-          <geom name="g2" type="box" size=".1 .015 .015" pos=".1 0 0"/>
-          <body name="l3" pos=".2 0 0" quat="0.9238795 0 -0.3826834 0">
-            <joint name="j3" axis="0 1 0" range="-1.5 1.5"/>
-            <geom name="g3" type="box" size=".05 .01 .01" pos=".05 0 0"/>
-            <site name="tip" pos=".1 0 0"/>
-          </body>
-        </body>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
-
 
 @pytest.fixture(scope="module")
 def arm3(tmp_path_factory):
-    path = tmp_path_factory.mktemp("arm3") / "arm3.xml"
-    path.write_text(ARM3)
+    path = _robots.write_arm3(tmp_path_factory.mktemp("arm3"))
     return R.load_robot(path, joint_names=("j1", "j2", "j3"), ee_site="tip", travelling_from="j2")
 
 

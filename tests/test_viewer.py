@@ -17,6 +17,7 @@ import trimesh
 from vsm_jax.cli import view as cli_view
 from vsm_jax.robot import description as R
 from vsm_jax.robot.cameras import project
+from vsm_jax.training import checkpoint as ckpt
 from vsm_jax.viewer import browser as B
 from vsm_jax.viewer import tasks as T
 from vsm_jax.viewer import views as V
@@ -100,12 +101,12 @@ def test_robot_comes_from_the_checkpoint_config(model, tmp_path):
     assert model.robot.joint_names == ("waist", "shoulder", "elbow", "wrist_angle")
     # a config recorded in another checkout names its own absolute path: the same file here
     other = "/elsewhere/checkout/assets/widowx200/scene_extended.xml"
-    rob = V.robot_from_config({"robot": other, "joint_names": ["waist", "shoulder"]})
+    rob = ckpt.checkpoint_robot({"robot": other, "joint_names": ["waist", "shoulder"]})
     assert rob.path == str(R.SCENES["widowx200_extended"]) and rob.num_joints == 2
-    with pytest.raises(FileNotFoundError, match="nowhere.xml"):
-        V.robot_from_config({"robot": "/nowhere.xml"})
-    with pytest.raises(ValueError, match="names no robot"):
-        V.robot_from_config({})
+    with pytest.raises(FileNotFoundError, match="nowhere.xml.*pass --robot"):
+        ckpt.checkpoint_robot({"robot": "/nowhere.xml"})
+    # a config that records no robot is the WidowX's (older checkpoints, the shipped model)
+    assert ckpt.checkpoint_robot({}).path == str(R.SCENES["widowx200"])
     with pytest.raises(FileNotFoundError, match="does not exist"):
         V.load_model(tmp_path / "missing")
     # a checkpoint whose joints do not match the robot's

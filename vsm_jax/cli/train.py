@@ -18,9 +18,9 @@ import jax
 from vsm_jax.cli.common import add_config_args, config_from_args, parser, run
 from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
+from vsm_jax.data.collect import CollectConfig
 from vsm_jax.evaluation.runs import summary_lines, train_run
 from vsm_jax.training.loop import GRAD_IMPLS, TrainConfig
-from vsm_jax.data.collect import CollectConfig
 from vsm_jax.training.presets import PRESETS, TrainPreset
 
 PROG = "vsm-jax train"

@@ -306,7 +306,7 @@ def checkpoint_robot(
     only a file or scene name, that file with the recorded joint names; the WidowX for
     configs that record no robot (older checkpoints, the shipped model). `override` (a scene
     name or an MJCF/URDF path) replaces the file; the recorded joint names still choose its
-    moved joints."""
+    moved joints where it has them, else it moves its own."""
     config = config or {}
     rec = config.get("robot")
     if isinstance(rec, dict):  # older records use load_robot's older argument names
@@ -317,7 +317,12 @@ def checkpoint_robot(
         names = config.get("joint_names")
     names = tuple(names) if names else None
     if override is not None:
-        return load_robot(override, joints=names)
+        if names:
+            try:
+                return load_robot(override, joints=names)
+            except ValueError:
+                pass  # another robot's joints: its own (the model's joint count is checked)
+        return load_robot(override)
     if isinstance(rec, dict):
         if not rec.get("path"):
             raise ValueError(f"{where} records a robot without a file (keys {sorted(rec)})")

@@ -110,7 +110,9 @@ def default_data_dir(
     or size collects its own instead of finding a different dataset in the way."""
     base = CollectConfig()
     key = {"robot": str(robot), "seed": int(seed), **{k: getattr(sizes, k) for k in _DATA_FIELDS}}
-    key.update({k: getattr(sizes, k) for k in _DATA_SETTINGS if getattr(sizes, k) != getattr(base, k)})
+    key.update(
+        {k: getattr(sizes, k) for k in _DATA_SETTINGS if getattr(sizes, k) != getattr(base, k)}
+    )
     digest = hashlib.sha1(json.dumps(key).encode()).hexdigest()[:8]
     name = Path(str(robot)).stem if str(robot).endswith((".xml", ".urdf")) else str(robot)
     return (
