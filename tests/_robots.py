@@ -1,6 +1,7 @@
 """Small robot files the tests write themselves (nothing downloaded): a six-joint arm whose
 links are STL meshes written by trimesh plus a cylinder ring and an ellipsoid, standing in a
-scene with a free-body prop and a table-top box; and a URDF of two mesh links."""
+scene with a free-body prop and a table-top box; a URDF of two mesh links; and a 3-joint arm of
+primitives (`ARM3`)."""
 
 from __future__ import annotations
 

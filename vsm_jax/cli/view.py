@@ -14,11 +14,13 @@ import argparse
 import sys
 
 from vsm_jax.cli import common
+from vsm_jax.robot.description import MOVED_JOINTS
 from vsm_jax.viewer import app, browser
 from vsm_jax.viewer import tasks as T
 from vsm_jax.viewer import views as V
 
-# The pose the README's screenshots show (radians): the arm reaching forward and down.
+# The pose the README's screenshots show (radians): the WidowX reaching forward and down;
+# another robot is shown at its home pose.
 SCREENSHOT_POSE = (0.5, 0.35, 0.45, 0.6)
 
 
@@ -70,7 +72,9 @@ def main(argv=None):
     )
     if args.screenshots:
         try:
-            paths = browser.panel_screenshots(viewer, args.screenshots, pose=SCREENSHOT_POSE)
+            rob = viewer.model.robot
+            pose = SCREENSHOT_POSE if rob.joint_names == MOVED_JOINTS else None
+            paths = browser.panel_screenshots(viewer, args.screenshots, pose=pose)
         finally:
             viewer.stop()
         for name, path in paths.items():

@@ -894,7 +894,7 @@ def render_solution(robot, q, centre, radius, path, cube=None, title="", box=Non
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    lo, hi = np.asarray((box or PAPER_SCENE_BOX)[0]), np.asarray((box or PAPER_SCENE_BOX)[1])
+    lo, hi = (np.asarray(b) for b in (robot.scene_box if box is None else box))
     fig = plt.figure(figsize=(5, 5))
     ax = fig.add_subplot(projection="3d")
     for m in posed_geom_meshes(robot, q):

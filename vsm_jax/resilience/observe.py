@@ -10,7 +10,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import vsm_jax.data as data
-from vsm_jax.core.model import PAPER_SCENE_BOX
 from vsm_jax.resilience.scenarios import Scenario, scene_robot
 from vsm_jax.robot import description as R
 
@@ -118,7 +117,7 @@ def observe(
     method: str = "auto",
     seed: int = 0,
     robot: R.Robot | None = None,
-    scene_box=PAPER_SCENE_BOX,
+    scene_box=None,
     progress=None,
     **render_kw,
 ) -> Observation:
@@ -127,10 +126,11 @@ def observe(
     angle); the extended link renders the extended body at the commanded angles. `method`:
     "cameras" (the dataset's camera pipeline; `render_kw` such as width, height, noise go to
     `data.render_observation`), "exact" (exact-geometry surface samples, free-space samples
-    in `scene_box`) or "auto" (cameras). `progress(n)` is called as n more poses are seen."""
+    in `scene_box`, default the robot's) or "auto" (cameras). `progress(n)` is called as n more poses are seen."""
     if method not in METHODS:
         raise ValueError(f"method must be 'auto', 'cameras' or 'exact'; got {method!r}")
     robot = robot if robot is not None else scene_robot()
+    scene_box = robot.scene_box if scene_box is None else scene_box
     scenario.validate(robot)
     commands = R.check_qpos(robot, np.atleast_2d(np.asarray(commands, np.float32)), "commands")
     actual = scenario.actual(robot, commands)

@@ -22,7 +22,7 @@ import numpy as np
 import optax
 
 from vsm_jax.core.losses import LossConfig, pose_loss_terms
-from vsm_jax.core.model import PAPER_SCENE_BOX, pose_field, query_sdf
+from vsm_jax.core.model import pose_field, query_sdf
 from vsm_jax.resilience.detect import (
     DetectConfig,
     batched,
@@ -220,7 +220,7 @@ def recover(
     progress: bool = False,
     log=print,
     frozen_joints: tuple = (),
-    scene_box=PAPER_SCENE_BOX,
+    scene_box=None,
     callback=None,
     config: dict | None = None,
 ) -> dict:
@@ -233,7 +233,7 @@ def recover(
     training (patience). The held-out changed poses' error (`summary_error`) is only logged,
     every `eval_every` steps: it is never used for training or selection. `out_dir` (or
     None) receives the recovered model; free-space points are drawn in `scene_box` (the
-    model's); `callback(point)` sees each point of the curve as it is logged (progress);
+    model's; default the robot's); `callback(point)` sees each point of the curve as it is logged (progress);
     `config` (the starting checkpoint's: its robot, scene box) is recorded beside the export.
     Returns {"params", "curve", "time_s", "steps", ...}."""
     if not is_params(params):
@@ -249,6 +249,7 @@ def recover(
     for j in frozen_joints:
         if not 0 <= int(j) < robot.num_joints:
             raise ValueError(f"frozen joint index {j} out of range for {robot.num_joints} joints")
+    scene_box = robot.scene_box if scene_box is None else scene_box
     kind = loss_kind or ("metric" if train_obs.off_points is not None else "paper")
     loss_cfg = LossConfig(kind=kind, **dict(cfg.loss_weights))
     n = len(train_obs)

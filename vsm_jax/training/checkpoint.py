@@ -247,10 +247,8 @@ def _with_config_domain(params: dict, config_path: Path, robot: str | None = Non
     if lim is not None:
         lower, upper = lim["lower"], lim["upper"]
     else:
-        names = cfg.get("joint_names")
         try:
-            kw = {"joint_names": tuple(names)} if names else {}
-            rob = load_robot(robot or cfg.get("robot") or "widowx200", **kw)
+            rob = checkpoint_robot(cfg, robot, f"the model in {config_path.parent}")
         except (FileNotFoundError, ValueError, KeyError):
             return params  # the robot is not here: no joint box to check against
         lower, upper = rob.lower, rob.upper
