@@ -57,6 +57,10 @@
 #                        train-step variants and a kernel profile of the default step, one
 #                        process each under its own limit, within BUDGET (400) s -> summary.jsonl,
 #                        one folder of logs a variant; ARGS e.g. --only forward --tags fwd-pipe
+#   robots [ARGS]        tools/gpu_robots.py: the WidowX URDF, the Jaco and dm_control's manipulator
+#                        (fetched into runs/robots by tools/fetch_robots.sh, carried with the tree):
+#                        collect, train the gpu preset, held-out report against the scene box
+#                        -> robots.json, models.tgz                      [tools/robots_cpu.sh]
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -85,7 +89,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed "
+JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -233,6 +237,10 @@ case $JOB in
   profile)
     [ $# -gt 0 ] || set -- train
     step profile.txt "$PY" tools/gpu_profile.py "$@" ;;
+  robots)
+    step robots.log "$PY" tools/gpu_robots.py "$W" "$@"
+    (cd "$W" && tar czf models.tgz model-* && rm -rf model-*)
+    pack ;;
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
   probe)
