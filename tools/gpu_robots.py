@@ -1,12 +1,13 @@
 """Self-models of robot files no one here wrote, one card: collect, train, held-out report.
 
     python tools/gpu_robots.py OUT_DIR [--robots NAME=FILE,...] [--collect-s 70] [--train-min 2]
-                               [--size 160x120] [--tiny]
+                               [--steps 16000] [--size 160x120] [--tiny]
 
 For each robot: a probe of 32 poses measures the depth rate on this machine, the dataset gets
-as many poses as fit in --collect-s seconds (500 to 6,000), the `gpu` preset trains for
---train-min minutes, and the held-out report (test split, travelling links, exact ground
-truth) is put beside the scene box. The issue's bars: median |SDF| at the surface <= 0.4 % of
+as many poses as fit in --collect-s seconds (500 to 6,000), the `gpu` preset's network
+(kinematic branch at omega 3, as the shipped model) trains --steps steps (at most --train-min
+minutes), and the held-out report (test split, travelling links, exact ground truth) is put
+beside the scene box. The issue's bars: median |SDF| at the surface <= 0.4 % of
 the box's longest side, error 1-10 cm away <= 0.7 %, each >= 3x better than the wrong-pose
 control. Writes OUT_DIR/robots.json (one record a robot, written after each) and a log.
 --tiny rehearses the code path at toy sizes on a CPU.
@@ -38,7 +39,10 @@ def main(argv=None) -> int:
     p.add_argument("out")
     p.add_argument("--robots", default=DEFAULT_ROBOTS)
     p.add_argument("--collect-s", type=float, default=70.0)
-    p.add_argument("--train-min", type=float, default=2.0)
+    p.add_argument("--train-min", type=float, default=2.0, help="training time cap")
+    p.add_argument(
+        "--steps", type=int, default=16000, help="steps of the decay (about 80 s on an H100)"
+    )
     p.add_argument("--size", default="160x120")
     p.add_argument("--tiny", action="store_true")
     a = p.parse_args(argv)
@@ -54,7 +58,14 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     w, h = (int(v) for v in a.size.split("x"))
-    preset = get_preset("gpu")
+    gpu = get_preset("gpu")
+    # the shipped model's kinematic branch (omega 3: features that generalise across poses)
+    # and a schedule that ends within the time cap
+    preset = dataclasses.replace(
+        gpu,
+        model=dataclasses.replace(gpu.model, kin_omega0=3.0),
+        train=dataclasses.replace(gpu.train, steps=a.steps, val_every=2000, ckpt_every=a.steps),
+    )
     if a.tiny:
         w, h = 64, 48
         preset = dataclasses.replace(

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The whole pipeline on three public robot files, unmodified, on a CPU at `make train`'s sizes:
+# collect (the cpu preset: 1,000 poses, five 160x120 cameras), train (the cpu preset, ending
+# with its held-out report), evaluate (meshes and Chamfer), plan (Task 1, touch with any part)
+# and damage (a broken motor at the second moved joint), each a `vsm-jax` command.
+#
+#   bash tools/fetch_robots.sh      # once: the files into runs/robots/
+#   bash tools/robots_cpu.sh [NAME...]   (wx200 jaco manipulator; default all)
+#
+# Writes runs/robots-cpu/NAME/{data,run,eval,plan,damage} and one log a robot; the summary of
+# every stage's numbers is results/robots-cpu/NAME.json.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+VSM="${VPY:-.venv/bin/python} -m vsm_jax.cli.main"
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+declare -A FILE=(
+  [wx200]=runs/robots/wx200/wx200_gripper.urdf
+  [jaco]=runs/robots/kinova/jaco_arm.xml
+  [manipulator]=runs/robots/suite/manipulator.xml
+)
+[ $# -gt 0 ] || set -- wx200 jaco manipulator
+mkdir -p results/robots-cpu
+for name in "$@"; do
+  f=${FILE[$name]:?unknown robot $name}
+  [ -f "$f" ] || { echo "robots_cpu.sh: error: $f is missing (run tools/fetch_robots.sh)" >&2; exit 2; }
+  W=runs/robots-cpu/$name
+  mkdir -p "$W"
+  log=$W/log.txt
+  : >"$log"
+  t() { local s=$(date +%s); "$@" >>"$log" 2>&1; local rc=$?; echo "$(( $(date +%s) - s ))s rc=$rc: $*" | tee -a "$log"; }
+  t $VSM collect --robot "$f" --out "$W/data" --preset cpu --no-progress
+  t $VSM train --data "$W/data" --out "$W/run" --overwrite --no-progress
+  t $VSM evaluate --checkpoint "$W/run" --grid 96 --poses 5 --out "$W/eval"
+  t $VSM plan --task touch-any --checkpoint "$W/run" --preset cpu --num-targets 10 --out "$W/plan"
+  j2=$(${VPY:-.venv/bin/python} -c "import json; print(json.load(open('$W/data/meta.json'))['robot']['joints'][1])")
+  t $VSM damage --scenario broken-motor --joint "$j2" --angle 45 --checkpoint "$W/run" --size cpu \
+    --out "$W/damage" --no-progress
+  ${VPY:-.venv/bin/python} tools/robots_summary.py "$name" "$f" "$W" "results/robots-cpu/$name.json"
+done

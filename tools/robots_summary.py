@@ -1,0 +1,47 @@
+"""One robot's pipeline run (tools/robots_cpu.sh) summarised as one JSON record.
+
+python tools/robots_summary.py NAME ROBOT_FILE RUN_DIR OUT_JSON
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+
+def _read(p: Path):
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def main(name: str, robot_file: str, run_dir: str, out_json: str) -> None:
+    w = Path(run_dir)
+    meta = _read(w / "data" / "meta.json") or {}
+    rec: dict = {"robot": name, "file": robot_file, "robot_record": meta.get("robot")}
+    log = (w / "log.txt").read_text() if (w / "log.txt").is_file() else ""
+    # "<seconds>s rc=<code>: <command>" lines, one a stage
+    rec["stages"] = [
+        {"seconds": int(s), "rc": int(rc), "command": cmd}
+        for s, rc, cmd in re.findall(r"^(\d+)s rc=(\d+): (.*)$", log, re.M)
+    ]
+    rec["heldout"] = _read(w / "run" / "heldout_metrics.json")
+    ev = _read(w / "eval" / "results.json")
+    rec["evaluate"] = (
+        None if ev is None else {"summary": ev.get("summary"), "command": ev.get("command")}
+    )
+    pl = _read(w / "plan" / "results.json")
+    rec["plan"] = None if pl is None else {"summary": pl.get("summary"), "task": pl.get("task")}
+    dm = _read(w / "damage" / "results.json")
+    rec["damage"] = (
+        None
+        if dm is None
+        else {k: dm[k] for k in ("scenario", "detect", "identify", "recover", "summary") if k in dm}
+    )
+    Path(out_json).parent.mkdir(parents=True, exist_ok=True)
+    Path(out_json).write_text(json.dumps(rec, indent=1))
+    print(f"{name}: wrote {out_json}")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:5])
