@@ -7,6 +7,15 @@ vsm_jax.check_query(params, x, a)                       # raises unless x, a are
 
 import contextlib as _contextlib
 import io as _io
+import os as _os
+import sys as _sys
+
+# MuJoCo picks its OpenGL platform once, when imported: a Linux machine with no display
+# (servers, CI, containers) renders offscreen through EGL unless the user chose otherwise.
+if _sys.platform.startswith("linux") and not (
+    _os.environ.get("DISPLAY") or _os.environ.get("WAYLAND_DISPLAY")
+):
+    _os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco-mjx prints "Failed to import warp / mujoco_warp" when MuJoCo Warp (optional, a GPU
 # renderer) is absent: not the user's concern. Import it once here with those lines dropped.

@@ -38,6 +38,7 @@ from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import load_robot, robot_record
 from vsm_jax.training import checkpoint as ckpt
 from vsm_jax.training import loop as T
+from vsm_jax.training.presets import get_preset
 
 # The bar (the shipped model's own held-out report; one H100).
 TARGETS = {"total_s": 90.0, "surface_mm": 1.9, "offsurface_mm": 3.4}
@@ -95,6 +96,8 @@ def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, **kw) -> dict:
     return dict(model=ModelConfig(matmul_dtype="bfloat16", kin_omega0=3.0), train=train, **kw)
 
 
+_CPU = get_preset("cpu")
+
 # GPU candidates (one H100 at 4.97 ms a step of the paper batch, README Speed): ~12 s of
 # collection at 320x240 and ~55-60 s of training each. The shipped model took 21,200 steps of
 # the paper batch at a peak lr of 1e-4 on 9,000 poses at 640x480 (1.88 / 3.38 mm).
@@ -109,24 +112,17 @@ CONFIGS = {
     "gpu-c": E2EConfig(
         "gpu-c", poses=6000, width=320, height=240, **_gpu(20_000, points=2400, lr=1.5e-4)
     ),
-    # the CPU preset's sizes (2 cores, a few minutes)
+    # `make train`: the cpu preset, its dataset and its network, schedule and batch
     "cpu": E2EConfig(
         "cpu",
-        poses=1000,
-        width=160,
-        height=120,
-        points=2048,
-        off_points=2048,
-        model=ModelConfig(head_width=128, head_layers=2, sine="fast", kin_omega0=3.0),
-        train=T.TrainConfig(
-            steps=1500,
-            batch_poses=8,
-            surface_points=512,
-            offsurface_points=512,
-            lr=3e-4,
-            warmup_steps=100,
-            steps_per_call=50,
-        ),
+        poses=_CPU.collect.poses,
+        width=_CPU.collect.width,
+        height=_CPU.collect.height,
+        points=_CPU.collect.points,
+        off_points=_CPU.collect.off_points,
+        model=_CPU.model,
+        loss=_CPU.loss,
+        train=_CPU.train,
         eval_poses=8,
     ),
     # seconds on a CPU: the test's and the GPU script's rehearsal

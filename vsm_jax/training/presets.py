@@ -36,18 +36,21 @@ PRESETS: dict[str, TrainPreset] = {
     "cpu": TrainPreset(
         # the polynomial sine: XLA's CPU sin and cos are the step's largest cost there once
         # the backward is hand-written; the kinematic branch at omega 3 as the shipped model:
-        # at the paper's 30, 900 training poses do not generalise to held-out poses
+        # at the paper's 30, 900 training poses do not generalise to held-out poses.
+        # Many poses a step, few points each: the field far from the body is fitted across
+        # poses, and at a fixed number of points 128 poses x 64 beat 8 x 1,024 (1-10 cm
+        # away, 1,500 steps: 18.0 mm against 28.3; docs/training.md)
         model=ModelConfig(head_width=128, head_layers=2, sine="fast", kin_omega0=3.0),
         loss=LossConfig(kind="metric"),
         train=TrainConfig(
-            steps=1500,
-            batch_poses=8,
-            surface_points=512,
-            offsurface_points=512,
-            lr=3e-4,
+            steps=3500,
+            batch_poses=128,
+            surface_points=32,
+            offsurface_points=32,
+            lr=5e-4,
             steps_per_call=50,
-            val_every=250,
-            ckpt_every=500,
+            val_every=500,
+            ckpt_every=1000,
         ),
         collect=COLLECT_PRESETS["cpu"],
     ),
