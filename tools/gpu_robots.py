@@ -1,6 +1,6 @@
 """Self-models of robot files no one here wrote, one card: collect, train, held-out report.
 
-    python tools/gpu_robots.py OUT_DIR [--robots NAME=FILE,...] [--collect-s 70] [--train-min 2]
+    python tools/gpu_robots.py OUT_DIR [--robots NAME=FILE[@rig],...] [--collect-s 70] [--train-min 2]
                                [--steps 16000] [--size 160x120] [--tiny]
 
 For each robot: a probe of 32 poses measures the depth rate on this machine, the dataset gets
@@ -27,10 +27,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DEFAULT_ROBOTS = (
+DEFAULT_ROBOTS = (  # the primitive-only arm first: meshes are slower to ray-cast
+    "manipulator=runs/robots/suite/manipulator.xml@rig,"
     "wx200=runs/robots/wx200/wx200_gripper.urdf,"
-    "jaco=runs/robots/kinova/jaco_arm.xml,"
-    "manipulator=runs/robots/suite/manipulator.xml"
+    "jaco=runs/robots/kinova/jaco_arm.xml"
 )
 
 
@@ -87,10 +87,11 @@ def main(argv=None) -> int:
     records = []
     for item in a.robots.split(","):
         name, path = item.split("=", 1)
+        path, _, cams = path.partition("@")  # FILE@rig: the five-camera rig, not the file's
         rec: dict = {"robot": name, "file": path, "device": device, "size": f"{w}x{h}"}
         work = Path(tempfile.mkdtemp(prefix=f"robot-{name}-"))
         try:
-            rob = load_robot(path)
+            rob = load_robot(path, **({"cameras": cams} if cams else {}))
             box = rob.scene_box
             side = max(hi - lo for lo, hi in zip(box.lo, box.hi))
             rec.update(joints=list(rob.joint_names), scene_box=[box.lo, box.hi], box_side_m=side)

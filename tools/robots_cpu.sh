@@ -2,7 +2,8 @@
 # The whole pipeline on three public robot files, unmodified, on a CPU at `make train`'s sizes:
 # collect (the cpu preset: 1,000 poses, five 160x120 cameras), train (the cpu preset, ending
 # with its held-out report), evaluate (meshes and Chamfer), plan (Task 1, touch with any part)
-# and damage (a broken motor at the second moved joint), each a `vsm-jax` command.
+# and damage (a broken motor at the second moved joint), each a `vsm-jax` command; every
+# choice is the file's or derived from it, bar the manipulator's cameras (below).
 #
 #   bash tools/fetch_robots.sh      # once: the files into runs/robots/
 #   bash tools/robots_cpu.sh [NAME...]   (wx200 jaco manipulator; default all)
@@ -18,6 +19,8 @@ declare -A FILE=(
   [jaco]=runs/robots/kinova/jaco_arm.xml
   [manipulator]=runs/robots/suite/manipulator.xml
 )
+# the manipulator's own camera looks from 16 m at 4 degrees, one side only: the five-camera rig
+declare -A EXTRA=([manipulator]="--cameras rig")
 [ $# -gt 0 ] || set -- wx200 jaco manipulator
 mkdir -p results/robots-cpu
 for name in "$@"; do
@@ -28,7 +31,7 @@ for name in "$@"; do
   log=$W/log.txt
   : >"$log"
   t() { local s=$(date +%s); "$@" >>"$log" 2>&1; local rc=$?; echo "$(( $(date +%s) - s ))s rc=$rc: $*" | tee -a "$log"; }
-  t $VSM collect --robot "$f" --out "$W/data" --preset cpu --no-progress
+  t $VSM collect --robot "$f" ${EXTRA[$name]:-} --out "$W/data" --preset cpu --no-progress
   t $VSM train --data "$W/data" --out "$W/run" --overwrite --no-progress
   t $VSM evaluate --checkpoint "$W/run" --grid 96 --poses 5 --out "$W/eval"
   t $VSM plan --task touch-any --checkpoint "$W/run" --preset cpu --num-targets 10 --out "$W/plan"
