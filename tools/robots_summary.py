@@ -33,11 +33,13 @@ def main(name: str, robot_file: str, run_dir: str, out_json: str) -> None:
     pl = _read(w / "plan" / "results.json")
     rec["plan"] = None if pl is None else {"summary": pl.get("summary"), "task": pl.get("task")}
     dm = _read(w / "damage" / "results.json")
-    rec["damage"] = (
-        None
-        if dm is None
-        else {k: dm[k] for k in ("scenario", "detect", "identify", "recover", "summary") if k in dm}
-    )
+    rec["damage"] = None
+    if dm is not None:
+        keys = ("scenario", "truth", "detected", "identified", "joint", "angle_deg", "total_time_s")
+        rec["damage"] = {k: dm.get(k) for k in keys}
+        rec["damage"]["recovery"] = {
+            k: v for k, v in (dm.get("recovery") or {}).items() if not isinstance(v, (list, dict))
+        }
     Path(out_json).parent.mkdir(parents=True, exist_ok=True)
     Path(out_json).write_text(json.dumps(rec, indent=1))
     print(f"{name}: wrote {out_json}")
