@@ -29,7 +29,7 @@ import optax
 from vsm_jax.core.heads import ACTIVATIONS, apply_head
 from vsm_jax.core.heads import hidden as _hidden
 from vsm_jax.core.model import ModelConfig, init_params, kinematic_features
-from vsm_jax.robot.description import Robot, ee_position, forward, sample_qpos
+from vsm_jax.robot.description import Robot, ee_axis, ee_position, forward, sample_qpos
 
 HEAD_FILES = ("ee_head.npz", "ee_head.json")
 WEIGHTS = ("w1", "b1", "w2", "b2")
@@ -85,15 +85,16 @@ def approach_dataset(
     robot: Robot, n: int, seed: int = 0, length: float = 0.05, qpos=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(qpos (n, J), approach points (n, 3)): the point `length` metres in front of the
-    end-effector site along its x axis, from MuJoCo's kinematics. A head on these points and
+    end-effector site along the direction it points (`ee_axis`), from MuJoCo's kinematics. A head on these points and
     the end-effector head together give the direction in which the end effector touches."""
     q = sample_qpos(robot, n, seed) if qpos is None else np.asarray(qpos, np.float32)
     d = mujoco.MjData(robot.model)
     out = np.empty((len(q), 3), np.float32)
+    pointing = ee_axis(robot)
     for i, qi in enumerate(q):
         forward(robot, qi, d)
-        out[i] = (
-            d.site_xpos[robot.ee_site] + length * d.site_xmat[robot.ee_site].reshape(3, 3)[:, 0]
+        out[i] = d.site_xpos[robot.ee_site] + length * (
+            d.site_xmat[robot.ee_site].reshape(3, 3) @ pointing
         )
     return q, out
 

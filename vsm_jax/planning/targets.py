@@ -16,6 +16,7 @@ from vsm_jax.robot.description import (
     Robot,
     _is_descendant,
     add_probe_sphere,
+    ee_axis,
     ee_position,
     forward,
     full_qpos,
@@ -165,7 +166,7 @@ def sample_targets(
     box=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """n sphere centres the end effector can touch: a random pose's end effector pushed out
-    by one radius along the gripper's axis. Re-sampled when the home pose already touches the
+    by one radius along the direction it points (`ee_axis`). Re-sampled when the home pose already touches the
     sphere, when the sphere would cut into the rest of the arm in that pose or dip below the
     floor, (with `cube`) when it or its pose collides with the cube, and (with `box`, a
     self-model's scene box) when the sphere leaves the model's domain. Returns (centres
@@ -175,6 +176,12 @@ def sample_targets(
     out_c, out_q = [], []
     d = mujoco.MjData(robot.model)
     tries = 0
+    pointing = ee_axis(robot)
+    # a site inside the end effector's own geometry (e.g. at a wrist joint's centre): the
+    # sphere starts that much further out, measured once in the home pose
+    forward(robot, home, d)
+    inside = -mujoco_sphere_distance(robot, home, d.site_xpos[robot.ee_site].copy(), 1e-4) - 1e-4
+    standoff = radius + (inside + 1e-3 if inside > 1e-3 else 0.0)
     while len(out_c) < n:
         tries += 1
         if tries > 2000 * n:  # e.g. a body part beyond the end effector fills every sphere
@@ -185,8 +192,8 @@ def sample_targets(
             )
         q = sample_qpos(robot, 1, rng)[0]
         forward(robot, q, d)
-        axis = d.site_xmat[robot.ee_site].reshape(3, 3)[:, 0]
-        c = d.site_xpos[robot.ee_site] + radius * axis
+        axis = d.site_xmat[robot.ee_site].reshape(3, 3) @ pointing
+        c = d.site_xpos[robot.ee_site] + standoff * axis
         if c[2] < radius:  # below the floor
             continue
         if box is not None and (

@@ -52,6 +52,7 @@ from vsm_jax.robot.geometry import sample_surface as sample_surface
 from vsm_jax.robot.kinematics import Robot as Robot
 from vsm_jax.robot.kinematics import _is_descendant as _is_descendant
 from vsm_jax.robot.kinematics import check_qpos as check_qpos
+from vsm_jax.robot.kinematics import ee_axis as ee_axis
 from vsm_jax.robot.kinematics import ee_position as ee_position
 from vsm_jax.robot.kinematics import forward as forward
 from vsm_jax.robot.kinematics import full_qpos as full_qpos

@@ -128,6 +128,28 @@ def ee_position(robot: Robot, q) -> np.ndarray:
     return out.reshape(q.shape[:-1] + (3,)).astype(np.float32)
 
 
+def ee_axis(robot: Robot) -> np.ndarray:
+    """The end effector's pointing direction as a unit axis of its site's frame (3,): the
+    site axis most aligned with the last link, from the last moved joint to the site (from
+    the site body's parent where the site sits on that joint), in the home pose (zeros,
+    clipped to the limits). +x where neither says (a site at the joint and the parent's
+    origin); files rarely agree on which site axis points out of a gripper."""
+    m = robot.model
+    d = forward(robot, np.clip(np.zeros(robot.num_joints), robot.lower, robot.upper))
+    s = robot.ee_site
+    rot = d.site_xmat[s].reshape(3, 3)
+    last = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, robot.joint_names[-1])
+    axis = np.array([1.0, 0.0, 0.0])
+    for origin in (d.xanchor[last], d.xpos[m.body_parentid[m.site_bodyid[s]]]):
+        v = rot.T @ (d.site_xpos[s] - origin)
+        if np.linalg.norm(v) > 0.01:
+            i = int(np.argmax(np.abs(v)))
+            axis = np.zeros(3)
+            axis[i] = np.sign(v[i])
+            break
+    return axis
+
+
 # --------------------------------------------------------------------------- kinematics in JAX
 
 
