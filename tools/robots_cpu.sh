@@ -2,7 +2,7 @@
 # The whole pipeline on three public robot files, unmodified, on a CPU at `make train`'s sizes:
 # collect (the cpu preset: 1,000 poses, five 160x120 cameras), train (the cpu preset, ending
 # with its held-out report), evaluate (meshes and Chamfer), plan (Task 1, touch with any part)
-# and damage (a broken motor at the second moved joint), each a `vsm-jax` command; every
+# and damage (a broken motor: the second moved joint, 30 % into its range), each a `vsm-jax` command; every
 # choice is the file's or derived from it, bar the manipulator's cameras (below).
 #
 #   bash tools/fetch_robots.sh      # once: the files into runs/robots/
@@ -35,8 +35,9 @@ for name in "$@"; do
   t $VSM train --data "$W/data" --out "$W/run" --overwrite --no-progress
   t $VSM evaluate --checkpoint "$W/run" --grid 96 --poses 5 --out "$W/eval"
   t $VSM plan --task touch-any --checkpoint "$W/run" --preset cpu --num-targets 10 --out "$W/plan"
-  j2=$(${VPY:-.venv/bin/python} -c "import json; print(json.load(open('$W/data/meta.json'))['robot']['joints'][1])")
-  t $VSM damage --scenario broken-motor --joint "$j2" --angle 45 --checkpoint "$W/run" --size cpu \
+  # the second moved joint stuck 30 % of the way into its range (degrees; limits differ)
+  read -r j2 ang < <(${VPY:-.venv/bin/python} -c "import json, math; r = json.load(open('$W/data/meta.json'))['robot']; print(r['joints'][1], round(math.degrees(r['lower'][1] + 0.3 * (r['upper'][1] - r['lower'][1]))))")
+  t $VSM damage --scenario broken-motor --joint "$j2" --angle "$ang" --checkpoint "$W/run" --size cpu \
     --out "$W/damage" --no-progress
   ${VPY:-.venv/bin/python} tools/robots_summary.py "$name" "$f" "$W" "results/robots-cpu/$name.json"
 done
