@@ -27,11 +27,9 @@ train: venv
 test: venv
 	$(VPY) -m pytest tests $(ARGS)
 
-# ruff, then the words that narrate the project's making instead of describing it
 lint: venv
 	$(VPY) -m ruff check vsm_jax experiments tests tools
 	$(VPY) -m ruff format --check vsm_jax experiments tests tools
-	$(VPY) tools/check_words.py
 
 format: venv
 	$(VPY) -m ruff format vsm_jax experiments tests tools

@@ -5,8 +5,8 @@ field with the exact distance at those poses' own stored off-surface samples.
     python -m experiments.analysis_fit_poses DATA N [STEPS]      # e.g. N = 8, 100, 900
 
 Prints, for three of the fitted poses, the median |model - exact| (mm) in bands of exact
-distance 0-1, 1-3, 3-10 and 10-100 cm. The batch and schedule are those of the former cpu
-preset (8 poses x 512 + 512 points a step, lr 3e-4), STEPS (default 1500) steps.
+distance 0-1, 1-3, 3-10 and 10-100 cm. The cpu preset's network, 8 poses x (512 + 512)
+points a step at lr 3e-4, STEPS (default 1500) steps.
 """
 
 from __future__ import annotations
