@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     records = []
     for item in a.robots.split(","):
+        if "=" not in item:
+            p.error(f"--robots takes NAME=FILE[@rig] items; got {item!r}")
         name, path = item.split("=", 1)
         path, _, cams = path.partition("@")  # FILE@rig: the five-camera rig, not the file's
         rec: dict = {"robot": name, "file": path, "device": device, "size": f"{w}x{h}"}
