@@ -112,6 +112,22 @@ CONFIGS = {
     "gpu-c": E2EConfig(
         "gpu-c", poses=6000, width=320, height=240, **_gpu(20_000, points=2400, lr=1.5e-4)
     ),
+    # the same arithmetic a step spread over 8x / 4x the poses (the cpu preset's finding: a
+    # step over few poses is a poor gradient of a field fitted across poses), so a higher lr
+    "gpu-d": E2EConfig(
+        "gpu-d",
+        poses=6000,
+        width=320,
+        height=240,
+        **_gpu(11_000, batch_poses=256, points=576, lr=2e-4),
+    ),
+    "gpu-e": E2EConfig(
+        "gpu-e",
+        poses=6000,
+        width=320,
+        height=240,
+        **_gpu(11_000, batch_poses=128, points=1200, lr=2e-4),
+    ),
     # `make train`: the cpu preset, its dataset and its network, schedule and batch
     "cpu": E2EConfig(
         "cpu",
