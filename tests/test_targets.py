@@ -15,7 +15,7 @@ def _arm(tmp_path, site: str):
     xml = _robots.ARM3.replace('<site name="tip" pos=".1 0 0"/>', site)
     p = tmp_path / "arm.xml"
     p.write_text(xml)
-    return load_robot(p)
+    return load_robot(p, ee="tip")
 
 
 @pytest.mark.parametrize(
@@ -25,10 +25,15 @@ def _arm(tmp_path, site: str):
         '<site name="tip" pos=".1 0 0" quat="0.7071068 0 0 0.7071068"/>',  # link x = site -y
         '<site name="tip" pos=".1 0 0" quat="0.7071068 0 -0.7071068 0"/>',  # link x = site +z
         '<site name="tip" pos=".095 0 0"/>',  # 5 mm inside the link's end face
+        # a finger joint after the wrist in the file, beside the site: not the site's chain
+        '<site name="tip" pos=".1 0 0"/><body name="finger" pos=".1 .03 0">'
+        '<joint name="f1" axis="0 0 1" range="-.5 .5"/>'
+        '<geom name="gf" type="box" size=".005 .005 .005"/></body>',
     ],
 )
 def test_targets_lie_ahead_of_the_last_link_and_outside_the_body(tmp_path, site):
     r = _arm(tmp_path, site)
+    assert r.joint_names[-1] == ("f1" if "finger" in site else "j3")
     d = mujoco.MjData(r.model)
     forward(r, np.zeros(r.num_joints), d)
     link_x = d.xmat[r.model.body("l3").id].reshape(3, 3)[:, 0]

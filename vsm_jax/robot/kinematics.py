@@ -130,15 +130,20 @@ def ee_position(robot: Robot, q) -> np.ndarray:
 
 def ee_axis(robot: Robot) -> np.ndarray:
     """The end effector's pointing direction as a unit axis of its site's frame (3,): the
-    site axis most aligned with the last link, from the last moved joint to the site (from
-    the site body's parent where the site sits on that joint), in the home pose (zeros,
+    site axis most aligned with the last link, from the last moved joint that carries the
+    site to the site (from the site body's parent where the site sits on that joint), in
+    the home pose (zeros,
     clipped to the limits). +x where neither says (a site at the joint and the parent's
     origin); files rarely agree on which site axis points out of a gripper."""
     m = robot.model
     d = forward(robot, np.clip(np.zeros(robot.num_joints), robot.lower, robot.upper))
     s = robot.ee_site
     rot = d.site_xmat[s].reshape(3, 3)
-    last = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, robot.joint_names[-1])
+    # the deepest moved joint on the site's own chain: a gripper's finger joints come after
+    # the wrist in the file but do not carry the site (dm_control's manipulator)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in robot.joint_names]
+    chain = [j for j in ids if is_descendant(m, int(m.site_bodyid[s]), int(m.jnt_bodyid[j]))]
+    last = chain[-1] if chain else ids[-1]
     axis = np.array([1.0, 0.0, 0.0])
     for origin in (d.xanchor[last], d.xpos[m.body_parentid[m.site_bodyid[s]]]):
         v = rot.T @ (d.site_xpos[s] - origin)
