@@ -392,3 +392,39 @@ def test_cli_reads_the_robot_from_the_checkpoint(tmp_path, arm3):
     )
     with pytest.raises(FileNotFoundError, match="trained on robot .* pass --robot FILE"):
         C.main(f"--scenario intact --checkpoint {tmp_path / 'gone'} --out o".split())
+
+
+def test_stuck_slide_joint_is_found_in_millimetres(tmp_path):
+    """A slide joint's stuck position: given, searched and reported in millimetres (the
+    hinge's degree steps would put 70 mm between grid points); the exact SDF is the model."""
+    hinge = '<joint name="j3" axis="0 1 0" range="-1.5 1.5"/>'
+    assert hinge in _robots.ARM3
+    p = tmp_path / "slide.xml"
+    p.write_text(
+        _robots.ARM3.replace(hinge, '<joint name="j3" type="slide" axis="1 0 0" range="0 0.06"/>')
+    )
+    r = R.load_robot(p)
+    assert r.display_units == ("deg", "deg", "mm")
+    scen = D.make_scenario("broken-motor", "j3", 23.0, r)
+    assert abs(scen.angle_rad - 0.023) < 1e-12  # metres
+    with pytest.raises(
+        ValueError,
+        match=r"stuck position 80\.0 mm of 'j3' is outside its limits \[0\.0, 60\.0\] mm",
+    ):
+        D.make_scenario("broken-motor", "j3", 80.0, r)
+    gt = R.make_gt_sdf(r)
+    cmd = R.sample_qpos(r, 3, 4)
+    cur = D.observe(scen, cmd, n_points=256, n_off=64, method="exact", robot=r, seed=1)
+    np.testing.assert_allclose(cur.actual[:, 2], 0.023, atol=1e-7)
+    intact = D.observe(
+        D.Intact(), R.sample_qpos(r, 2, 9), n_points=256, method="exact", robot=r, seed=2
+    )
+    dcfg = D.DetectConfig(points=256)
+    calib = D.calibrate(gt, intact, dcfg)
+    hyp = D.fit_stuck_joint(
+        gt, cur, r, calib, D.HypothesisConfig(points=64, off_points=64, coarse_deg=4.0), dcfg
+    )
+    assert hyp["joint"] == "j3" and hyp["explained"], hyp
+    assert abs(hyp["angle_rad"] - 0.023) < 5e-4, hyp  # metres
+    assert abs(hyp["angle_deg"] - 23.0) < 0.5, hyp  # millimetres
+    assert X.deg(hyp["angle_rad"], r, "j3").endswith(" mm")

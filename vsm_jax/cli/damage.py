@@ -57,7 +57,9 @@ def parser(preset: X.DamageConfig) -> argparse.ArgumentParser:
     )
     p.add_argument("--joint", help="broken-motor: the stuck joint (one of the moved joints)")
     p.add_argument(
-        "--angle", type=float, help="broken-motor: its stuck angle in degrees (paper: 90)"
+        "--angle",
+        type=float,
+        help="broken-motor: its stuck angle in degrees, a slide joint's position in mm (paper: 90)",
     )
     p.add_argument("--out", required=True, help="output directory (results.json, figures)")
     p.add_argument(

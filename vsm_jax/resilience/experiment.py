@@ -251,8 +251,13 @@ def frame_head(model, robot: R.Robot, src: Path | None, out: Path, log=print) ->
 # --------------------------------------------------------------------------- the experiment
 
 
-def deg(rad) -> str:
-    """An angle in radians as degrees for people: 30.0°."""
+def deg(rad, robot=None, joint: str | None = None) -> str:
+    """An angle in radians as degrees for people: 30.0°; with the robot and the joint, a
+    slide joint's metres as millimetres: 12.0 mm."""
+    if robot is not None and joint is not None:
+        j = robot.joint_names.index(joint)
+        if robot.slide[j]:
+            return f"{float(rad) * 1e3:.1f} mm"
     return f"{math.degrees(float(rad)):.1f}°"
 
 
@@ -342,10 +347,14 @@ def run_damage(
     if hyp is not None:
         log(
             f"stuck-joint fit over {len(cur)} observations: {hyp['joint']} at "
-            f"{deg(hyp['angle_rad'])}, score {hyp['score_m'] * 1e3:.2f} mm -> "
+            f"{deg(hyp['angle_rad'], robot, hyp['joint'])}, score {hyp['score_m'] * 1e3:.2f} mm -> "
             f"{'explained' if hyp['explained'] else 'not explained'} ({t_hyp:.1f} s)"
         )
-    where = f" {diag['joint']} at {deg(diag['angle_rad'])}" if diag["joint"] else ""
+    where = (
+        f" {diag['joint']} at {deg(diag['angle_rad'], robot, diag['joint'])}"
+        if diag["joint"]
+        else ""
+    )
     after = "" if t_steady is None else f", {t_steady:.2f} s after it"
     log(
         f"identify: {diag['identified']}{where} "
@@ -367,9 +376,11 @@ def run_damage(
         "calibration": calib.to_dict(),
         "detect": det,
         "identify": {
-            "commands_deg": np.degrees(cur.commands[:k]).round(3).tolist(),
-            "actual_deg": np.degrees(cur.actual[:k]).round(3).tolist(),
-            "inferred_deg": np.degrees(inferred).round(3).tolist(),
+            # degrees (millimetres for a slide joint: `units`)
+            "units": list(robot.display_units),
+            "commands_deg": (cur.commands[:k] * robot.display_scale).round(3).tolist(),
+            "actual_deg": (cur.actual[:k] * robot.display_scale).round(3).tolist(),
+            "inferred_deg": (inferred * robot.display_scale).round(3).tolist(),
             "cost_m": [r["cost_m"] for r in ids],
             "candidates_per_observation": icfg.candidates,
             "seconds_per_observation": t_id,
@@ -381,8 +392,9 @@ def run_damage(
         "stuck_joint_fit": None if hyp is None else {**hyp, "seconds": t_hyp},
     }
     if isinstance(scenario, BrokenMotor) and diag["angle_deg"] is not None:
+        j = robot.joint_names.index(scenario.joint)
         results["identify"]["angle_error_deg"] = abs(
-            diag["angle_deg"] - math.degrees(scenario.angle_rad)
+            diag["angle_deg"] - scenario.angle_rad * robot.display_scale[j]
         )
 
     # 3. Recover from new observations of the changed body (self-model params only).

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -181,6 +180,7 @@ def angle_diff(robot: R.Robot, a, b) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class DiagnoseConfig:
+    # degrees (millimetres for a slide joint)
     follow_tol_deg: float = 6.0  # an inferred angle within this of its command follows it
     fixed_tol_deg: float = 6.0  # inferred angles within this spread (max - min) stay fixed
 
@@ -199,12 +199,11 @@ def diagnose(
     moves as commanded yet the model cannot explain it) -> "topology-change"."""
     commands = np.atleast_2d(np.asarray(commands))
     inferred = np.atleast_2d(np.asarray(inferred))
-    dev = np.abs(np.degrees(angle_diff(robot, inferred, commands)))  # (n, J)
+    sc = robot.display_scale  # radians to degrees, metres to millimetres
+    dev = np.abs(angle_diff(robot, inferred, commands)) * sc  # (n, J)
     med = np.array([_circ_median(robot, inferred[:, j], j) for j in range(robot.num_joints)])
-    spread = (
-        np.degrees(np.max(np.abs(angle_diff(robot, inferred, med[None])), axis=0)) * 2
-    )  # ~ max - min
-    cmd_spread = np.degrees(np.max(np.abs(angle_diff(robot, commands, med[None])), axis=0))
+    spread = np.max(np.abs(angle_diff(robot, inferred, med[None])), axis=0) * sc * 2  # ~ max - min
+    cmd_spread = np.max(np.abs(angle_diff(robot, commands, med[None])), axis=0) * sc
     follows = np.max(dev, axis=0) <= cfg.follow_tol_deg
     fixed = (spread <= cfg.fixed_tol_deg) & (cmd_spread > cfg.follow_tol_deg)
     out = {
@@ -241,7 +240,7 @@ def diagnose(
             identified="broken-motor",
             joint=robot.joint_names[j],
             angle_rad=float(med[j]),
-            angle_deg=float(np.degrees(med[j])),
+            angle_deg=float(med[j] * sc[j]),
         )
     else:
         out["identified"] = "topology-change"
@@ -263,6 +262,7 @@ def _circ_median(robot, x, j):
 
 @dataclasses.dataclass(frozen=True)
 class HypothesisConfig:
+    # degrees (millimetres for a slide joint)
     coarse_deg: float = 3.0  # grid step of the shared stuck angle over each joint's range
     fine_deg: float = 0.5  # then this step within +-coarse_deg of each joint's best
     points: int = 512  # cloud points per observation
@@ -325,13 +325,14 @@ def fit_stuck_joint(
         return tot / n
 
     per = {}
+    sc = robot.display_scale
     for j, name in enumerate(robot.joint_names):
         lo, hi = float(robot.lower[j]), float(robot.upper[j])
-        g = np.arange(lo, hi + 1e-9, math.radians(cfg.coarse_deg))
+        g = np.arange(lo, hi + 1e-9, cfg.coarse_deg / sc[j])
         c = pooled(j, g)
         b = g[int(np.argmin(c))]
         f = np.clip(
-            b + np.arange(-cfg.coarse_deg, cfg.coarse_deg + 1e-9, cfg.fine_deg) * math.pi / 180,
+            b + np.arange(-cfg.coarse_deg, cfg.coarse_deg + 1e-9, cfg.fine_deg) / sc[j],
             lo,
             hi,
         )
@@ -352,8 +353,8 @@ def fit_stuck_joint(
     e = pose_errors(model, obs.points, A, detect_cfg)
     stat = calib.stat if calib is not None else detect_cfg.stat
     score = float(np.mean(e[stat]))
-    for v in per.values():
-        v["angle_deg"] = math.degrees(v["angle_rad"])
+    for j, v in enumerate(per.values()):
+        v["angle_deg"] = float(v["angle_rad"] * sc[j])  # millimetres for a slide joint
     return {
         "joint": name,
         "angle_rad": per[name]["angle_rad"],

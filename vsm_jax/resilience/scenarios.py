@@ -56,7 +56,8 @@ class Intact:
 
 @dataclasses.dataclass(frozen=True)
 class BrokenMotor:
-    """Joint `joint` stays at `angle_rad` whatever is commanded (the paper: 90 degrees)."""
+    """Joint `joint` stays at `angle_rad` whatever is commanded (the paper: 90 degrees);
+    metres for a slide joint."""
 
     joint: str
     angle_rad: float
@@ -70,9 +71,10 @@ class BrokenMotor:
         j = robot.joint_names.index(self.joint)
         a = float(self.angle_rad)
         if not math.isfinite(a) or not (robot.lower[j] - 1e-6 <= a <= robot.upper[j] + 1e-6):
+            sc, u = robot.display_scale[j], robot.display_units[j]
             raise ValueError(
-                f"stuck angle {a:.4f} rad ({math.degrees(a):.1f} deg) of {self.joint!r} is outside its "
-                f"limits [{math.degrees(robot.lower[j]):.1f}, {math.degrees(robot.upper[j]):.1f}] deg"
+                f"stuck {'position' if u == 'mm' else 'angle'} {a * sc:.1f} {u} of {self.joint!r} "
+                f"is outside its limits [{robot.lower[j] * sc:.1f}, {robot.upper[j] * sc:.1f}] {u}"
             )
         return j
 
@@ -122,12 +124,17 @@ def make_scenario(
     **extended,
 ) -> Scenario:
     """Scenario from its command-line name ("broken-motor", "extended-link", "intact"),
-    checked against `robot` (default: the default robot). `extended`: ExtendedLink fields."""
+    checked against `robot` (default: the default robot). `angle_deg`: degrees, millimetres
+    for a slide joint. `extended`: ExtendedLink fields."""
     robot = robot if robot is not None else scene_robot()
     if name == "broken-motor":
         if joint is None or angle_deg is None:
             raise ValueError("broken-motor needs a joint name and a stuck angle")
-        s = BrokenMotor(joint, math.radians(angle_deg))
+        if joint not in robot.joint_names:
+            raise ValueError(f"unknown joint {joint!r}; the moved joints are {robot.joint_names}")
+        s = BrokenMotor(
+            joint, float(angle_deg / robot.display_scale[robot.joint_names.index(joint)])
+        )
     elif name == "extended-link":
         s = ExtendedLink(**extended)
     elif name == "intact":

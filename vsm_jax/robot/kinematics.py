@@ -54,6 +54,24 @@ class Robot:
         return self.model.site(self.ee_site).name
 
     @property
+    def slide(self) -> np.ndarray:
+        """bool (J,): the moved joint is a slide joint (its value in metres, not radians)."""
+        m = self.model
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in self.joint_names]
+        return np.array([m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE for j in ids], bool)
+
+    @property
+    def display_scale(self) -> np.ndarray:
+        """f64 (J,): radians or metres to the units people read, degrees for a hinge and
+        millimetres for a slide (the command line's and the viewer's numbers)."""
+        return np.where(self.slide, 1000.0, 180.0 / np.pi)
+
+    @property
+    def display_units(self) -> tuple[str, ...]:
+        """The unit of each joint's display value: "deg" or "mm"."""
+        return tuple("mm" if s else "deg" for s in self.slide)
+
+    @property
     def travelling_bodies(self) -> np.ndarray:
         """Body ids (sorted) of the travelling links that carry geoms."""
         return np.unique(self.geom_body[self.travelling])

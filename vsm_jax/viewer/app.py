@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import threading
 import time
 import traceback
@@ -342,7 +341,8 @@ class Viewer:
                 g["joint"] = gui.add_dropdown(
                     "broken joint", rob.joint_names, initial_value=rob.joint_names[-1]
                 )
-                g["angle"] = gui.add_slider("stuck angle (deg)", -180.0, 180.0, 0.5, 90.0)
+                # degrees, millimetres for a slide joint (limits set by _angle_limits)
+                g["angle"] = gui.add_slider("stuck angle (deg / mm)", -180.0, 180.0, 0.5, 90.0)
                 g["method"] = gui.add_dropdown(
                     "observed by", ("cameras", "exact"), initial_value=self.damage_cfg.method
                 )
@@ -442,7 +442,8 @@ class Viewer:
             f"{st['faces']:,} faces of the {which}; {err}  \n"
             "pose: "
             + ", ".join(
-                f"{n} {math.degrees(v):+.1f}°" for n, v in zip(self.model.robot.joint_names, q)
+                f"{n} {V.joint_text(self.model.robot, j, v)}"
+                for j, (n, v) in enumerate(zip(self.model.robot.joint_names, q))
             )
         )
 
@@ -494,7 +495,7 @@ class Viewer:
         self.last["cloud"] = {"pose_id": pid, **p}
         self._status["cameras"].content = (
             f"pose {pid} ({g['split'].value}): {len(p['points']):,} points; angles "
-            + ", ".join(f"{math.degrees(v):+.1f}°" for v in p["qpos"])
+            + ", ".join(V.joint_text(self.model.robot, j, v) for j, v in enumerate(p["qpos"]))
         )
         if g["follow"].value:
             self.set_pose(np.clip(p["qpos"], self.model.robot.lower, self.model.robot.upper))
@@ -588,7 +589,8 @@ class Viewer:
     def _angle_limits(self) -> None:
         g, rob = self._gui, self.model.robot
         j = rob.joint_names.index(g["joint"].value)
-        lo, hi = math.degrees(rob.lower[j]), math.degrees(rob.upper[j])
+        sc = rob.display_scale[j]
+        lo, hi = float(rob.lower[j] * sc), float(rob.upper[j] * sc)
         g["angle"].min, g["angle"].max = lo, hi
         g["angle"].value = float(np.clip(g["angle"].value, lo, hi))
 
@@ -610,7 +612,8 @@ class Viewer:
         scen = T.make_damage(
             g["scenario"].value,
             g["joint"].value,
-            math.radians(float(g["angle"].value)),
+            float(g["angle"].value)
+            / self.model.robot.display_scale[self.model.robot.joint_names.index(g["joint"].value)],
             self.model.robot,
         )
         cfg = dataclasses.replace(

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from collections.abc import Callable
 
@@ -21,6 +20,7 @@ from vsm_jax import resilience as D
 from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax.planning import ee_head as E
 from vsm_jax.planning import ik, rrt, targets
+from vsm_jax.resilience import experiment as X
 from vsm_jax.resilience import parts as P
 from vsm_jax.robot import description as R
 from vsm_jax.viewer.views import Model, home_pose
@@ -333,7 +333,8 @@ def run_damage(
             residual_tau=0.015,
             loss_weights=(("w_normal", 0.0), ("w_eikonal", 0.0)),
         )
-        log(f"recovering: fine-tuning from {diag['joint']} clamped at {diag['angle_deg']:.1f}°…")
+        at = X.deg(diag["angle_rad"], model.robot, diag["joint"])
+        log(f"recovering: fine-tuning from {diag['joint']} clamped at {at}…")
         rec = D.recover(
             start,
             new,
@@ -403,7 +404,7 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     """Markdown lines of a damage run: detection, diagnosis, recovery."""
     det, diag, scen = res["detect"], res["diagnosis"], res["scenario"]
     truth = (
-        f"{scen.joint} stuck at {math.degrees(scen.angle_rad):.1f}°"
+        f"{scen.joint} stuck at {X.deg(scen.angle_rad, robot, scen.joint)}"
         if isinstance(scen, D.BrokenMotor)
         else f"a {100 * scen.length:.0f} cm stick on the end-effector link "
         f"({robot.body_name(robot.model.site_bodyid[robot.ee_site])})"
@@ -415,14 +416,17 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     ]
     ident = diag["identified"]
     if ident == "broken-motor":
-        lines.append(f"**identified**: broken motor, {diag['joint']} at {diag['angle_deg']:.1f}°")
+        lines.append(
+            f"**identified**: broken motor, {diag['joint']} at "
+            f"{X.deg(diag['angle_rad'], robot, diag['joint'])}"
+        )
     else:
         lines.append(f"**identified**: {ident}")
     obs, inf = res["observation"], res["inferred"]
     lines.append(
         "the shown cloud's pose, commanded / actual / inferred from the cloud: "
         + ", ".join(
-            f"{n} {math.degrees(a):.0f}° / {math.degrees(b):.0f}° / {math.degrees(c):.0f}°"
+            f"{n} {X.deg(a, robot, n)} / {X.deg(b, robot, n)} / {X.deg(c, robot, n)}"
             for n, a, b, c in zip(robot.joint_names, obs.commands[0], obs.actual[0], inf)
         )
     )
