@@ -36,7 +36,7 @@ for name in "$@"; do
   t $VSM evaluate --checkpoint "$W/run" --grid 96 --poses 5 --out "$W/eval"
   t $VSM plan --task touch-any --checkpoint "$W/run" --preset cpu --num-targets 10 --out "$W/plan"
   # the second moved joint stuck 30 % of the way into its range (degrees, mm for a slide joint)
-  read -r j2 ang < <(${VPY:-.venv/bin/python} -c "import json; from vsm_jax.robot.description import load_robot; r = load_robot(json.load(open('$W/data/meta.json'))['robot']); print(r.joint_names[1], round(float((r.lower[1] + 0.3 * (r.upper[1] - r.lower[1])) * r.display_scale[1])))" 2>/dev/null)
+  read -r j2 ang < <(${VPY:-.venv/bin/python} -c "import json; from vsm_jax.robot.description import load_robot; r = load_robot(json.load(open('$W/data/meta.json'))['robot']); print(r.joint_names[1], round(float((r.lower[1] + 0.3 * (r.upper[1] - r.lower[1])) * r.display_scale[1])))" 2>>"$log")
   t $VSM damage --scenario broken-motor --joint "$j2" --angle "$ang" --checkpoint "$W/run" --size cpu \
     --out "$W/damage" --no-progress
   ${VPY:-.venv/bin/python} tools/robots_summary.py "$name" "$f" "$W" "results/robots-cpu/$name.json"

@@ -85,8 +85,8 @@ def approach_dataset(
     robot: Robot, n: int, seed: int = 0, length: float = 0.05, qpos=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(qpos (n, J), approach points (n, 3)): the point `length` metres in front of the
-    end-effector site along the direction it points (`ee_axis`), from MuJoCo's kinematics. A head on these points and
-    the end-effector head together give the direction in which the end effector touches."""
+    end-effector site along the direction it points (`ee_axis`), from MuJoCo's kinematics. A
+    head on these points and the end-effector head together give the direction in which the end effector touches."""
     q = sample_qpos(robot, n, seed) if qpos is None else np.asarray(qpos, np.float32)
     d = mujoco.MjData(robot.model)
     out = np.empty((len(q), 3), np.float32)

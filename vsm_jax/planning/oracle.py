@@ -12,8 +12,8 @@ import numpy as np
 
 from vsm_jax.robot.description import Robot, ee_axis, make_chain_fk, make_gt_sdf
 
-# The approach point lies this far in front of the end-effector site, along the site's x
-# axis (the direction the gripper points; `targets.sample_targets` uses the same axis).
+# The approach point lies this far in front of the end-effector site, along the direction it
+# points (`ee_axis`; `targets.sample_targets` uses the same axis).
 APPROACH_LENGTH = 0.05
 
 
@@ -31,8 +31,8 @@ def make_exact_ee_fn(robot: Robot):
 
 def make_exact_approach_fn(robot: Robot, length: float = APPROACH_LENGTH):
     """approach(q f32[J]) -> f32[3]: the point `length` metres in front of the end-effector
-    site along the direction it points (`ee_axis`; exact, on the hinge chain): with the site, the direction in which
-    the end effector touches."""
+    site along the direction it points (`ee_axis`; exact, on the hinge chain): with the site,
+    the direction in which the end effector touches."""
     m = robot.model
     fk = make_chain_fk(robot)
     body = int(m.site_bodyid[robot.ee_site])
@@ -42,7 +42,7 @@ def make_exact_approach_fn(robot: Robot, length: float = APPROACH_LENGTH):
     mujoco.mju_quat2Mat(geom_local, m.geom_quat[g])
     site_local = np.zeros(9)
     mujoco.mju_quat2Mat(site_local, m.site_quat[robot.ee_site])
-    # body frame = geom frame @ geom_local^T; the site's x axis in the body frame:
+    # body frame = geom frame @ geom_local^T; the site's pointing axis in the body frame:
     axis_in_geom = jnp.asarray(
         geom_local.reshape(3, 3).T @ site_local.reshape(3, 3) @ ee_axis(robot), jnp.float32
     )

@@ -166,8 +166,8 @@ def sample_targets(
     box=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """n sphere centres the end effector can touch: a random pose's end effector pushed out
-    by one radius along the direction it points (`ee_axis`). Re-sampled when the home pose already touches the
-    sphere, when the sphere would cut into the rest of the arm in that pose or dip below the
+    by one radius along the direction it points (`ee_axis`). Re-sampled when the home pose
+    already touches the sphere, when the sphere would cut into the rest of the arm in that pose or dip below the
     floor, (with `cube`) when it or its pose collides with the cube, and (with `box`, a
     self-model's scene box) when the sphere leaves the model's domain. Returns (centres
     (n, 3), the poses that touch them (n, J))."""

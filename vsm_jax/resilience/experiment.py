@@ -255,9 +255,7 @@ def deg(rad, robot=None, joint: str | None = None) -> str:
     """An angle in radians as degrees for people: 30.0°; with the robot and the joint, a
     slide joint's metres as millimetres: 12.0 mm."""
     if robot is not None and joint is not None:
-        j = robot.joint_names.index(joint)
-        if robot.slide[j]:
-            return f"{float(rad) * 1e3:.1f} mm"
+        return robot.joint_text(joint, rad)
     return f"{math.degrees(float(rad)):.1f}°"
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 
 import jax.numpy as jnp
 import mujoco
@@ -53,7 +54,7 @@ class Robot:
     def ee_name(self) -> str:
         return self.model.site(self.ee_site).name
 
-    @property
+    @functools.cached_property
     def slide(self) -> np.ndarray:
         """bool (J,): the moved joint is a slide joint (its value in metres, not radians)."""
         m = self.model
@@ -70,6 +71,13 @@ class Robot:
     def display_units(self) -> tuple[str, ...]:
         """The unit of each joint's display value: "deg" or "mm"."""
         return tuple("mm" if s else "deg" for s in self.slide)
+
+    def joint_text(self, joint: int | str, v, signed: bool = False) -> str:
+        """A joint's value (radians, metres for a slide joint) for people: 30.0° or 12.0 mm
+        (+30.0° with `signed`); `joint` is its index or name."""
+        j = self.joint_names.index(joint) if isinstance(joint, str) else int(joint)
+        s = f"{float(v) * self.display_scale[j]:{'+' if signed else ''}.1f}"
+        return s + (" mm" if self.slide[j] else "°")
 
     @property
     def travelling_bodies(self) -> np.ndarray:
@@ -150,9 +158,8 @@ def ee_axis(robot: Robot) -> np.ndarray:
     """The end effector's pointing direction as a unit axis of its site's frame (3,): the
     site axis most aligned with the last link, from the last moved joint that carries the
     site to the site (from the site body's parent where the site sits on that joint), in
-    the home pose (zeros,
-    clipped to the limits). +x where neither says (a site at the joint and the parent's
-    origin); files rarely agree on which site axis points out of a gripper."""
+    the home pose (zeros, clipped to the limits). +x where neither says (a site at the joint
+    and the parent's origin); files rarely agree on which site axis points out of a gripper."""
     m = robot.model
     d = forward(robot, np.clip(np.zeros(robot.num_joints), robot.lower, robot.upper))
     s = robot.ee_site

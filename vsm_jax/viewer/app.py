@@ -442,7 +442,7 @@ class Viewer:
             f"{st['faces']:,} faces of the {which}; {err}  \n"
             "pose: "
             + ", ".join(
-                f"{n} {V.joint_text(self.model.robot, j, v)}"
+                f"{n} {self.model.robot.joint_text(j, v, signed=True)}"
                 for j, (n, v) in enumerate(zip(self.model.robot.joint_names, q))
             )
         )
@@ -495,7 +495,9 @@ class Viewer:
         self.last["cloud"] = {"pose_id": pid, **p}
         self._status["cameras"].content = (
             f"pose {pid} ({g['split'].value}): {len(p['points']):,} points; angles "
-            + ", ".join(V.joint_text(self.model.robot, j, v) for j, v in enumerate(p["qpos"]))
+            + ", ".join(
+                self.model.robot.joint_text(j, v, signed=True) for j, v in enumerate(p["qpos"])
+            )
         )
         if g["follow"].value:
             self.set_pose(np.clip(p["qpos"], self.model.robot.lower, self.model.robot.upper))

@@ -20,7 +20,6 @@ from vsm_jax import resilience as D
 from vsm_jax.core.model import kinematic_features, query_sdf
 from vsm_jax.planning import ee_head as E
 from vsm_jax.planning import ik, rrt, targets
-from vsm_jax.resilience import experiment as X
 from vsm_jax.resilience import parts as P
 from vsm_jax.robot import description as R
 from vsm_jax.viewer.views import Model, home_pose
@@ -333,7 +332,7 @@ def run_damage(
             residual_tau=0.015,
             loss_weights=(("w_normal", 0.0), ("w_eikonal", 0.0)),
         )
-        at = X.deg(diag["angle_rad"], model.robot, diag["joint"])
+        at = model.robot.joint_text(diag["joint"], diag["angle_rad"])
         log(f"recovering: fine-tuning from {diag['joint']} clamped at {at}…")
         rec = D.recover(
             start,
@@ -404,7 +403,7 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     """Markdown lines of a damage run: detection, diagnosis, recovery."""
     det, diag, scen = res["detect"], res["diagnosis"], res["scenario"]
     truth = (
-        f"{scen.joint} stuck at {X.deg(scen.angle_rad, robot, scen.joint)}"
+        f"{scen.joint} stuck at {robot.joint_text(scen.joint, scen.angle_rad)}"
         if isinstance(scen, D.BrokenMotor)
         else f"a {100 * scen.length:.0f} cm stick on the end-effector link "
         f"({robot.body_name(robot.model.site_bodyid[robot.ee_site])})"
@@ -418,7 +417,7 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     if ident == "broken-motor":
         lines.append(
             f"**identified**: broken motor, {diag['joint']} at "
-            f"{X.deg(diag['angle_rad'], robot, diag['joint'])}"
+            f"{robot.joint_text(diag['joint'], diag['angle_rad'])}"
         )
     else:
         lines.append(f"**identified**: {ident}")
@@ -426,7 +425,7 @@ def damage_summary(res: dict, robot: R.Robot) -> str:
     lines.append(
         "the shown cloud's pose, commanded / actual / inferred from the cloud: "
         + ", ".join(
-            f"{n} {X.deg(a, robot, n)} / {X.deg(b, robot, n)} / {X.deg(c, robot, n)}"
+            f"{n} {robot.joint_text(n, a)} / {robot.joint_text(n, b)} / {robot.joint_text(n, c)}"
             for n, a, b, c in zip(robot.joint_names, obs.commands[0], obs.actual[0], inf)
         )
     )

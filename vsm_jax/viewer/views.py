@@ -228,15 +228,10 @@ def body_view(
     return BodyView(q, mesh, err, error_colours(err, cfg.colour_range_mm), tv, tf, seconds)
 
 
-def joint_text(robot: R.Robot, j: int, v: float) -> str:
-    """Joint j's value for people, signed: +28.6° for a hinge, +12.0 mm for a slide joint."""
-    return f"{v * robot.display_scale[j]:+.1f}" + (" mm" if robot.slide[j] else "°")
-
-
 def pose_table(robot: R.Robot, q) -> str:
     """Markdown: each moved joint in radians and degrees (a slide joint in metres and mm)."""
     rows = [
-        f"| {n} | {v:+.3f} {'m' if robot.slide[j] else 'rad'} | {joint_text(robot, j, v)} |"
+        f"| {n} | {v:+.3f} {'m' if robot.slide[j] else 'rad'} | {robot.joint_text(j, v, signed=True)} |"
         for j, (n, v) in enumerate(zip(robot.joint_names, q))
     ]
     return "| joint | value | for people |\n| --- | --- | --- |\n" + "\n".join(rows)
