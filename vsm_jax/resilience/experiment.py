@@ -419,10 +419,13 @@ def run_damage(
             out / "belief.png",
             box,
             cfg.belief_res,
+            robot,
         )
     except Exception as e:  # a figure must not lose the results
         log(f"belief figure failed: {e!r}")
-    figures.resilience_figure(results, robot.joint_names, out / "resilience.png")
+    figures.resilience_figure(
+        results, robot.joint_names, out / "resilience.png", robot.display_units
+    )
     return results
 
 

@@ -46,9 +46,11 @@ def belief_figure(
     path: Path,
     scene_box=PAPER_SCENE_BOX,
     res: int = 96,
+    robot=None,
 ) -> None:
     """The robot's belief (the model at the commanded angles) before and after recovery,
-    beside the true changed body, for one held-out changed pose."""
+    beside the true changed body, for one held-out changed pose. `robot` (a Robot) writes
+    the commanded pose in its joints' units (millimetres for a slide joint)."""
     plt = _pyplot()
     cmd, truth = held.commands[0], held.points[0]
     panels = [("belief before recovery", surface_points(model, cmd, scene_box, res))]
@@ -64,15 +66,20 @@ def belief_figure(
         ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), title=title)
         ax.set_box_aspect(tuple(hi - lo))
         ax.view_init(elev=20, azim=135)
-    fig.suptitle(f"{kind}: commanded {np.degrees(cmd).round(0).tolist()} deg")
+    if robot is None:
+        pose = f"{np.degrees(cmd).round(0).tolist()} deg"
+    else:
+        pose = ", ".join(robot.joint_text(j, v) for j, v in enumerate(np.asarray(cmd)))
+    fig.suptitle(f"{kind}: commanded {pose}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def resilience_figure(results: dict, joint_names, path: Path) -> None:
+def resilience_figure(results: dict, joint_names, path: Path, units=None) -> None:
     """Detect (errors vs threshold), identify (inferred vs commanded angles), recover (the
-    held-out error over recovery time)."""
+    held-out error over recovery time). `units`: each joint's display unit ("deg" or "mm",
+    as `Robot.display_units`; default all degrees)."""
     plt = _pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
     det, stat = results["detect"], results["detect"]["stat"]
@@ -94,15 +101,24 @@ def resilience_figure(results: dict, joint_names, path: Path) -> None:
     c, a = np.asarray(idr["commands_deg"]), np.asarray(idr["inferred_deg"])
     for j, name in enumerate(joint_names):
         ax[1].scatter(c[:, j], a[:, j], label=name, s=30)
-    lim = [-180, 180]
+    units = list(units) if units is not None else ["deg"] * len(joint_names)
+    # the diagonal spans the values drawn: a slide joint's millimetres leave the ±180° box
+    span = max(180.0, float(np.max(np.abs(np.concatenate([c.ravel(), a.ravel(), [0.0]])))))
+    lim = [-span, span]
     ax[1].plot(lim, lim, "k:", lw=1)
+    unit = "deg" if set(units) <= {"deg"} else "deg; mm for slide joints"
     ax[1].set(
-        xlabel="commanded angle (deg)",
-        ylabel="inferred angle (deg)",
+        xlabel=f"commanded angle ({unit})",
+        ylabel=f"inferred angle ({unit})",
         xlim=lim,
         ylim=lim,
         title=f"identify: {results['identified']}"
-        + (f" ({results['joint']} at {results['angle_deg']:.1f} deg)" if results["joint"] else ""),
+        + (
+            f" ({results['joint']} at {results['angle_deg']:.1f} "
+            f"{units[list(joint_names).index(results['joint'])]})"
+            if results["joint"]
+            else ""
+        ),
     )
     ax[1].legend(fontsize=8)
     rec = results.get("recovery")

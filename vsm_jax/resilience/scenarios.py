@@ -130,11 +130,10 @@ def make_scenario(
     if name == "broken-motor":
         if joint is None or angle_deg is None:
             raise ValueError("broken-motor needs a joint name and a stuck angle")
-        if joint not in robot.joint_names:
-            raise ValueError(f"unknown joint {joint!r}; the moved joints are {robot.joint_names}")
-        s = BrokenMotor(
-            joint, float(angle_deg / robot.display_scale[robot.joint_names.index(joint)])
-        )
+        # an unknown joint keeps its number; BrokenMotor.validate names the problem below
+        names = robot.joint_names
+        sc = robot.display_scale[names.index(joint)] if joint in names else 1.0
+        s = BrokenMotor(joint, float(angle_deg) / float(sc))
     elif name == "extended-link":
         s = ExtendedLink(**extended)
     elif name == "intact":
