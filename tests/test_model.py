@@ -244,9 +244,7 @@ def test_export_load_identical_outputs(tmp_path):
     # Bit-identical weights, then the same field on host arrays for both (XLA on a CPU may
     # round device-resident and host inputs 1 ulp apart).
     p, q = (jax.tree_util.tree_map(np.asarray, t) for t in (p, q))
-    assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(q)
-    for u, v in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(q)):
-        assert u.dtype == v.dtype and np.array_equal(u, v)
+    jax.tree_util.tree_map(lambda u, v: np.testing.assert_array_equal(u, v, strict=True), p, q)
     assert float(query_sdf(p, x, a)) == float(query_sdf(q, x, a))
 
 

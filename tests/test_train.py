@@ -82,17 +82,17 @@ def test_checkpoint_roundtrip_identical_outputs(synth, tmp_path):
     # Bit-identical weights, then the same field: both trees go in as host arrays, since XLA
     # on a CPU may round differently (1 ulp) for device-resident and host inputs.
     host = lambda tree: jax.tree_util.tree_map(np.asarray, tree)  # noqa: E731
-    want = jax.tree_util.tree_leaves_with_path(host(params))
+    want = host(params)
     for loaded in (
         ckpt.load_checkpoint(tmp_path),
         ckpt.load_checkpoint(tmp_path / "model"),
         ckpt.load_checkpoint(tmp_path / "20"),
     ):
-        got = jax.tree_util.tree_leaves_with_path(host(loaded))
-        assert [k for k, _ in got] == [k for k, _ in want]
-        for (k, g), (_, w) in zip(got, want):
-            assert g.dtype == w.dtype and np.array_equal(g, w), jax.tree_util.keystr(k)
-        assert float(query_sdf(host(loaded), x, a)) == float(query_sdf(host(params), x, a))
+        got = host(loaded)  # the same tree, every leaf's shape, dtype and bits
+        jax.tree_util.tree_map(
+            lambda g, w: np.testing.assert_array_equal(g, w, strict=True), got, want
+        )
+        assert float(query_sdf(got, x, a)) == float(query_sdf(want, x, a))
 
 
 def test_corrupt_step_checkpoint_is_named(synth, tmp_path):
