@@ -24,8 +24,11 @@ VSM := $(VPY) -m vsm_jax.cli.main
 train: venv
 	$(VSM) train $(ARGS)
 
+# The suite is mostly XLA compilation, which keeps one core busy: TEST_WORKERS processes share
+# it out by file (module fixtures are built once); TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
 test: venv
-	$(VPY) -m pytest tests $(ARGS)
+	$(VPY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 lint: venv
 	$(VPY) -m ruff check vsm_jax experiments tests tools
