@@ -26,9 +26,11 @@ train: venv
 
 # The suite is mostly XLA compilation, which keeps one core busy: TEST_WORKERS processes share
 # it out by file (module fixtures are built once); TEST_WORKERS=0 runs it in this process.
+# TESTS picks files or node ids, e.g. `make test TESTS=tests/test_geometry.py`.
 TEST_WORKERS ?= 2
+TESTS ?= tests
 test: venv
-	$(VPY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile $(ARGS)
+	$(VPY) -m pytest $(TESTS) -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 lint: venv
 	$(VPY) -m ruff check vsm_jax experiments tests tools
