@@ -122,6 +122,30 @@ def test_generated_box_and_rig_see_the_whole_robot(arm):
     assert np.allclose(np.asarray(top.T_base_cam)[:3, 2], [0, 0, -1], atol=1e-9)
 
 
+def test_mjx_depth_of_the_mesh_arm_matches_opengl(arm):
+    """MJX ray casting of a robot with geom pairs MJX cannot collide (cylinder against mesh),
+    its rays cast in chunks that do not divide the image, against MuJoCo's renderer."""
+    from vsm_jax import data
+    from vsm_jax.robot.kinematics import full_qpos
+
+    cams = robot_cameras(arm, 40, 30)[:2]
+    qpos = full_qpos(arm, sample_qpos(arm, 1, seed=3))[0]
+    rig = data.stack_cameras(cams)
+    q = jnp.asarray(qpos, jnp.float32)
+    a = np.asarray(jax.jit(data.make_mjx_depth(arm.model, rig, ray_chunk=173))(q))
+    gl = data.GLDepth(arm.model, cams)
+    try:
+        b = gl(qpos)
+    finally:
+        gl.close()
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.sum() > 100
+    assert np.mean(np.isfinite(a) != np.isfinite(b)) < 0.03  # silhouette pixels only
+    assert np.median(np.abs(a[both] - b[both])) < 2e-3  # OpenGL's tessellated cylinder ring
+    with pytest.raises(ValueError, match="ray_chunk"):
+        data.make_mjx_depth(arm.model, rig, ray_chunk=0)
+
+
 def test_overrides(arm_file):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -138,7 +138,8 @@ def run(c: CollectBenchConfig = CollectBenchConfig(), log=print) -> dict:
     rows = []
     for w, h in _sizes(c.sizes):
         for be in c.backends.split(","):
-            batch = c.batch or min(data.default_batch(w, h), max(1, c.poses))
+            faces = data.mesh_faces(robot.model) if be == "mjx" else 0
+            batch = c.batch or min(data.default_batch(w, h, faces=faces), max(1, c.poses))
             r = bench_backend(robot, be, w, h, c.poses, batch, c.points, c.off_points)
             rows.append(r)
             log(
@@ -147,7 +148,7 @@ def run(c: CollectBenchConfig = CollectBenchConfig(), log=print) -> dict:
             )
     record = {"machine_label": machine_name(), "rows": rows}
     if c.full:
-        batch = c.batch or data.default_batch(640, 480)
+        batch = c.batch or data.default_batch(640, 480, faces=data.mesh_faces(robot.model))
         f = bench_full(robot, c.full_poses, 640, 480, batch, c.points, c.off_points, log)
         record["full"] = f
         log(

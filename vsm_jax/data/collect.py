@@ -26,6 +26,8 @@ from vsm_jax.data.render import (
     GLDepth,
     choose_backend,
     make_mjx_depth,
+    mesh_faces,
+    mesh_pair_budget,
     stack_cameras,
 )
 from vsm_jax.robot import cameras as camlib
@@ -321,10 +323,11 @@ def collect(
     clipped = clipping_message(rob)
     if clipped:
         warnings.warn(clipped, stacklevel=2)
-    if batch is None:
-        batch = default_batch(width, height, len(rob.camera_names))
-    batch = max(1, min(int(batch), shard_size))
     obs = get_observer(rob, width, height, backend, points, off_points, noise, seed, **cfg_kw)
+    if batch is None:
+        faces = mesh_faces(rob.model) if obs.backend == "mjx" else 0
+        batch = default_batch(width, height, len(rob.camera_names), faces)
+    batch = max(1, min(int(batch), shard_size))
     meta = {
         "format_version": store.FORMAT_VERSION,
         "robot": robot_record(rob),
@@ -441,11 +444,18 @@ def collect(
     return out
 
 
-def default_batch(width: int, height: int, n_cams: int = 5) -> int:
-    """Poses per device call: ~48M rays a call on a GPU (32 poses at 640x480), ~1M on a CPU."""
+def default_batch(width: int, height: int, n_cams: int = 5, faces: int = 0) -> int:
+    """Poses per device call: ~48M rays a call on a GPU (32 poses at 640x480), ~1M on a CPU.
+    `faces`, the visible meshes' triangles where MJX casts them (`render.mesh_faces`), keeps
+    the (ray, triangle) table of a call within the device budget."""
     rays = width * height * n_cams
     budget = 48e6 if jax.default_backend() == "gpu" else 1e6
-    return int(max(1, min(256, budget // rays)))
+    batch = int(max(1, min(256, budget // rays)))
+    if faces > 0:  # the cameras and each camera's ray chunks are cast one after another
+        pairs = mesh_pair_budget()
+        chunk = min(width * height, max(1, pairs // faces))
+        batch = min(batch, max(1, pairs // (chunk * faces)))
+    return batch
 
 
 class _NoBar:

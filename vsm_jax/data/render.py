@@ -17,7 +17,7 @@ from mujoco import mjx
 
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.cameras import Camera
-from vsm_jax.robot.kinematics import put_kinematic_model
+from vsm_jax.robot.kinematics import kinematic_copy
 
 
 def stack_cameras(cams) -> Camera:
@@ -51,6 +51,37 @@ def _visible_geoms(model: mujoco.MjModel) -> np.ndarray:
     mat = model.geom_matid
     alpha = np.where(mat >= 0, model.mat_rgba[np.maximum(mat, 0), 3], model.geom_rgba[:, 3])
     return np.nonzero((model.geom_group < 3) & (alpha > 0))[0]
+
+
+# mjx.ray tests every ray against every triangle of every visible mesh and holds the
+# (ray, triangle) table: the triangle's three vertices in the ray's 2-D basis and more.
+_PAIR_BYTES = 32
+
+
+def mesh_faces(model: mujoco.MjModel) -> int:
+    """Triangles of the visible meshes: the ones MJX ray casting tests each ray against."""
+    vis = _visible_geoms(model)
+    mesh = vis[model.geom_type[vis] == int(_T.mjGEOM_MESH)]
+    return int(sum(int(model.mesh_facenum[model.geom_dataid[g]]) for g in mesh))
+
+
+def mesh_pair_budget() -> int:
+    """(ray, triangle) pairs one device call may hold: a quarter of the device's memory
+    (1 GiB where the device does not say)."""
+    try:
+        limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit", 0)
+    except Exception:  # a backend without memory statistics
+        limit = 0
+    return int((limit // 4 if limit else 1 << 30) // _PAIR_BYTES)
+
+
+def mesh_ray_chunk(model: mujoco.MjModel, rays_per_camera: int) -> int:
+    """Rays of one camera cast together: all of them unless the meshes' (ray, triangle) table
+    of one pose would outgrow the device budget."""
+    faces = mesh_faces(model)
+    if faces == 0:
+        return int(rays_per_camera)
+    return int(max(1, min(rays_per_camera, mesh_pair_budget() // faces)))
 
 
 def choose_backend(
@@ -103,16 +134,20 @@ def _ray_cylinders(size, pnt, vec):
     return jnp.min(best) if best.shape[0] else jnp.inf
 
 
-def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = True):
+def make_mjx_depth(
+    model: mujoco.MjModel, rig: Camera, include_static: bool = True, ray_chunk: int | None = None
+):
     """depth(qpos f32[nq]) -> (C, H, W) z-depth by MJX ray casting, pure JAX.
 
     Rays are scaled to z = 1 in the camera frame, so mjx.ray's distance is the z-depth.
     Cylinders, which mjx.ray skips, are cast here. Geoms MuJoCo's renderer does not draw
     (groups 3-5, transparent) are not seen. `include_static=False` skips world-body geoms
     (the floor): faster, and the fused cloud and the carving are the same inside the scene
-    box (the floor is clipped anyway)."""
+    box (the floor is clipped anyway). A camera's rays are cast `ray_chunk` at a time
+    (default `mesh_ray_chunk`: all at once unless meshes make the table too large)."""
     choose_backend(model, "mjx")  # a clear error for geometry MJX cannot see
-    mx = put_kinematic_model(model)
+    km = kinematic_copy(model)  # MJX's data, too, rejects pairs it cannot collide
+    mx = mjx.put_model(km)
     vis = _visible_geoms(model)
     cyl = vis[model.geom_type[vis] == _CYLINDER]
     if not include_static:
@@ -122,10 +157,18 @@ def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = Tr
     rays = jax.vmap(camlib.pixel_rays)(rig).reshape(R.shape[0], -1, 3)
     dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
     C, H, W = R.shape[0], rig.height, rig.width
+    chunk = mesh_ray_chunk(model, H * W) if ray_chunk is None else int(ray_chunk)
+    if chunk < 1:
+        raise ValueError(f"ray_chunk must be a positive number of rays; got {ray_chunk}")
+    n_chunks = -(-(H * W) // chunk)
+    if n_chunks > 1:  # pad with copies of the first ray, cast in chunks, drop the pads
+        pad = n_chunks * chunk - H * W
+        dirs = jnp.concatenate([dirs, jnp.broadcast_to(dirs[:, :1], (C, pad, 3))], axis=1)
+        dirs = dirs.reshape(C, n_chunks, chunk, 3)
 
-    host = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, host)
-    d0 = mjx.put_data(model, host)  # also serves scenes with no joints (mjx cannot scan those)
+    host = mujoco.MjData(km)
+    mujoco.mj_kinematics(km, host)
+    d0 = mjx.put_data(km, host)  # also serves scenes with no joints (mjx cannot scan those)
 
     def depth(qpos):
         d = d0 if model.nq == 0 else mjx.kinematics(mx, d0.replace(qpos=qpos))
@@ -143,7 +186,9 @@ def make_mjx_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = Tr
                     dist = jnp.minimum(dist, _ray_cylinders(cyl_size, pnt, vec))
                 return dist
 
-            return jax.vmap(ray)(vecs)
+            if n_chunks == 1:
+                return jax.vmap(ray)(vecs)
+            return jax.lax.map(jax.vmap(ray), vecs).reshape(-1)[: H * W]
 
         dist = jax.lax.map(one_camera, (t, dirs))
         return dist.reshape(C, H, W)

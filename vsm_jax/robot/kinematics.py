@@ -277,14 +277,20 @@ def make_chain_fk(robot: Robot):
     return fk
 
 
-def put_kinematic_model(model: mujoco.MjModel):
-    """The model on the device for kinematics and ray casting only: contacts switched off,
-    so MJX accepts geom pairs it cannot collide (a cylinder against a mesh, say)."""
+def kinematic_copy(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of the model for kinematics and ray casting only: contacts switched off, so
+    MJX's put_model and put_data accept geom pairs it cannot collide (a cylinder against a
+    mesh, say)."""
     m = copy.copy(model)
     m.geom_contype[:] = 0
     m.geom_conaffinity[:] = 0
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-    return mjx.put_model(m)
+    return m
+
+
+def put_kinematic_model(model: mujoco.MjModel):
+    """The contact-free `kinematic_copy` of the model on the device."""
+    return mjx.put_model(kinematic_copy(model))
 
 
 def make_geom_poser(robot: Robot, backend: str = "auto"):
