@@ -146,6 +146,36 @@ def test_mjx_depth_of_the_mesh_arm_matches_opengl(arm):
         data.make_mjx_depth(arm.model, rig, ray_chunk=0)
 
 
+def _dot_precisions(jaxpr) -> list:
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "dot_general":
+            out.append(e.params.get("precision"))
+        for v in e.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    out += _dot_precisions(inner)
+    return out
+
+
+def test_depth_and_ground_truth_ask_for_f32_products(arm):
+    """Every matrix product of the MJX depth and the exact SDF of a mesh robot asks for full
+    f32: a GPU's default TF32 rounds a mesh's triangles, seen from a metre away, to ~0.5 mm."""
+    from vsm_jax import data
+    from vsm_jax.robot.kinematics import full_qpos
+
+    rig = data.stack_cameras(robot_cameras(arm, 8, 6)[:1])
+    q = jnp.asarray(full_qpos(arm, sample_qpos(arm, 1, seed=0))[0], jnp.float32)
+    depth = jax.make_jaxpr(data.make_mjx_depth(arm.model, rig))(q).jaxpr
+    sdf = jax.make_jaxpr(make_gt_sdf(arm))(jnp.zeros(3), q[jnp.asarray(arm.qpos_adr)]).jaxpr
+    for name, jaxpr in (("depth", depth), ("sdf", sdf)):
+        precisions = _dot_precisions(jaxpr)
+        assert precisions, name  # the meshes' projections are products
+        highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+        assert all(p == highest for p in precisions), (name, set(precisions))
+
+
 def test_overrides(arm_file):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -171,6 +171,12 @@ def make_mjx_depth(
     d0 = mjx.put_data(km, host)  # also serves scenes with no joints (mjx cannot scan those)
 
     def depth(qpos):
+        # f32 products, not TF32: a GPU's default rounds the triangles' projection onto each
+        # ray's plane to ~0.5 mm at a metre, which opens holes in the meshes and moves hits
+        with jax.default_matmul_precision("highest"):
+            return _depth(qpos)
+
+    def _depth(qpos):
         d = d0 if model.nq == 0 else mjx.kinematics(mx, d0.replace(qpos=qpos))
 
         def one_camera(args):  # lax.map over cameras bounds the memory to one view at a time

@@ -431,6 +431,11 @@ def make_gt_sdf(
         n_real = len(tri)
 
     def sdf(x, q):
+        # f32 products, not a GPU's default TF32 (~5e-4 relative): this is the ground truth
+        with jax.default_matmul_precision("highest"):
+            return _sdf(x, q)
+
+    def _sdf(x, q):
         pos, rot = pose(q)
         parts = []
         for t, idx in groups:
