@@ -49,7 +49,8 @@ def _parse_batches(text: str) -> list[tuple[int, int]]:
 
 
 def time_ours(name, poses, points, steps, kin_omega0=None) -> dict:
-    from experiments.bench_train import bench_step, fake_dataset
+    from vsm_jax.bench.train import bench_step
+    from vsm_jax.bench.util import fake_dataset
     from vsm_jax.core.losses import LossConfig
     from vsm_jax.core.model import ModelConfig
     from vsm_jax.training import loop as T
