@@ -61,6 +61,8 @@
 #                        (fetched into runs/robots by tools/fetch_robots.sh, carried with the tree):
 #                        collect, train the gpu preset, held-out report against the scene box
 #                        -> robots.json, models.tgz                      [tools/robots_cpu.sh]
+#   depth-check FILE [ARGS]  tools/depth_check.py: the MJX depth of a robot file against its exact
+#                        SDF, in f32 and in the device's default (TF32) products -> depth_check.json
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -89,7 +91,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots "
+JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -237,6 +239,8 @@ case $JOB in
   profile)
     [ $# -gt 0 ] || set -- train
     step profile.txt "$PY" tools/gpu_profile.py "$@" ;;
+  depth-check)
+    step depth_check.log "$PY" tools/depth_check.py "$@" --out "$W/depth_check.json" ;;
   robots)
     step robots.log "$PY" tools/gpu_robots.py "$W" "$@"
     (cd "$W" && tar czf models.tgz model-* && rm -rf model-*)
