@@ -4,7 +4,8 @@
                                [--steps 16000] [--size 160x120] [--tiny]
 
 For each robot: a probe of 32 poses measures the depth rate on this machine, the dataset gets
-as many poses as fit in --collect-s seconds (500 to 6,000), the `gpu` preset's network
+as many poses as fit in --collect-s seconds (500 to 6,000), checked against the exact
+geometry (the observed points' median |SDF|, ~0 for a right depth), the `gpu` preset's network
 (kinematic branch at omega 3, as the shipped model) trains --steps steps (at most --train-min
 minutes), and the held-out report (test split, travelling links, exact ground truth) is put
 beside the scene box. The issue's bars: median |SDF| at the surface <= 0.4 % of
@@ -48,11 +49,14 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     import jax
+    import jax.numpy as jnp
+    import numpy as np
 
     from vsm_jax.data.collect import collect
     from vsm_jax.data.store import load_dataset
     from vsm_jax.evaluation.runs import train_run
     from vsm_jax.robot.description import load_robot
+    from vsm_jax.robot.geometry import batched_gt_sdf
     from vsm_jax.training.presets import get_preset
 
     out = Path(a.out)
@@ -110,7 +114,20 @@ def main(argv=None) -> int:
             collect(work / "data", poses=n, shard_size=500, **kw)
             collect_s = time.perf_counter() - t
             rec.update(poses=n, probe_s_incl_compile=probe_s, poses_per_s=rate, collect_s=collect_s)
-            print(f"{name}: {n} poses in {collect_s:.1f} s ({rate:.1f} poses/s)", flush=True)
+            # the data against the exact geometry before any training: observed points of a
+            # right depth lie on the posed surface
+            ds = load_dataset(work / "data")
+            sdf = batched_gt_sdf(rob)
+            gt = [
+                np.median(np.abs(np.asarray(sdf(jnp.asarray(ds.points[i]), ds.qpos[i]))))
+                for i in range(min(8, len(ds.qpos)))
+            ]
+            rec["observed_abs_gt_sdf_mm"] = float(np.median(gt) * 1e3)
+            print(
+                f"{name}: {n} poses in {collect_s:.1f} s ({rate:.1f} poses/s); observed points "
+                f"{rec['observed_abs_gt_sdf_mm']:.3f} mm from the exact surface (median)",
+                flush=True,
+            )
             rep = train_run(
                 preset,
                 work / "run",
