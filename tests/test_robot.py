@@ -146,6 +146,23 @@ def test_mjx_depth_of_the_mesh_arm_matches_opengl(arm):
         data.make_mjx_depth(arm.model, rig, ray_chunk=0)
 
 
+def test_ray_chunks_bound_the_depth_memory(arm):
+    """Casting a camera's rays in chunks bounds the (ray, triangle) table: XLA's own memory
+    analysis of the compiled depth shrinks with the chunk."""
+    from vsm_jax import data
+    from vsm_jax.robot.kinematics import full_qpos
+
+    rig = data.stack_cameras(robot_cameras(arm, 64, 48)[:1])
+    q = jnp.asarray(full_qpos(arm, sample_qpos(arm, 1, seed=0))[0], jnp.float32)
+
+    def temp_bytes(chunk):
+        fn = jax.jit(data.make_mjx_depth(arm.model, rig, ray_chunk=chunk))
+        return fn.lower(q).compile().memory_analysis().temp_size_in_bytes
+
+    whole, eighth = temp_bytes(64 * 48), temp_bytes(64 * 48 // 8)
+    assert eighth < 0.3 * whole, (eighth, whole)
+
+
 def _dot_precisions(jaxpr) -> list:
     out = []
     for e in jaxpr.eqns:

@@ -8,7 +8,7 @@ as many poses as fit in --collect-s seconds (500 to 6,000), checked against the 
 geometry (the observed points' median |SDF|, ~0 for a right depth), the `gpu` preset's network
 (kinematic branch at omega 3, as the shipped model) trains --steps steps (at most --train-min
 minutes), and the held-out report (test split, travelling links, exact ground truth) is put
-beside the scene box. The issue's bars: median |SDF| at the surface <= 0.4 % of
+beside the scene box. The bars: median |SDF| at the surface <= 0.4 % of
 the box's longest side, error 1-10 cm away <= 0.7 %, each >= 3x better than the wrong-pose
 control. Writes OUT_DIR/robots.json (one record a robot, written after each) and a log.
 --tiny rehearses the code path at toy sizes on a CPU.
