@@ -184,13 +184,19 @@ def test_depth_and_ground_truth_ask_for_f32_products(arm):
 
     rig = data.stack_cameras(robot_cameras(arm, 8, 6)[:1])
     q = jnp.asarray(full_qpos(arm, sample_qpos(arm, 1, seed=0))[0], jnp.float32)
-    depth = jax.make_jaxpr(data.make_mjx_depth(arm.model, rig))(q).jaxpr
+    render = data.make_mjx_depth(arm.model, rig)
+    depth = jax.make_jaxpr(render)(q).jaxpr
     sdf = jax.make_jaxpr(make_gt_sdf(arm))(jnp.zeros(3), q[jnp.asarray(arm.qpos_adr)]).jaxpr
-    for name, jaxpr in (("depth", depth), ("sdf", sdf)):
+    cfg = data.ObserveConfig(points=32, off_points=16, ref_points=32)
+    obs = jax.make_jaxpr(lambda d: data.observe_depth(d, rig, jax.random.key(0), cfg))(
+        jnp.full((1, 6, 8), 1.0)
+    ).jaxpr
+    for name, jaxpr in (("depth", depth), ("sdf", sdf), ("observe", obs)):
         precisions = _dot_precisions(jaxpr)
-        assert precisions, name  # the meshes' projections are products
-        highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
-        assert all(p == highest for p in precisions), (name, set(precisions))
+        assert precisions, name  # the meshes' projections, the back-projection are products
+        highest = jax.lax.Precision.HIGHEST
+        ok = [all(x == highest for x in (p if isinstance(p, tuple) else (p,))) for p in precisions]
+        assert all(ok), (name, set(precisions))
 
 
 def test_overrides(arm_file):

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from vsm_jax import data
     from vsm_jax.robot import cameras as camlib
     from vsm_jax.robot.description import load_robot, robot_cameras, sample_qpos
-    from vsm_jax.robot.geometry import make_gt_sdf
+    from vsm_jax.robot.geometry import gt_sdf_numpy
     from vsm_jax.robot.kinematics import full_qpos
 
     w, h = (int(v) for v in a.size.split("x"))
@@ -46,7 +46,6 @@ def main(argv=None) -> int:
     rig = data.stack_cameras(cams)
     qs = sample_qpos(rob, a.poses, seed=5)
     full = jnp.asarray(full_qpos(rob, qs), jnp.float32)
-    sdf = jax.jit(jax.vmap(make_gt_sdf(rob), in_axes=(0, None)))
     lo, hi = np.asarray(rob.scene_box.lo), np.asarray(rob.scene_box.hi)
     rec = {"robot": a.robot, "device": jax.devices()[0].device_kind, "size": a.size}
     for mode in ("f32", "device default"):
@@ -62,10 +61,11 @@ def main(argv=None) -> int:
         for i in range(a.poses):
             for c, cam in enumerate(cams):
                 d = depth[i, c]
-                pts = np.asarray(camlib.backproject(jnp.asarray(d), cam))[np.isfinite(d)]
+                with jax.default_matmul_precision("highest"):  # only the depth is under test
+                    pts = np.asarray(camlib.backproject(jnp.asarray(d), cam))[np.isfinite(d)]
                 keep = (pts[:, 2] > rob.floor_z + 0.01) & np.all((pts > lo) & (pts < hi), axis=1)
                 if keep.any():
-                    errs.append(np.abs(np.asarray(sdf(jnp.asarray(pts[keep]), qs[i]))))
+                    errs.append(np.abs(gt_sdf_numpy(rob, pts[keep], qs[i])))  # padded: one compile
         e = np.concatenate(errs) if errs else np.zeros(0)
         rec[mode] = {
             "points": int(e.size),

@@ -240,6 +240,12 @@ def observe_depth(depth, rig: Camera, key, cfg: ObserveConfig = ObserveConfig())
     off_points (M, 3), off_sdf (M,) and num_observed (number of usable pixels; 0 means the
     pose produced no surface and the other outputs are meaningless).
     """
+    # f32 products: a GPU's default TF32 would move back-projected points ~0.5 mm at a metre
+    with jax.default_matmul_precision("highest"):
+        return _observe_depth(depth, rig, key, cfg)
+
+
+def _observe_depth(depth, rig: Camera, key, cfg: ObserveConfig):
     k_res, k_ref, k_off = jax.random.split(key, 3)
     cloud = fuse(backproject_views(depth, rig), depth, rig, cfg)
     idx = resample_indices(cloud, jax.random.uniform(k_res), cfg.points)

@@ -59,9 +59,10 @@ _PAIR_BYTES = 32
 
 
 def mesh_faces(model: mujoco.MjModel) -> int:
-    """Triangles of the visible meshes: the ones MJX ray casting tests each ray against."""
-    vis = _visible_geoms(model)
-    mesh = vis[model.geom_type[vis] == int(_T.mjGEOM_MESH)]
+    """Triangles of the meshes in the drawn groups: the ones MJX ray casting tests each ray
+    against (transparent ones too: mjx.ray drops their hits only after the tests)."""
+    drawn = np.nonzero(model.geom_group < 3)[0]
+    mesh = drawn[model.geom_type[drawn] == int(_T.mjGEOM_MESH)]
     return int(sum(int(model.mesh_facenum[model.geom_dataid[g]]) for g in mesh))
 
 
@@ -81,7 +82,8 @@ def mesh_ray_chunk(model: mujoco.MjModel, rays_per_camera: int) -> int:
     faces = mesh_faces(model)
     if faces == 0:
         return int(rays_per_camera)
-    return int(max(1, min(rays_per_camera, mesh_pair_budget() // faces)))
+    chunk = max(1, min(rays_per_camera, mesh_pair_budget() // faces))
+    return int(-(-rays_per_camera // -(-rays_per_camera // chunk)))  # even chunks: little padding
 
 
 def choose_backend(
@@ -146,6 +148,8 @@ def make_mjx_depth(
     box (the floor is clipped anyway). A camera's rays are cast `ray_chunk` at a time
     (default `mesh_ray_chunk`: all at once unless meshes make the table too large)."""
     choose_backend(model, "mjx")  # a clear error for geometry MJX cannot see
+    if ray_chunk is not None and int(ray_chunk) < 1:
+        raise ValueError(f"ray_chunk must be a positive number of rays; got {ray_chunk}")
     km = kinematic_copy(model)  # MJX's data, too, rejects pairs it cannot collide
     mx = mjx.put_model(km)
     vis = _visible_geoms(model)
@@ -154,12 +158,11 @@ def make_mjx_depth(
         cyl = cyl[model.body_weldid[model.geom_bodyid[cyl]] != 0]
     cyl_size = jnp.asarray(model.geom_size[cyl], jnp.float32)
     R, t = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
-    rays = jax.vmap(camlib.pixel_rays)(rig).reshape(R.shape[0], -1, 3)
-    dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
+    with jax.default_matmul_precision("highest"):  # built once, outside the traced depth
+        rays = jax.vmap(camlib.pixel_rays)(rig).reshape(R.shape[0], -1, 3)
+        dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
     C, H, W = R.shape[0], rig.height, rig.width
     chunk = mesh_ray_chunk(model, H * W) if ray_chunk is None else int(ray_chunk)
-    if chunk < 1:
-        raise ValueError(f"ray_chunk must be a positive number of rays; got {ray_chunk}")
     n_chunks = -(-(H * W) // chunk)
     if n_chunks > 1:  # pad with copies of the first ray, cast in chunks, drop the pads
         pad = n_chunks * chunk - H * W
