@@ -133,6 +133,8 @@ def test_mjx_depth_of_the_mesh_arm_matches_opengl(arm):
     rig = data.stack_cameras(cams)
     q = jnp.asarray(qpos, jnp.float32)
     a = np.asarray(jax.jit(data.make_mjx_depth(arm.model, rig, ray_chunk=173))(q))
+    whole = np.asarray(jax.jit(data.make_mjx_depth(arm.model, rig, ray_chunk=40 * 30))(q))
+    np.testing.assert_allclose(a, whole, rtol=0, atol=1e-6)  # the chunks keep every pixel's place
     gl = data.GLDepth(arm.model, cams)
     try:
         b = gl(qpos)
