@@ -38,10 +38,18 @@ def main(argv=None) -> int:
     from vsm_jax.robot.geometry import gt_sdf_numpy
     from vsm_jax.robot.kinematics import full_qpos
 
-    w, h = (int(v) for v in a.size.split("x"))
+    try:
+        w, h = (int(v) for v in a.size.lower().split("x"))
+    except ValueError:
+        p.error(f"--size must be WIDTHxHEIGHT, e.g. 80x60; got {a.size!r}")
+    if a.poses < 1:
+        p.error(f"--poses must be >= 1; got {a.poses}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the part of the robot below its floor
-        rob = load_robot(a.robot)
+        try:
+            rob = load_robot(a.robot)
+        except (OSError, ValueError) as e:  # a missing or unreadable robot file
+            p.error(str(e))
     cams = robot_cameras(rob, w, h)
     rig = data.stack_cameras(cams)
     qs = sample_qpos(rob, a.poses, seed=5)

@@ -28,6 +28,7 @@ from vsm_jax.data.render import (
     make_mjx_depth,
     mesh_faces,
     mesh_pair_budget,
+    mesh_ray_chunk,
     stack_cameras,
 )
 from vsm_jax.robot import cameras as camlib
@@ -452,9 +453,8 @@ def default_batch(width: int, height: int, n_cams: int = 5, faces: int = 0) -> i
     budget = 48e6 if jax.default_backend() == "gpu" else 1e6
     batch = int(max(1, min(256, budget // rays)))
     if faces > 0:  # the cameras and each camera's ray chunks are cast one after another
-        pairs = mesh_pair_budget()
-        chunk = min(width * height, max(1, pairs // faces))
-        batch = min(batch, max(1, pairs // (chunk * faces)))
+        chunk = mesh_ray_chunk(faces, width * height)
+        batch = min(batch, max(1, mesh_pair_budget() // (chunk * faces)))
     return batch
 
 

@@ -76,10 +76,9 @@ def mesh_pair_budget() -> int:
     return int((limit // 4 if limit else 1 << 30) // _PAIR_BYTES)
 
 
-def mesh_ray_chunk(model: mujoco.MjModel, rays_per_camera: int) -> int:
-    """Rays of one camera cast together: all of them unless the meshes' (ray, triangle) table
-    of one pose would outgrow the device budget."""
-    faces = mesh_faces(model)
+def mesh_ray_chunk(faces: int, rays_per_camera: int) -> int:
+    """Rays of one camera cast together: all of them unless the (ray, triangle) table of one
+    pose against `faces` mesh triangles (`mesh_faces`) would outgrow the device budget."""
     if faces == 0:
         return int(rays_per_camera)
     chunk = max(1, min(rays_per_camera, mesh_pair_budget() // faces))
@@ -162,7 +161,7 @@ def make_mjx_depth(
         rays = jax.vmap(camlib.pixel_rays)(rig).reshape(R.shape[0], -1, 3)
         dirs = jnp.einsum("cij,cnj->cni", R, rays)  # world-frame ray directions (C, HW, 3)
     C, H, W = R.shape[0], rig.height, rig.width
-    chunk = mesh_ray_chunk(model, H * W) if ray_chunk is None else int(ray_chunk)
+    chunk = mesh_ray_chunk(mesh_faces(model), H * W) if ray_chunk is None else int(ray_chunk)
     n_chunks = -(-(H * W) // chunk)
     if n_chunks > 1:  # pad with copies of the first ray, cast in chunks, drop the pads
         pad = n_chunks * chunk - H * W
