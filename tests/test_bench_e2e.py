@@ -26,6 +26,7 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
         "setup_s",
         "compile_s",
         "collect_s",
+        "step_compile_wait_s",
         "to_device_s",
         "train_s",
         "checkpoint_s",

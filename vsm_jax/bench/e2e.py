@@ -81,8 +81,10 @@ class E2EConfig:
             raise ValueError("train.steps and train.lr must be positive")
 
 
-def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, **kw) -> dict:
+def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, **kw) -> dict:
+    kernel = dataclasses.replace(T.TrainConfig().kernel, fuse_last=fuse_last)
     train = T.TrainConfig(
+        kernel=kernel,
         steps=steps,
         batch_poses=batch_poses,
         surface_points=points,
@@ -127,6 +129,24 @@ CONFIGS = {
         width=320,
         height=240,
         **_gpu(11_000, batch_poses=128, points=1200, lr=2e-4),
+    ),
+    # gpu-d's batch with the step's last GEMM fused ("last" step, 4.77 against 5.00 ms at the
+    # paper batch on an H100, `bash tools/gpu_run.sh speed`): the time saved buys steps
+    "gpu-f": E2EConfig(
+        "gpu-f",
+        poses=6000,
+        width=320,
+        height=240,
+        **_gpu(13_000, batch_poses=256, points=576, lr=2e-4, fuse_last=True),
+    ),
+    # half gpu-d's points a pose at about twice the steps (the step at half the paper batch
+    # takes 2.61 against 4.70 ms on an H100, `--stages torch`)
+    "gpu-g": E2EConfig(
+        "gpu-g",
+        poses=6000,
+        width=320,
+        height=240,
+        **_gpu(20_000, batch_poses=256, points=288, lr=2e-4, fuse_last=True),
     ),
     # `make train`: the cpu preset, its dataset and its network, schedule and batch
     "cpu": E2EConfig(
@@ -343,27 +363,29 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     stage("setup_s")
 
     # the observer, the initial state and the train step at once (XLA compiles off the GIL);
-    # the step compiles from shapes alone
+    # the step compiles from shapes alone, so its compile goes on while the data is collected
     def build_observer():
         o = D.get_observer(rob, cfg.width, cfg.height, "mjx", cfg.points, cfg.off_points)
         return o, o.lower(batch)
 
     key = jax.random.PRNGKey(cfg.seed)
-    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+    pool = concurrent.futures.ThreadPoolExecutor(3)
+    writer = _ShardWriter(data_dir)
+    try:
         f_obs = pool.submit(build_observer)
         f_init = pool.submit(lambda: jax.block_until_ready(init(key)))
         f_step = pool.submit(lambda: step_fn.lower(jax.eval_shape(init, key), abstract).compile())
-        (obs, obs_exe), state, step_exe = f_obs.result(), f_init.result(), f_step.result()
-    if obs.cfg != ocfg:  # the normalisation was built from this config's scene box
-        raise RuntimeError(f"observer config {obs.cfg} differs from {ocfg}")
-    meta = dataset_meta(rob, obs, cfg, split)
-    D.write_meta(data_dir, meta)
-    stage("compile_s")
+        (obs, obs_exe), state = f_obs.result(), f_init.result()
+        if obs.cfg != ocfg:  # the normalisation was built from this config's scene box
+            raise RuntimeError(f"observer config {obs.cfg} differs from {ocfg}")
+        meta = dataset_meta(rob, obs, cfg, split)
+        D.write_meta(data_dir, meta)
+        stage("compile_s")  # the observer and the initial state
 
-    writer = _ShardWriter(data_dir)
-    try:
         arrays = collect_streaming(obs_exe, rob, cfg, batch, writer)
         stage("collect_s")
+        step_exe = f_step.result()
+        stage("step_compile_wait_s")  # what the step's compile took beyond the collection
         ds = D.Dataset(
             data_dir,
             meta,
@@ -405,6 +427,7 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
         }
         ckpt.export_model(params, model_dir, config)
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         writer.wait()  # the dataset is complete on disk before the clock stops
     ckpt.atomic_write_json(out / "history.json", history)
     stage("checkpoint_s")
