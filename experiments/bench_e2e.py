@@ -5,7 +5,7 @@ split (median |SDF| at surface points, error 1-10 cm away, each beside a wrong-p
     python -m experiments.bench e2e                      # gpu on a GPU, cpu otherwise
     python -m experiments.bench e2e --config gpu-b --steps 12000 --out-dir /tmp/e2e-b
 
-Configs (vsm_jax.bench.e2e.CONFIGS): gpu (= gpu-a), gpu-a ... gpu-e (GPU candidates),
+Configs (vsm_jax.bench.e2e.CONFIGS): gpu (= gpu-g), gpu-a ... gpu-g (GPU candidates),
 cpu (2 cores, minutes), tiny (seconds). Writes bench/e2e-<config>-<machine>.json.
 """
 

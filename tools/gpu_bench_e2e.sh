@@ -5,7 +5,7 @@
 #   render  depth throughput, MJX ray casting (and MuJoCo Warp when importable), agreement
 #
 #   bash tools/gpu_bench_e2e.sh [--tiny] [--out DIR] [--stages torch,e2e,render]
-#                               [--candidates gpu-a,gpu-d,gpu-e] [--budget SECONDS]
+#                               [--candidates gpu-g,gpu-f,gpu-d] [--budget SECONDS]
 #
 # --tiny rehearses every stage at toy sizes on a CPU (minutes), the GPU candidates included,
 # so a typo cannot reach the GPU. On the GPU machine the carried wheels in .whl/ are installed
@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 
 TINY=${TINY:-0}
 STAGES=torch,e2e,render
-CANDIDATES=gpu-a,gpu-d,gpu-e
+CANDIDATES=gpu-g,gpu-f,gpu-d
 BUDGET=""
 DEST=""
 while [ $# -gt 0 ]; do

@@ -187,7 +187,8 @@ CONFIGS = {
         eval_points=200,
     ),
 }
-CONFIGS["gpu"] = dataclasses.replace(CONFIGS["gpu-a"], name="gpu")
+# the default on a GPU: gpu-g, 69.9 s and 1.75 / 2.65 mm on one H100 (docs/speed.md)
+CONFIGS["gpu"] = dataclasses.replace(CONFIGS["gpu-g"], name="gpu")
 
 
 def make_optimizer(cfg: E2EConfig):
