@@ -32,6 +32,7 @@ def test_tiny_run_matches_collect_and_train(tmp_path):
         "checkpoint_s",
     }
     assert rec["total_s"] >= sum(rec["stages_s"].values()) - 1e-6
+    assert 0 < rec["step_compile_s"] < rec["total_s"]
     h = rec["heldout_travelling"]
     for k in ("surface_mm", "surface_wrong_mm", "offsurface_mm", "offsurface_wrong_mm"):
         assert np.isfinite(h[k]) and h[k] > 0

@@ -1,10 +1,12 @@
 """End to end: from an empty directory to a checkpoint, timed stage by stage, then the held-out
 travelling-link report on the test split.
 
-Stages: setup (robot, observer), compile (the observer and the train step at once, in two
-threads: both are known before any data exists), collect (MJX ray casting; each batch's
-arrays go into host memory, and complete shards are written to disk by a background thread
-while collection and training go on), train (the `training.loop` step factory, called through
+Stages: setup (robot, observer), compile (the observer, the initial state and the train step
+start at once in three threads, all known before any data exists; the stage ends when the
+observer and the state are ready), collect (MJX ray casting while the step goes on compiling;
+each batch's arrays go into host memory, and complete shards are written to disk by a
+background thread while collection and training go on), step_compile_wait (what the step's
+compile took beyond the collection; its own time is the record's `step_compile_s`), train (the `training.loop` step factory, called through
 its compiled executable; the host synchronises only every few calls), checkpoint (the exported
 model directory that `load_checkpoint` reads, after the dataset's last shard is on disk).
 The report is computed after the clock stops, from the checkpoint read back.
@@ -100,8 +102,8 @@ def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, **kw) -> 
 
 _CPU = get_preset("cpu")
 
-# GPU candidates (one H100 at 4.97 ms a step of the paper batch, README Speed): ~12 s of
-# collection at 320x240 and ~55-60 s of training each. The shipped model took 21,200 steps of
+# GPU candidates (one H100 at 4.97 ms a step of the paper batch, README Speed): ~8.6 s of
+# collection at 320x240 and 45-55 s of training each (docs/speed.md). The shipped model took 21,200 steps of
 # the paper batch at a peak lr of 1e-4 on 9,000 poses at 640x480 (1.88 / 3.38 mm).
 CONFIGS = {
     # the shipped recipe compressed: its batch and lr, half its steps, the decay finished
@@ -370,12 +372,18 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
         return o, o.lower(batch)
 
     key = jax.random.PRNGKey(cfg.seed)
+
+    def compile_step():
+        t = time.perf_counter()
+        exe = step_fn.lower(jax.eval_shape(init, key), abstract).compile()
+        return exe, time.perf_counter() - t
+
     pool = concurrent.futures.ThreadPoolExecutor(3)
     writer = _ShardWriter(data_dir)
     try:
         f_obs = pool.submit(build_observer)
         f_init = pool.submit(lambda: jax.block_until_ready(init(key)))
-        f_step = pool.submit(lambda: step_fn.lower(jax.eval_shape(init, key), abstract).compile())
+        f_step = pool.submit(compile_step)
         (obs, obs_exe), state = f_obs.result(), f_init.result()
         if obs.cfg != ocfg:  # the normalisation was built from this config's scene box
             raise RuntimeError(f"observer config {obs.cfg} differs from {ocfg}")
@@ -385,7 +393,7 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
 
         arrays = collect_streaming(obs_exe, rob, cfg, batch, writer)
         stage("collect_s")
-        step_exe = f_step.result()
+        step_exe, step_compile_s = f_step.result()
         stage("step_compile_wait_s")  # what the step's compile took beyond the collection
         ds = D.Dataset(
             data_dir,
@@ -450,6 +458,7 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     record = {
         "config": cfg.name,
         "stages_s": {"startup_s": float(startup_s), **times},
+        "step_compile_s": float(step_compile_s),  # overlaps compile_s and collect_s
         "total_s": float(startup_s) + total,
         "total_to_checkpoint_s": total,
         "eval_s": eval_s,

@@ -1,0 +1,91 @@
+"""Held-out travelling-link report of several checkpoints on the same poses, more of them than
+the end-to-end run scores (its 20), with no dataset on disk: an end-to-end config's test poses
+are recomputed from its seed (`data.pose_qpos`, `data.make_split`), and the report needs only
+their joint angles and the exact geometry.
+
+    python tools/heldout_poses.py --config gpu-g --poses 200 --out R.json NAME=CKPT [NAME=CKPT ...]
+
+CKPT: a run or exported model directory, or `pretrained` (the shipped model). Prints and
+writes one report per checkpoint (`evaluation.heldout.travelling_report`, the same metric and
+wrong-pose control as `bench e2e`) and the poses' ids.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "checkpoints", nargs="+", help="NAME=DIR (DIR: a model directory or 'pretrained')"
+    )
+    p.add_argument("--config", default="gpu-g", help="the bench e2e config whose test poses to use")
+    p.add_argument("--poses", type=int, default=200, help="test poses (the first N of the split)")
+    p.add_argument("--points", type=int, default=4000, help="surface and off-surface points a pose")
+    p.add_argument("--out", help="JSON file to write")
+    a = p.parse_args(argv)
+    if a.poses < 1 or a.points < 1:
+        p.error("--poses and --points must be positive")
+    pairs = []
+    for c in a.checkpoints:
+        name, sep, path = c.partition("=")
+        if not sep or not name or not path:
+            p.error(f"checkpoint {c!r} is not NAME=DIR")
+        if path != "pretrained" and not Path(path).is_dir():
+            p.error(f"checkpoint directory {path} does not exist")
+        pairs.append((name, path))
+
+    import vsm_jax.data as D
+    from vsm_jax.bench.e2e import CONFIGS
+    from vsm_jax.evaluation.heldout import travelling_report
+    from vsm_jax.robot.description import load_robot
+    from vsm_jax.training import checkpoint as ckpt
+
+    if a.config not in CONFIGS:
+        p.error(f"--config must be one of {sorted(CONFIGS)}; got {a.config!r}")
+    cfg = CONFIGS[a.config]
+    rob = load_robot(cfg.robot)
+    split = D.make_split(cfg.poses, cfg.seed)
+    test = np.asarray(split["test"], np.int64)[: a.poses]
+    ocfg = D.ObserveConfig(points=cfg.points, off_points=cfg.off_points)
+    ds = types.SimpleNamespace(  # what the report reads of a dataset
+        path=f"the test split of {a.config}",
+        split={"test": test},
+        index=test,
+        qpos=D.pose_qpos(rob, cfg.seed, test),
+        scene_box=(np.asarray(ocfg.box_min), np.asarray(ocfg.box_max)),
+    )
+    out = {"config": a.config, "robot": cfg.robot, "pose_ids": test.tolist(), "reports": {}}
+    for name, path in pairs:
+        try:
+            params = ckpt.load_pretrained() if path == "pretrained" else ckpt.load_checkpoint(path)
+        except (OSError, ValueError) as e:
+            print(f"heldout_poses: error: cannot load {path}: {e}", file=sys.stderr)
+            return 2
+        t = time.perf_counter()
+        rep = travelling_report(
+            params, rob, ds, "test", max_poses=len(test), seed=cfg.seed, n_points=a.points
+        )
+        rep["checkpoint"], rep["seconds"] = path, time.perf_counter() - t
+        out["reports"][name] = rep
+        print(
+            f"{name:12s} {rep['poses']} poses: surface {rep['surface_mm']:.2f} mm "
+            f"(wrong {rep['surface_wrong_mm']:.0f}), 1-10 cm {rep['offsurface_mm']:.2f} mm "
+            f"(wrong {rep['offsurface_wrong_mm']:.0f})",
+            flush=True,
+        )
+    if a.out:
+        Path(a.out).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
