@@ -3,7 +3,12 @@ the end-to-end run scores (its 20), with no dataset on disk: an end-to-end confi
 are recomputed from its seed (`data.pose_qpos`, `data.make_split`), and the report needs only
 their joint angles and the exact geometry.
 
-    python tools/heldout_poses.py --config gpu-g --poses 200 --out R.json NAME=CKPT [NAME=CKPT ...]
+    python tools/heldout_poses.py --config gpu-g --poses 100 --also-test-of 10000 \
+        --out R.json NAME=CKPT [NAME=CKPT ...]
+
+`--also-test-of N` keeps only the poses that a dataset of N poses with the same seed holds
+out as well (pose i's angles depend only on the seed and i): the shipped model's dataset is
+10,000 poses of seed 0, so its own training poses are not scored.
 
 CKPT: a run or exported model directory, or `pretrained` (the shipped model). Prints and
 writes one report per checkpoint (`evaluation.heldout.travelling_report`, the same metric and
@@ -30,10 +35,17 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="gpu-g", help="the bench e2e config whose test poses to use")
     p.add_argument("--poses", type=int, default=200, help="test poses (the first N of the split)")
     p.add_argument("--points", type=int, default=4000, help="surface and off-surface points a pose")
+    p.add_argument(
+        "--also-test-of",
+        type=int,
+        default=0,
+        metavar="N",
+        help="keep only poses in the test split of N poses too (0: no such filter)",
+    )
     p.add_argument("--out", help="JSON file to write")
     a = p.parse_args(argv)
-    if a.poses < 1 or a.points < 1:
-        p.error("--poses and --points must be positive")
+    if a.poses < 1 or a.points < 1 or a.also_test_of < 0:
+        p.error("--poses and --points must be positive, --also-test-of not negative")
     pairs = []
     for c in a.checkpoints:
         name, sep, path = c.partition("=")
@@ -54,7 +66,12 @@ def main(argv=None) -> int:
     cfg = CONFIGS[a.config]
     rob = load_robot(cfg.robot)
     split = D.make_split(cfg.poses, cfg.seed)
-    test = np.asarray(split["test"], np.int64)[: a.poses]
+    test = np.asarray(split["test"], np.int64)
+    if a.also_test_of:
+        test = np.intersect1d(test, D.make_split(a.also_test_of, cfg.seed)["test"])
+    if len(test) < a.poses:
+        p.error(f"only {len(test)} poses qualify; --poses {a.poses} asks for more")
+    test = test[: a.poses]
     ocfg = D.ObserveConfig(points=cfg.points, off_points=cfg.off_points)
     ds = types.SimpleNamespace(  # what the report reads of a dataset
         path=f"the test split of {a.config}",
@@ -63,7 +80,13 @@ def main(argv=None) -> int:
         qpos=D.pose_qpos(rob, cfg.seed, test),
         scene_box=(np.asarray(ocfg.box_min), np.asarray(ocfg.box_max)),
     )
-    out = {"config": a.config, "robot": cfg.robot, "pose_ids": test.tolist(), "reports": {}}
+    out = {
+        "config": a.config,
+        "robot": cfg.robot,
+        "also_test_of": a.also_test_of,
+        "pose_ids": test.tolist(),
+        "reports": {},
+    }
     for name, path in pairs:
         try:
             params = ckpt.load_pretrained() if path == "pretrained" else ckpt.load_checkpoint(path)
