@@ -63,6 +63,12 @@
 #                        -> robots.json, models.tgz                      [tools/robots_cpu.sh]
 #   depth-check FILE [ARGS]  tools/depth_check.py: the MJX depth of a robot file against its exact
 #                        SDF, in f32 and in the device's default (TF32) products -> depth_check.json
+#   warp [ARGS]          MuJoCo Warp's batch renderer beside MJX ray casting (`experiments.bench
+#                        render`): the WidowX at 640x480 (2048 poses, batch 32), then every mesh
+#                        robot in runs/robots at 160x120 -> render*.json, render*.log. Needs the
+#                        parts of tools/warp_bundle.sh, one part folder carried per command on
+#                        the same warm machine (.warp/p0, then .warp/p1, ...); a command that
+#                        finds parts missing says which it has, keeps them and stops
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -91,7 +97,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
+JOBS=" warp info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -155,6 +161,35 @@ json.dump({"poses": 10000, "width": 640, "height": 480, "points": 8192, "off_poi
            "seconds_incl_compile_and_write": dt}, open(sys.argv[1], "w"))
 pathlib.Path("/tmp/data10k/.complete").touch()
 EOF
+}
+
+warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, once a machine
+  local store=/tmp/warp-parts stamp=/tmp/site/.warp_installed d n have sha
+  [ -e $stamp ] && return 0
+  mkdir -p $store
+  for d in .warp/p*/; do
+    [ -d "$d" ] && cp -n "$d"bundle.part.* "$d"MANIFEST $store/ 2>/dev/null
+  done
+  if [ ! -e $store/MANIFEST ]; then
+    echo "warp: no parts here (bash tools/warp_bundle.sh, then carry .warp/p0, .warp/p1, ..., one a command)"
+    return 1
+  fi
+  n=$(awk '/^parts/{print $2}' $store/MANIFEST)
+  sha=$(awk '/^sha256/{print $2}' $store/MANIFEST)
+  have=$(ls $store | grep -c '^bundle.part.')
+  if [ "$have" -lt "$n" ]; then
+    echo "warp: $have of $n parts here ($(ls $store | grep '^bundle.part.' | tr '\n' ' ')); carry the others"
+    return 1
+  fi
+  cat $store/bundle.part.* >/tmp/warp-bundle.tar.xz
+  if ! echo "$sha  /tmp/warp-bundle.tar.xz" | sha256sum -c --quiet; then
+    echo "warp: the parts do not make the bundle (sha256 differs); carry them again"
+    rm -f $store/bundle.part.*
+    return 1
+  fi
+  mkdir -p /tmp/site
+  $PY -c "import sys, tarfile; tarfile.open(sys.argv[1], 'r:xz').extractall(sys.argv[2])" \
+    /tmp/warp-bundle.tar.xz /tmp/site && rm -f /tmp/warp-bundle.tar.xz && touch $stamp
 }
 
 collect_small() {  # collect_small DIR POSES: a 640x480 dataset for the accuracy comparisons
@@ -244,6 +279,18 @@ case $JOB in
   robots)
     step robots.log "$PY" tools/gpu_robots.py "$W" "$@"
     (cd "$W" && tar czf models.tgz model-* && rm -rf model-*)
+    pack ;;
+  warp)
+    if warp_install; then
+      step render.log "$PY" -m experiments.bench render --size 640x480 --poses 2048 --batch 32 --out "$W" "$@"
+      for f in runs/robots/wx200/wx200_gripper.urdf runs/robots/kinova/jaco_arm.xml; do
+        [ -e "$f" ] || continue
+        n=$(basename "$f" | cut -d. -f1)
+        mkdir -p "$W/$n"
+        step "render_$n.log" "$PY" -m experiments.bench render --robot "$f" --size 160x120 --poses 256 \
+          --batch 8 --out "$W/$n"
+      done
+    fi
     pack ;;
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
