@@ -67,8 +67,11 @@
 #                        render`): the WidowX at 640x480 (2048 poses, batch 32), then every mesh
 #                        robot in runs/robots at 160x120 -> render*.json, render*.log. Needs the
 #                        parts of tools/warp_bundle.sh, one part folder carried per command on
-#                        the same warm machine (.warp/p0, then .warp/p1, ...); a command that
-#                        finds parts missing says which it has, keeps them and stops
+#                        the same warm machine, after a command that carried .whl (with .whl a
+#                        part would pass the carry limit): e.g. `info` carrying .whl and
+#                        runs/robots, then `warp` carrying .warp/p0, then `warp` carrying
+#                        .warp/p1; a command that finds parts missing says which it has, keeps
+#                        them and stops
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -109,15 +112,20 @@ fi
 setup() {
   local stamp=/tmp/site/.vsm_jax_setup
   if [ ! -e $stamp ]; then
+    local installed=
     if compgen -G ".whl/*.whl" >/dev/null; then
       $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
         --target /tmp/site .whl/*.whl || { echo "gpu_run.sh: error: wheel install failed" >&2; exit 1; }
+      installed=1
     fi
     if compgen -G ".gl/*.deb" >/dev/null; then
       for f in .gl/*.deb; do dpkg -x "$f" /; done
       ldconfig
     fi
-    mkdir -p /tmp/site && touch $stamp
+    mkdir -p /tmp/site
+    # only a command that brought the wheels marks the machine set up (one that carried
+    # something else, e.g. a part of MuJoCo Warp, leaves the wheels to a later command)
+    [ -n "$installed" ] && touch $stamp
   fi
   export PYTHONPATH=/tmp/site:$ROOT${PYTHONPATH:+:$PYTHONPATH}
   export PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -168,7 +176,10 @@ warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, o
   [ -e $stamp ] && return 0
   mkdir -p $store
   for d in .warp/p*/; do
-    [ -d "$d" ] && cp -n "$d"bundle.part.* "$d"MANIFEST $store/ 2>/dev/null
+    [ -e "$d"MANIFEST ] || continue
+    # parts of another bundle (rebuilt since) replace what the store holds
+    if [ -e $store/MANIFEST ] && ! cmp -s "$d"MANIFEST $store/MANIFEST; then rm -f $store/*; fi
+    cp -n "$d"bundle.part.* "$d"MANIFEST $store/ 2>/dev/null
   done
   if [ ! -e $store/MANIFEST ]; then
     echo "warp: no parts here (bash tools/warp_bundle.sh, then carry .warp/p0, .warp/p1, ..., one a command)"
@@ -176,6 +187,7 @@ warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, o
   fi
   n=$(awk '/^parts/{print $2}' $store/MANIFEST)
   sha=$(awk '/^sha256/{print $2}' $store/MANIFEST)
+  case $n in ''|*[!0-9]*) echo "warp: $store/MANIFEST names no part count"; rm -f $store/*; return 1 ;; esac
   have=$(ls $store | grep -c '^bundle.part.')
   if [ "$have" -lt "$n" ]; then
     echo "warp: $have of $n parts here ($(ls $store | grep '^bundle.part.' | tr '\n' ' ')); carry the others"
@@ -184,12 +196,17 @@ warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, o
   cat $store/bundle.part.* >/tmp/warp-bundle.tar.xz
   if ! echo "$sha  /tmp/warp-bundle.tar.xz" | sha256sum -c --quiet; then
     echo "warp: the parts do not make the bundle (sha256 differs); carry them again"
-    rm -f $store/bundle.part.*
+    rm -f $store/*
     return 1
   fi
   mkdir -p /tmp/site
-  $PY -c "import sys, tarfile; tarfile.open(sys.argv[1], 'r:xz').extractall(sys.argv[2])" \
-    /tmp/warp-bundle.tar.xz /tmp/site && rm -f /tmp/warp-bundle.tar.xz && touch $stamp
+  if ! $PY -c "import sys, tarfile
+kw = {'filter': 'data'} if hasattr(tarfile, 'data_filter') else {}
+tarfile.open(sys.argv[1], 'r:xz').extractall(sys.argv[2], **kw)" /tmp/warp-bundle.tar.xz /tmp/site; then
+    echo "warp: unpacking the bundle into /tmp/site failed"
+    return 1
+  fi
+  rm -f /tmp/warp-bundle.tar.xz && touch $stamp
 }
 
 collect_small() {  # collect_small DIR POSES: a 640x480 dataset for the accuracy comparisons
@@ -281,10 +298,12 @@ case $JOB in
     (cd "$W" && tar czf models.tgz model-* && rm -rf model-*)
     pack ;;
   warp)
-    if warp_install; then
+    if ! $PY -c "from mujoco import mjx" 2>/dev/null; then
+      echo "warp: mujoco / mujoco-mjx are not installed here; run a command that carries .whl first"
+    elif warp_install; then
       step render.log "$PY" -m experiments.bench render --size 640x480 --poses 2048 --batch 32 --out "$W" "$@"
       for f in runs/robots/wx200/wx200_gripper.urdf runs/robots/kinova/jaco_arm.xml; do
-        [ -e "$f" ] || continue
+        [ -e "$f" ] || { echo "warp: $f is not here (carry runs/robots); skipped"; continue; }
         n=$(basename "$f" | cut -d. -f1)
         mkdir -p "$W/$n"
         step "render_$n.log" "$PY" -m experiments.bench render --robot "$f" --size 160x120 --poses 256 \

@@ -1,7 +1,8 @@
-"""Held-out travelling-link report of several checkpoints on the same poses, more of them than
-the end-to-end run scores (its 20), with no dataset on disk: an end-to-end config's test poses
-are recomputed from its seed (`data.pose_qpos`, `data.make_split`), and the report needs only
-their joint angles and the exact geometry.
+"""Held-out travelling-link report of several checkpoints on the same poses, other and more of
+them than the end-to-end run scores, with no dataset on disk: an end-to-end config's test
+poses are recomputed from its seed (`data.pose_qpos`, `data.make_split`), and the report needs
+only their joint angles and the exact geometry. The test poses the run itself scores (the
+first `eval_poses` of its split), on which its candidates were compared, are left out.
 
     python tools/heldout_poses.py --config gpu-g --poses 100 --also-test-of 10000 \
         --out R.json NAME=CKPT [NAME=CKPT ...]
@@ -63,10 +64,12 @@ def main(argv=None) -> int:
 
     if a.config not in CONFIGS:
         p.error(f"--config must be one of {sorted(CONFIGS)}; got {a.config!r}")
+    if a.out and not Path(a.out).resolve().parent.is_dir():
+        p.error(f"--out: folder {Path(a.out).parent} does not exist")
     cfg = CONFIGS[a.config]
     rob = load_robot(cfg.robot)
     split = D.make_split(cfg.poses, cfg.seed)
-    test = np.asarray(split["test"], np.int64)
+    test = np.asarray(split["test"], np.int64)[cfg.eval_poses :]  # not the run's own
     if a.also_test_of:
         test = np.intersect1d(test, D.make_split(a.also_test_of, cfg.seed)["test"])
     if len(test) < a.poses:
@@ -84,19 +87,28 @@ def main(argv=None) -> int:
         "config": a.config,
         "robot": cfg.robot,
         "also_test_of": a.also_test_of,
+        "left_out": f"the first {cfg.eval_poses} test poses, which bench e2e scores",
         "pose_ids": test.tolist(),
         "reports": {},
     }
-    for name, path in pairs:
+    loaded = {}
+    for name, path in pairs:  # every checkpoint loads before any scoring starts
         try:
-            params = ckpt.load_pretrained() if path == "pretrained" else ckpt.load_checkpoint(path)
-        except (OSError, ValueError) as e:
+            loaded[name] = (
+                ckpt.load_pretrained() if path == "pretrained" else ckpt.load_checkpoint(path)
+            )
+        except (OSError, ValueError, KeyError) as e:
             print(f"heldout_poses: error: cannot load {path}: {e}", file=sys.stderr)
             return 2
+    for name, path in pairs:
         t = time.perf_counter()
-        rep = travelling_report(
-            params, rob, ds, "test", max_poses=len(test), seed=cfg.seed, n_points=a.points
-        )
+        try:
+            rep = travelling_report(
+                loaded[name], rob, ds, "test", max_poses=len(test), seed=cfg.seed, n_points=a.points
+            )
+        except ValueError as e:  # e.g. a checkpoint of another robot's joints
+            print(f"heldout_poses: error: {name} ({path}): {e}", file=sys.stderr)
+            return 2
         rep["checkpoint"], rep["seconds"] = path, time.perf_counter() - t
         out["reports"][name] = rep
         print(

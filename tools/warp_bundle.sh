@@ -12,19 +12,24 @@
 # part folder: the part count and the archive's sha256. mujoco-warp 4.0.0 declares
 # mujoco>=3.13 and runs with the pinned mujoco 4.0.1; later releases want mujoco>=4.1.
 set -euo pipefail
+CALLER=$PWD
 cd "$(dirname "$0")/.."
 
 PART_MB=40
 OUT=.warp
 while [ $# -gt 0 ]; do
   case "$1" in
-    --part-mb) PART_MB=$2; shift ;;
-    --out) OUT=$2; shift ;;
+    --part-mb|--out)
+      [ $# -ge 2 ] || { echo "warp_bundle.sh: error: $1 needs a value" >&2; exit 2; }
+      if [ "$1" = --out ]; then OUT=$2; else PART_MB=$2; fi
+      shift ;;
     *) echo "warp_bundle.sh: error: unknown option $1" >&2; exit 2 ;;
   esac
   shift
 done
-case $PART_MB in ''|*[!0-9]*) echo "warp_bundle.sh: error: --part-mb must be a whole number" >&2; exit 2 ;; esac
+case $PART_MB in ''|*[!0-9]*|0) echo "warp_bundle.sh: error: --part-mb must be a positive whole number" >&2; exit 2 ;; esac
+[ -n "$OUT" ] || { echo "warp_bundle.sh: error: --out needs a folder" >&2; exit 2; }
+OUT=$(cd "$CALLER" && mkdir -p "$(dirname "$OUT")" && cd "$(dirname "$OUT")" && pwd)/$(basename "$OUT")
 [ -e "$OUT" ] && { echo "warp_bundle.sh: error: $OUT exists; remove it first" >&2; exit 2; }
 
 TMP=$(mktemp -d /tmp/warp_bundle.XXXXXX)
