@@ -298,7 +298,7 @@ case $JOB in
     (cd "$W" && tar czf models.tgz model-* && rm -rf model-*)
     pack ;;
   warp)
-    if ! $PY -c "from mujoco import mjx" 2>/dev/null; then
+    if ! $PY -c "from mujoco import mjx" >/dev/null 2>&1; then
       echo "warp: mujoco / mujoco-mjx are not installed here; run a command that carries .whl first"
     elif warp_install; then
       step render.log "$PY" -m experiments.bench render --size 640x480 --poses 2048 --batch 32 --out "$W" "$@"
