@@ -1,7 +1,7 @@
 """Self-models of robot files no one here wrote, one card: collect, train, held-out report.
 
-    python tools/gpu_robots.py OUT_DIR [--robots NAME=FILE[@rig],...] [--collect-s 70] [--train-min 2]
-                               [--steps 16000] [--size 160x120] [--tiny]
+    python tools/gpu_robots.py OUT_DIR [--robots NAME=FILE[@rig],...] [--collect-s 120] [--train-min 3]
+                               [--steps 30000] [--size 160x120] [--tiny]
 
 For each robot: a probe of 32 poses measures the depth rate on this machine, the dataset gets
 as many poses as fit in --collect-s seconds (500 to 6,000), checked against the exact
@@ -39,10 +39,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out")
     p.add_argument("--robots", default=DEFAULT_ROBOTS)
-    p.add_argument("--collect-s", type=float, default=70.0)
-    p.add_argument("--train-min", type=float, default=2.0, help="training time cap")
+    # the defaults are the mesh robots' runs on one H100 (docs/robots.md): ~5,000 poses of a
+    # mesh robot at 46-50 poses/s; 1,100-1,200 poses were too few
+    p.add_argument("--collect-s", type=float, default=120.0)
+    p.add_argument("--train-min", type=float, default=3.0, help="training time cap")
     p.add_argument(
-        "--steps", type=int, default=16000, help="steps of the decay (about 80 s on an H100)"
+        "--steps", type=int, default=30000, help="steps of the decay (about 170 s on an H100)"
     )
     p.add_argument("--size", default="160x120")
     p.add_argument("--tiny", action="store_true")

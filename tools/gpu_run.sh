@@ -61,6 +61,8 @@
 #                        (fetched into runs/robots by tools/fetch_robots.sh, carried with the tree):
 #                        collect, train the gpu preset, held-out report against the scene box
 #                        -> robots.json, models.tgz                      [tools/robots_cpu.sh]
+#                        (up to 120 s of collection and 3 min of training a robot: one robot a
+#                        command, e.g. --robots jaco=runs/robots/kinova/jaco_arm.xml, fits T=560)
 #   depth-check FILE [ARGS]  tools/depth_check.py: the MJX depth of a robot file against its exact
 #                        SDF, in f32 and in the device's default (TF32) products -> depth_check.json
 #   warp [ARGS]          MuJoCo Warp's batch renderer beside MJX ray casting (`experiments.bench
