@@ -6,9 +6,10 @@ start at once in three threads, all known before any data exists; the stage ends
 observer and the state are ready), collect (MJX ray casting while the step goes on compiling;
 each batch's arrays go into host memory, and complete shards are written to disk by a
 background thread while collection and training go on), step_compile_wait (what the step's
-compile took beyond the collection; its own time is the record's `step_compile_s`), train (the `training.loop` step factory, called through
-its compiled executable; the host synchronises only every few calls), checkpoint (the exported
-model directory that `load_checkpoint` reads, after the dataset's last shard is on disk).
+compile took beyond the collection; its own time is the record's `step_compile_s`), train
+(the `training.loop` step factory, called through its compiled executable; the host
+synchronises only every few calls), checkpoint (the exported model directory that
+`load_checkpoint` reads, after the dataset's last shard is on disk).
 The report is computed after the clock stops, from the checkpoint read back.
 
 Same data pipeline, network, loss and step as `vsm-jax collect` + `vsm-jax train`; what differs
@@ -103,8 +104,9 @@ def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, **kw) -> 
 _CPU = get_preset("cpu")
 
 # GPU candidates (one H100 at 4.97 ms a step of the paper batch, README Speed): ~8.6 s of
-# collection at 320x240 and 45-55 s of training each (docs/speed.md). The shipped model took 21,200 steps of
-# the paper batch at a peak lr of 1e-4 on 9,000 poses at 640x480 (1.88 / 3.38 mm).
+# collection at 320x240 and 45-55 s of training each (docs/speed.md). The shipped model took
+# 21,200 steps of the paper batch at a peak lr of 1e-4 on 9,000 poses at 640x480 (1.88 / 3.38
+# mm).
 CONFIGS = {
     # the shipped recipe compressed: its batch and lr, half its steps, the decay finished
     "gpu-a": E2EConfig("gpu-a", poses=6000, width=320, height=240, **_gpu(11_000)),
@@ -342,7 +344,9 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     # setup: what needs no compiling (robot, split, mesh, the step's definition)
     rob = load_robot(cfg.robot)
     n_cams = len(camlib.cameras_from_model(rob.model, cfg.width, cfg.height))
-    batch = cfg.collect_batch or D.default_batch(cfg.width, cfg.height, n_cams)
+    batch = cfg.collect_batch or D.default_batch(
+        cfg.width, cfg.height, n_cams, D.mesh_faces(rob.model)
+    )
     batch = max(1, min(batch, cfg.poses))
     split = D.make_split(cfg.poses, cfg.seed)
     mesh = T.data_mesh()
