@@ -25,7 +25,7 @@ from vsm_jax.data.render import (
     BACKENDS,
     GLDepth,
     choose_backend,
-    make_mjx_depth,
+    make_depth,
     mesh_faces,
     mesh_pair_budget,
     mesh_ray_chunk,
@@ -50,7 +50,7 @@ class CollectConfig:
     poses: int = 10000  # number of poses (paper: 10,000)
     width: int = 640  # depth image width (D435i: 640)
     height: int = 480  # depth image height (D435i: 480)
-    backend: str = "auto"  # auto | mjx (JAX ray casting) | opengl (MuJoCo's renderer)
+    backend: str = "auto"  # auto | analytic (primitives, closed form) | mjx (MJX ray casting) | opengl
     seed: int = 0  # fixes the poses, the sampling and the 90/5/5 split
     points: int = 8192  # surface points per pose (P)
     off_points: int = 4096  # off-surface samples per pose (M)
@@ -128,8 +128,9 @@ class Observer:
             out["depth"] = depth
             return out
 
-        if backend == "mjx":
-            render = make_mjx_depth(robot.model, rig_true, include_static)
+        self._jax_render = backend in ("analytic", "mjx")
+        if self._jax_render:
+            render = make_depth(robot.model, rig_true, backend, include_static)
 
             def full(q, index, seed):
                 return from_depth(render(qpos0.at[adr].set(q)), index, seed)
@@ -147,7 +148,7 @@ class Observer:
         q = jnp.asarray(qpos, jnp.float32)
         idx = jnp.asarray(index, jnp.int32)
         s = _seed_array(seed)
-        if self.backend == "mjx":
+        if self._jax_render:
             return self._fn(q, idx, s)
         full = full_qpos(self.robot, np.asarray(qpos))
         depth = np.stack([self._gl(f) for f in full])
@@ -156,7 +157,7 @@ class Observer:
     def lower(self, batch: int):
         """The compiled batch function (for benchmarks that time compilation apart)."""
         J = self.robot.num_joints
-        if self.backend == "mjx":
+        if self._jax_render:
             return self._fn.lower(
                 jax.ShapeDtypeStruct((batch, J), jnp.float32),
                 jax.ShapeDtypeStruct((batch,), jnp.int32),

@@ -1,8 +1,9 @@
 """Render: joint angles -> depth images through a rig of cameras.
 
-Two backends of one contract, depth (C, H, W) z-depth in metres with inf where nothing is hit:
-MJX ray casting (pure JAX, batched with vmap on an accelerator) and MuJoCo's OpenGL renderer
-(host side, one pose at a time; the reference).
+Three backends of one contract, depth (C, H, W) z-depth in metres with inf where nothing is
+hit: closed-form ray casting of primitive geoms (pure JAX, one fused elementwise pass over
+every pixel and geom; scenes without meshes), MJX ray casting (pure JAX; meshes too) and
+MuJoCo's OpenGL renderer (host side, one pose at a time; the reference).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from vsm_jax.data.raycast import RAY_FUNCS
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.cameras import Camera
 from vsm_jax.robot.kinematics import kinematic_copy
@@ -44,12 +46,13 @@ _MJX_RAY_TYPES = {int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAP
 _MJX_RAY_TYPES |= {int(_T.mjGEOM_ELLIPSOID), int(_T.mjGEOM_BOX), int(_T.mjGEOM_MESH)}
 _CYLINDER = int(_T.mjGEOM_CYLINDER)
 GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # what MuJoCo's renderer draws by default; both backends see it
-BACKENDS = ("auto", "mjx", "opengl")
+BACKENDS = ("auto", "analytic", "mjx", "opengl")
 
 
 def _visible_geoms(model: mujoco.MjModel) -> np.ndarray:
     mat = model.geom_matid
-    alpha = np.where(mat >= 0, model.mat_rgba[np.maximum(mat, 0), 3], model.geom_rgba[:, 3])
+    mat_alpha = model.mat_rgba[np.maximum(mat, 0), 3] if model.nmat else model.geom_rgba[:, 3]
+    alpha = np.where(mat >= 0, mat_alpha, model.geom_rgba[:, 3])
     return np.nonzero((model.geom_group < 3) & (alpha > 0))[0]
 
 
@@ -88,9 +91,10 @@ def mesh_ray_chunk(faces: int, rays_per_camera: int) -> int:
 def choose_backend(
     model: mujoco.MjModel, backend: str = "auto", platform: str | None = None
 ) -> str:
-    """The depth backend for a scene. "auto": MJX unless the scene holds geometry MJX cannot
-    ray-cast (height fields, SDF geoms) or meshes on a CPU, where MJX tests every ray
-    against every triangle (minutes per pose) and OpenGL takes milliseconds."""
+    """The depth backend for a scene. "auto": closed-form ray casting where every drawn geom
+    is a primitive; else MJX, unless the scene holds geometry MJX cannot ray-cast (height
+    fields, SDF geoms) or meshes on a CPU, where MJX tests every ray against every triangle
+    (minutes per pose) and OpenGL takes milliseconds."""
     if backend not in BACKENDS:
         raise ValueError(f"depth backend must be one of {BACKENDS}; got {backend!r}")
     vis = _visible_geoms(model)
@@ -104,8 +108,17 @@ def choose_backend(
         raise ValueError(
             f"MJX ray casting cannot see geoms {unsupported} (height field or SDF); use backend 'opengl'"
         )
+    if backend == "analytic":
+        others = [f"{model.geom(g).name or g}" for g, t in zip(vis, types) if t not in RAY_FUNCS]
+        if others:
+            raise ValueError(
+                f"the analytic depth backend casts primitive geoms only; {others} are not "
+                "(use backend 'mjx' or 'opengl')"
+            )
     if backend != "auto":
         return backend
+    if np.all(np.isin(types, list(RAY_FUNCS))):
+        return "analytic"
     platform = platform or jax.default_backend()
     if unsupported or (platform == "cpu" and np.any(types == int(_T.mjGEOM_MESH))):
         return "opengl"
@@ -133,6 +146,61 @@ def _ray_cylinders(size, pnt, vec):
         ok = (jnp.abs(vec[:, 2]) > 1e-12) & (t >= 0) & (x * x + y * y <= r * r)
         best = jnp.minimum(best, jnp.where(ok, t, jnp.inf))
     return jnp.min(best) if best.shape[0] else jnp.inf
+
+
+def make_analytic_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = True):
+    """depth(qpos f32[nq]) -> (C, H, W) z-depth by closed-form ray casting, pure JAX; the
+    contract of `make_mjx_depth` for scenes whose drawn geoms are all primitives.
+
+    MJX's kinematics places the geoms; then each pixel's ray, scaled to z = 1 in its camera,
+    is taken into every geom's frame and intersected there (`raycast`). The per-pixel
+    inputs are only the image's column and row coordinates, so the whole rig's image
+    against every geom is one elementwise expression with a running minimum: no (ray, geom)
+    table in memory, and nothing but the depth written."""
+    choose_backend(model, "analytic")  # a clear error for geoms it cannot cast
+    km = kinematic_copy(model)
+    mx = mjx.put_model(km)
+    vis = _visible_geoms(model)
+    if not include_static:
+        vis = vis[model.body_weldid[model.geom_bodyid[vis]] != 0]
+    types = [int(model.geom_type[g]) for g in vis]
+    sizes = [tuple(float(x) for x in model.geom_size[g]) for g in vis]
+    gid = jnp.asarray(vis, jnp.int32)
+    C, H, W = rig.T_base_cam.shape[0], rig.height, rig.width
+    Rc, oc = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
+    # normalised image coordinates, (C, 1, W) and (C, H, 1): a ray is (x, y, 1)
+    x = ((jnp.arange(W, dtype=jnp.float32)[None, :] - rig.cx[:, None]) / rig.fx[:, None])[:, None, :]
+    y = ((jnp.arange(H, dtype=jnp.float32)[None, :] - rig.cy[:, None]) / rig.fy[:, None])[:, :, None]
+
+    host = mujoco.MjData(km)
+    mujoco.mj_kinematics(km, host)
+    d0 = mjx.put_data(km, host)
+
+    def depth(qpos):
+        d = d0 if model.nq == 0 else mjx.kinematics(mx, d0.replace(qpos=qpos))
+        Rg, pg = d.geom_xmat[gid], d.geom_xpos[gid]  # (G, 3, 3) geom -> world, (G, 3)
+        # per (camera, geom): camera rays into the geom's frame, M = Rg^T Rc, and the
+        # camera's origin there; elementwise sums keep f32 where a GPU's matmul is TF32
+        M = jnp.sum(Rg[None, :, :, :, None] * Rc[:, None, :, None, :], axis=2)  # (C, G, 3, 3)
+        P = jnp.sum(Rg[None] * (oc[:, None, :] - pg[None])[..., None], axis=2)  # (C, G, 3)
+        best = jnp.full((C, H, W), jnp.inf)
+        for g, (typ, size) in enumerate(zip(types, sizes)):
+            m = M[:, g, :, :, None, None]  # (C, 3, 3, 1, 1)
+            vec = [m[:, i, 0] * x + m[:, i, 1] * y + m[:, i, 2] for i in range(3)]
+            pnt = [P[:, g, i, None, None] for i in range(3)]
+            best = jnp.minimum(best, RAY_FUNCS[typ](size, pnt, vec))
+        return best
+
+    return depth
+
+
+def make_depth(model: mujoco.MjModel, rig: Camera, backend: str, include_static: bool = True):
+    """The pure-JAX depth function of an "analytic" or "mjx" backend."""
+    if backend == "analytic":
+        return make_analytic_depth(model, rig, include_static)
+    if backend == "mjx":
+        return make_mjx_depth(model, rig, include_static)
+    raise ValueError(f"no pure-JAX depth for backend {backend!r}")
 
 
 def make_mjx_depth(

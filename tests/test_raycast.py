@@ -1,0 +1,93 @@
+"""Closed-form ray casting (`vsm_jax.data.raycast`, `render.make_analytic_depth`) against
+MuJoCo's own ray caster, every pixel, on a scene of every primitive type at odd angles; one
+camera 14 m away, where float32 quadratics solved from |p|^2 - r^2 (as MJX does) lose
+millimetres."""
+
+import mujoco
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from vsm_jax.data import raycast
+from vsm_jax.data import render as R
+from vsm_jax.robot import cameras as camlib
+
+_SCENE = """
+<mujoco>
+  <compiler angle="radian"/>
+  <asset><material name="m" rgba="1 1 1 1"/></asset>
+  <worldbody>
+    <geom type="plane" size="0 0 0.1" material="m"/>
+    <geom type="plane" size="0.15 0.1 0.1" pos="0.5 -0.4 0.05" euler="0.3 -0.2 0.4" material="m"/>
+    <geom type="box" size="0.05 0.02 0.01" pos="-0.4 0.3 0.3" euler="0.2 0.9 -0.4" group="3"/>
+    <camera name="a" pos="1.2 -1.0 1.1" xyaxes="0.64 0.77 0 -0.4 0.33 0.85" fovy="60"/>
+    <camera name="b" pos="-0.9 -1.1 0.6" xyaxes="0.77 -0.64 0 0.2 0.24 0.95" fovy="70"/>
+    <camera name="c" pos="0.05 0.02 1.8" xyaxes="1 0 0 0 1 0" fovy="55"/>
+    <camera name="far" pos="9 -8 7" xyaxes="0.66436 0.74741 0 -0.36340 0.32302 0.87384" fovy="6"/>
+    <body name="b1" pos="0 0 0.2">
+      <joint name="j1" type="hinge" axis="0 0 1"/>
+      <geom type="sphere" size="0.08" pos="0.1 0 0" material="m"/>
+      <geom type="capsule" size="0.04 0.12" pos="-0.15 0.1 0.05" euler="0.7 0.3 0" material="m"/>
+      <body name="b2" pos="0 0 0.2">
+        <joint name="j2" type="hinge" axis="0.3 1 0"/>
+        <geom type="ellipsoid" size="0.1 0.05 0.03" pos="0.2 0 0.1" euler="0.1 0.5 1.1" material="m"/>
+        <geom type="cylinder" size="0.05 0.1" pos="-0.1 -0.15 0.05" euler="1.0 0.2 0.3" material="m"/>
+        <geom type="box" size="0.1 0.04 0.06" pos="0 0.2 0.2" euler="-0.3 0.8 0.4" material="m"/>
+        <geom type="sphere" size="0.05" pos="0.3 0.3 0.3" rgba="1 0 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _mj_depth(model, qpos, cam):
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(model, d)
+    j, i = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    v_cam = np.stack([(j - cam.cx) / cam.fx, (i - cam.cy) / cam.fy, np.ones_like(j, float)], -1)
+    vec = (v_cam.reshape(-1, 3) @ np.asarray(cam.T_base_cam)[:3, :3].T).astype(np.float64)
+    n = len(vec)
+    geomid, dist = np.zeros(n, np.int32), np.zeros(n)
+    group = np.array(R.GEOM_GROUPS, np.uint8)
+    mujoco.mj_multiRay(model, d, np.asarray(cam.T_base_cam, np.float64)[:3, 3], vec.reshape(-1),
+                       group, 1, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
+    return np.where(dist >= 0, dist, np.inf).reshape(cam.height, cam.width), geomid
+
+
+@pytest.mark.parametrize("q", [(0.0, 0.0), (1.1, -0.7), (-2.5, 0.9)])
+def test_analytic_depth_matches_mj_ray_everywhere(q):
+    model = mujoco.MjModel.from_xml_string(_SCENE)
+    W, H = 64, 48
+    cams = camlib.cameras_from_model(model, W, H)
+    depth = jax.jit(R.make_analytic_depth(model, R.stack_cameras(cams)))
+    got = np.asarray(depth(jnp.asarray(q, jnp.float32)))
+    hits, seen = 0, set()
+    for c, cam in enumerate(cams):
+        want, geomid = _mj_depth(model, np.asarray(q, np.float64), cam)
+        seen |= set(model.geom_type[geomid[geomid >= 0]].tolist())
+        both = np.isfinite(want) & np.isfinite(got[c])
+        close = np.abs(got[c] - np.where(both, want, 0)) <= 2e-5 + 1e-5 * np.where(both, want, 0)
+        # a ray grazing a silhouette can round to a hit in one float path and a miss in the
+        # other, or (near a tangent) to a point 0.1 mm along: a few pixels an image
+        assert np.sum(np.isfinite(want) != np.isfinite(got[c])) + np.sum(both & ~close) <= 3
+        assert np.median(np.abs(got[c][both] - want[both])) < 1e-6
+        assert np.percentile(np.abs(got[c][both] - want[both]), 99) < 2e-5
+        hits += both.sum()
+    assert hits > len(cams) * W * H * 0.5
+    assert seen == set(raycast.RAY_FUNCS)  # every primitive type is hit somewhere
+
+
+def test_analytic_backend_rejects_meshes_and_auto_falls_back():
+    xml = """<mujoco><asset><mesh name="t" vertex="0 0 0 1 0 0 0 1 0 0 0 1"/></asset>
+    <worldbody><geom type="mesh" mesh="t"/><geom type="sphere" size="0.1"/></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(ValueError, match="primitive geoms only"):
+        R.choose_backend(model, "analytic")
+    assert R.choose_backend(model, "auto", platform="gpu") == "mjx"
+    assert R.choose_backend(model, "auto", platform="cpu") == "opengl"
+    prim = mujoco.MjModel.from_xml_string(_SCENE)
+    assert R.choose_backend(prim, "auto", platform="gpu") == "analytic"
