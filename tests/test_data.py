@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -304,3 +305,17 @@ def test_bad_robot_file_is_a_one_line_cli_error(tmp_path):
     )
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "mesh file 'l2.stl'" in r.stderr
+
+
+@pytest.mark.parametrize("method", ["auto", "matmul", "direct"])
+def test_nearest_distance_matches_a_kd_tree(method):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    ref = (rng.uniform(-0.3, 0.3, (3000, 3)) + 0.7).astype(np.float32)  # off the origin
+    x = (ref[rng.integers(0, 3000, 700)] + rng.normal(0, 0.01, (700, 3))).astype(np.float32)
+    want = cKDTree(ref.astype(np.float64)).query(x.astype(np.float64))[0]
+    got = np.asarray(data.nearest_distance(jnp.asarray(x), jnp.asarray(ref), 256, method))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    with pytest.raises(ValueError, match="method"):
+        data.nearest_distance(jnp.asarray(x), jnp.asarray(ref), 256, "kd")

@@ -124,8 +124,9 @@ def main():
     if "collect" in what:
         from vsm_jax.data import get_observer
 
-        for W, H, B in ((640, 480, 8), (640, 480, 32), (320, 240, 32)):
-            obs = get_observer("widowx200", W, H, "mjx", 8192, 4096)
+        be = os.environ.get("COLLECT_BACKEND", "auto")
+        for W, H, B in ((640, 480, 32), (320, 240, 32)):
+            obs = get_observer("widowx200", W, H, be, 8192, 4096)
             q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
             idx = np.arange(B)
             t = time.perf_counter()
@@ -137,14 +138,51 @@ def main():
             per = (time.perf_counter() - t) / 3
             finite = bool(np.all(np.isfinite(np.asarray(out["points"]))))
             print(
-                f"collect {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}"
+                f"collect {obs.backend} {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}"
             )
+            stage_times(obs, q, f"{W}x{H}_b{B}")
             top_kernels(
                 lambda obs=obs, q=q, idx=idx: obs(q, idx, 0)["points"],
-                f"collect_{W}x{H}_b{B}",
-                n=10,
+                f"collect_{obs.backend}_{W}x{H}_b{B}",
+                n=16,
             )
 
+
+def stage_times(obs, q, label):
+    """Each stage of the observer over a batch of poses, jitted and vmapped apart (ms a batch)."""
+    from vsm_jax.data import observe as O
+    from vsm_jax.data import render as R
+    from vsm_jax.robot.description import full_qpos
+
+    rig, cfg = R.stack_cameras(obs.cams), obs.cfg
+    qf = jnp.asarray(full_qpos(obs.robot, q), jnp.float32)
+    render = jax.jit(jax.vmap(R.make_depth(obs.robot.model, rig, obs.backend)))
+    keys = jax.random.split(jax.random.key(0), len(q))
+
+    def timed(name, fn, *a):
+        f = jax.jit(fn)
+        r = jax.block_until_ready(f(*a))
+        t = time.perf_counter()
+        for _ in range(3):
+            r = jax.block_until_ready(f(*a))
+        print(f"  stage {label} {name}: {(time.perf_counter() - t) / 3 * 1e3:.2f} ms")
+        return r
+
+    V = jax.vmap
+    with jax.default_matmul_precision("highest"):
+        depth = timed("render", render, qf)
+        views = timed("backproject+normals", V(lambda d: O.backproject_views(d, rig)), depth)
+        cloud = timed("fuse (incl. coverage)", V(lambda v, d: O.fuse(v, d, rig, cfg)), views, depth)
+        timed("coverage", V(lambda p, d, m: O._coverage(p.reshape(-1, 3), d, m, rig, cfg)),
+              views.points, depth, views.valid)
+        idx = timed("resample", V(lambda c: O.resample_indices(c, 0.3, cfg.points)), cloud)
+        ref = timed("resample ref", V(lambda c: c.points[O.resample_indices(c, 0.5, cfg.ref_points)]), cloud)
+        pts = V(lambda c, i: c.points[i])(cloud, idx)
+        off = V(lambda p, k: O.off_surface_samples(p, k, cfg))(pts, keys)
+        for m in ("matmul", "direct"):
+            timed(f"nearest {m}", V(lambda x, r, m=m: O.nearest_distance(x, r, cfg.nn_chunk, m)), off, ref)
+        timed("carve", V(lambda x, d: O.carve_outside(x, d, rig, 0.003)), off, depth)
+        timed("observe_depth", V(lambda d, k: O.observe_depth(d, rig, k, cfg)), depth, keys)
 
 if __name__ == "__main__":
     main()

@@ -34,8 +34,10 @@
 #   precision            accuracy of train-step variants on the same data: RUNS ("autodiff:float32
 #                        fused:bfloat16", grad-impl:matmul-dtype), POSES (1000), STEPS (2000)
 #                        -> precision_<variant>{.log,_heldout.json}
-#   bench-collect [ARGS] `experiments.bench collect --full --backends mjx --sizes 320x240,640x480`
-#                                                                          [make bench-collect]
+#   bench-collect [ARGS] `experiments.bench collect --full --backends analytic,mjx --sizes
+#                        320x240,640x480`                                  [make bench-collect]
+#   bench-render [ARGS]  `experiments.bench render --size 640x480 --poses 2048 --batch 32`: the
+#                        depth backends alone (analytic, mjx; warp where installed) [make bench-render]
 #   bench-train [ARGS]   `experiments.bench train --steps-per-call 5 --variants VARIANTS`
 #                        (VARIANTS: autodiff,default,bf16,bf16-pallas)       [make bench-train]
 #   xla-flags [ARGS]     bench-train's VARIANTS (autodiff,autodiff-bf16-fastsin) under XLA_FLAGS unset,
@@ -102,7 +104,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" warp info test collect-10k train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
+JOBS=" warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -263,8 +265,10 @@ case $JOB in
     done
     pack ;;
   bench-collect)
-    step bench.log "$PY" -m experiments.bench collect --full --backends mjx --sizes 320x240,640x480 \
-      --poses 64 --out "$W" "$@" ;;
+    step bench.log "$PY" -m experiments.bench collect --full --backends analytic,mjx \
+      --sizes 320x240,640x480 --poses 64 --out "$W" "$@" ;;
+  bench-render)
+    step render.log "$PY" -m experiments.bench render --size 640x480 --poses 2048 --batch 32 --out "$W" "$@" ;;
   bench-train)
     step bench.log "$PY" -m experiments.bench train --steps-per-call 5 \
       --variants "${VARIANTS:-autodiff,default,bf16,bf16-pallas}" --out "$W" "$@" ;;

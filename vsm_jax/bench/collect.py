@@ -1,6 +1,7 @@
-"""Collection benchmark: poses/s of the depth backends (MJX ray casting, MuJoCo's OpenGL
+"""Collection benchmark: poses/s of the depth backends (closed-form, MJX ray casting, MuJoCo's OpenGL
 renderer) at several sizes (compile timed apart), and with `full` the wall time of the real
-10,000-pose 640x480 MJX collection into a temporary directory (target on one H100: <= 60 s)."""
+10,000-pose 640x480 collection (the scene's default backend) into a temporary directory
+(target on one H100: <= 60 s; stretch goal 15 s)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from vsm_jax.robot.description import load_robot
 @dataclasses.dataclass(frozen=True)
 class CollectBenchConfig:
     sizes: str = "160x120,640x480"  # comma list of WIDTHxHEIGHT
-    backends: str = "mjx,opengl"  # comma list: mjx, opengl
+    backends: str = "analytic,mjx,opengl"  # comma list: analytic, mjx, opengl
     poses: int = 8  # poses timed per backend and size
     batch: int | None = None  # poses per device call (None: by resolution and device)
     points: int = 8192  # surface points per pose
@@ -106,7 +107,7 @@ def bench_full(robot, poses, width, height, batch, points, off_points, log=print
         if len(ds) != poses:
             raise RuntimeError(f"the collection holds {len(ds)} poses, not {poses}")
     return {
-        "backend": "mjx",
+        "backend": data.choose_backend(robot.model),
         "width": width,
         "height": height,
         "batch": batch,
@@ -148,7 +149,8 @@ def run(c: CollectBenchConfig = CollectBenchConfig(), log=print) -> dict:
             )
     record = {"machine_label": machine_name(), "rows": rows}
     if c.full:
-        batch = c.batch or data.default_batch(640, 480, faces=data.mesh_faces(robot.model))
+        faces = data.mesh_faces(robot.model) if data.choose_backend(robot.model) == "mjx" else 0
+        batch = c.batch or data.default_batch(640, 480, faces=faces)
         f = bench_full(robot, c.full_poses, 640, 480, batch, c.points, c.off_points, log)
         record["full"] = f
         log(

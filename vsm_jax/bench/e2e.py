@@ -227,7 +227,7 @@ def dataset_meta(rob, obs, cfg: E2EConfig, batch_split: dict) -> dict:
         "off_points_per_pose": int(cfg.off_points),
         "num_poses": int(cfg.poses),
         "seed": int(cfg.seed),
-        "backend": "mjx",
+        "backend": obs.backend,
         "noise": False,
         "shard_size": int(cfg.shard_size),
         "width": int(cfg.width),
@@ -344,9 +344,9 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     # setup: what needs no compiling (robot, split, mesh, the step's definition)
     rob = load_robot(cfg.robot)
     n_cams = len(camlib.cameras_from_model(rob.model, cfg.width, cfg.height))
-    batch = cfg.collect_batch or D.default_batch(
-        cfg.width, cfg.height, n_cams, D.mesh_faces(rob.model)
-    )
+    backend = D.choose_backend(rob.model)  # the scene's depth backend, as `collect` picks it
+    faces = D.mesh_faces(rob.model) if backend == "mjx" else 0
+    batch = cfg.collect_batch or D.default_batch(cfg.width, cfg.height, n_cams, faces)
     batch = max(1, min(batch, cfg.poses))
     split = D.make_split(cfg.poses, cfg.seed)
     mesh = T.data_mesh()
@@ -372,7 +372,7 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     # the observer, the initial state and the train step at once (XLA compiles off the GIL);
     # the step compiles from shapes alone, so its compile goes on while the data is collected
     def build_observer():
-        o = D.get_observer(rob, cfg.width, cfg.height, "mjx", cfg.points, cfg.off_points)
+        o = D.get_observer(rob, cfg.width, cfg.height, backend, cfg.points, cfg.off_points)
         return o, o.lower(batch)
 
     key = jax.random.PRNGKey(cfg.seed)

@@ -1,5 +1,5 @@
-"""Batched depth rendering: MJX ray casting (the collection's backend) beside MuJoCo Warp's
-batch renderer (PyPI `mujoco-warp` with `warp-lang`, optional), their throughput and their
+"""Batched depth rendering: closed-form ray casting of primitive geoms (the collection's
+backend where a scene has no meshes) and MJX ray casting beside MuJoCo Warp's batch renderer (PyPI `mujoco-warp` with `warp-lang`, optional), their throughput and their
 agreement pixel by pixel. Depth is z-depth in metres along each camera's optical axis, inf
 where a pixel has no return, (B, C, H, W) for B poses and the scene's C cameras.
 
@@ -19,11 +19,11 @@ from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import Robot, full_qpos
 
 
-def mjx_depth(robot: Robot, width: int, height: int):
-    """Jitted depth(qpos_full (B, nq) f32) -> (B, C, H, W) by MJX ray casting (the floor and
-    other static geoms included, as in collection)."""
+def jax_depth(robot: Robot, width: int, height: int, backend: str = "mjx"):
+    """Jitted depth(qpos_full (B, nq) f32) -> (B, C, H, W) by a pure-JAX backend, "analytic"
+    or "mjx" (the floor and other static geoms included, as in collection)."""
     rig = D.stack_cameras(camlib.cameras_from_model(robot.model, width, height))
-    one = D.make_mjx_depth(robot.model, rig, include_static=True)
+    one = D.make_depth(robot.model, rig, backend, include_static=True)
     if jax.default_backend() == "cpu":  # as the observer: sequential poses on a CPU
         return jax.jit(lambda q: jax.lax.map(one, q))
     return jax.jit(jax.vmap(one))
@@ -98,9 +98,16 @@ def _poses(robot: Robot, n: int, seed: int = 0) -> np.ndarray:
     return full_qpos(robot, D.pose_qpos(robot, seed, np.arange(n))).astype(np.float32)
 
 
-def bench_mjx(robot: Robot, width: int, height: int, poses: int, batch: int) -> dict:
-    """Depth-only throughput of MJX ray casting (compile timed apart)."""
-    fn = mjx_depth(robot, width, height)
+def mjx_depth(robot: Robot, width: int, height: int):
+    """`jax_depth` by MJX ray casting."""
+    return jax_depth(robot, width, height, "mjx")
+
+
+def bench_jax(
+    robot: Robot, width: int, height: int, poses: int, batch: int, backend: str = "mjx"
+) -> dict:
+    """Depth-only throughput of a pure-JAX backend (compile timed apart)."""
+    fn = jax_depth(robot, width, height, backend)
     q = jnp.asarray(_poses(robot, batch))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(q))
@@ -111,7 +118,11 @@ def bench_mjx(robot: Robot, width: int, height: int, poses: int, batch: int) -> 
         out = fn(q)
     jax.block_until_ready(out)
     dt = time.perf_counter() - t0
-    return _row("mjx", width, height, batch, calls * batch, first, dt, out.shape[1])
+    return _row(backend, width, height, batch, calls * batch, first, dt, out.shape[1])
+
+
+def bench_mjx(robot: Robot, width: int, height: int, poses: int, batch: int) -> dict:
+    return bench_jax(robot, width, height, poses, batch, "mjx")
 
 
 def bench_warp(robot: Robot, width: int, height: int, poses: int, batch: int) -> dict:
@@ -147,24 +158,38 @@ def _row(backend, w, h, batch, n, first, dt, cams) -> dict:
     }
 
 
-def agreement(robot: Robot, width: int, height: int, n_poses: int = 4, seed: int = 1) -> dict:
-    """Both renderers on the same poses: the share of pixels where they agree on a return,
+def depth_of(robot: Robot, width: int, height: int, q: np.ndarray, backend: str) -> np.ndarray:
+    """Depth (B, C, H, W) of full qpos q (B, nq) by "analytic", "mjx" or "warp"."""
+    if backend == "warp":
+        r = WarpDepth(robot, width, height, len(q))
+        r.render(q)
+        r.synchronize()
+        return r.depth()
+    return np.asarray(jax_depth(robot, width, height, backend)(jnp.asarray(q)))
+
+
+def agreement(
+    robot: Robot,
+    width: int,
+    height: int,
+    n_poses: int = 4,
+    seed: int = 1,
+    backends: tuple = ("mjx", "warp"),
+) -> dict:
+    """Two renderers on the same poses: the share of pixels where they agree on a return,
     and |depth difference| (m) over the pixels both hit."""
     q = _poses(robot, n_poses, seed)
-    a = np.asarray(mjx_depth(robot, width, height)(jnp.asarray(q)))
-    r = WarpDepth(robot, width, height, n_poses)
-    r.render(q)
-    r.synchronize()
-    b = r.depth()
+    a, b = (depth_of(robot, width, height, q, be) for be in backends)
     ha, hb = np.isfinite(a), np.isfinite(b)
     both = ha & hb
     diff = np.abs(a[both] - b[both])
     return {
+        "backends": list(backends),
         "poses": int(n_poses),
         "pixels": int(a.size),
         "hit_agreement": float(np.mean(ha == hb)),
-        "hits_mjx": int(ha.sum()),
-        "hits_warp": int(hb.sum()),
+        f"hits_{backends[0]}": int(ha.sum()),
+        f"hits_{backends[1]}": int(hb.sum()),
         "median_abs_diff_m": float(np.median(diff)) if diff.size else None,
         "p99_abs_diff_m": float(np.quantile(diff, 0.99)) if diff.size else None,
         "max_abs_diff_m": float(diff.max()) if diff.size else None,

@@ -15,6 +15,7 @@ from vsm_jax.data.observe import carve_outside as carve_outside
 from vsm_jax.data.observe import nearest_distance as nearest_distance
 from vsm_jax.data.observe import observe_depth as observe_depth
 from vsm_jax.data.render import GLDepth as GLDepth
+from vsm_jax.data.render import choose_backend as choose_backend
 from vsm_jax.data.render import make_analytic_depth as make_analytic_depth
 from vsm_jax.data.render import make_depth as make_depth
 from vsm_jax.data.render import make_mjx_depth as make_mjx_depth

@@ -205,11 +205,16 @@ def carve_outside(x, depth, rig: Camera, margin: float):
     return jnp.any(jax.vmap(free_in, in_axes=(0, 0))(depth, rig), 0)
 
 
-def nearest_distance(x, ref, chunk: int = 512):
+def nearest_distance(x, ref, chunk: int = 512, method: str = "auto"):
     """Distance from each x (N, 3) to its nearest ref (R, 3), brute force in blocks of `chunk`
-    queries. |x - r|^2 = |x|^2 + (|r|^2 - 2 x.r): the cross term is a matmul (fast on CPU and
-    GPU) and only a min is reduced (argmin is slow on XLA:CPU). Coordinates are centred on the
-    refs first so float32 cancellation stays below ~0.1 mm at mm distances."""
+    queries. method "matmul": |x - r|^2 = |x|^2 + (|r|^2 - 2 x.r), the cross term a matmul
+    and only a min reduced (fast on a CPU, where argmin is slow too); "direct": the squared
+    differences summed and min-reduced in one fused pass, no (query, ref) table in memory
+    (a GPU's way); "auto": matmul on a CPU, direct elsewhere. Coordinates are centred on
+    the refs first so float32 cancellation in the matmul form stays below ~0.1 mm at mm
+    distances."""
+    if method not in ("auto", "matmul", "direct"):
+        raise ValueError(f"method must be 'auto', 'matmul' or 'direct'; got {method!r}")
     c = jnp.mean(ref, 0)
     x, ref = x - c, ref - c
     n = x.shape[0]
@@ -217,11 +222,19 @@ def nearest_distance(x, ref, chunk: int = 512):
     xs = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, chunk, 3)
     r2 = jnp.sum(ref * ref, -1)
 
-    def block(q):
+    def matmul(q):
         cross = jnp.dot(q, ref.T, precision=jax.lax.Precision.HIGHEST)  # no TF32 on GPUs
-        return jnp.min(r2[None, :] - 2.0 * cross, -1)
+        return jnp.min(r2[None, :] - 2.0 * cross, -1) + jnp.sum(q * q, -1)
 
-    d2 = jax.lax.map(block, xs).reshape(-1)[:n] + jnp.sum(x * x, -1)
+    def direct(q):
+        d = q[:, None, :] - ref[None, :, :]
+        return jnp.min(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2, -1)
+
+    if method == "auto":
+        block = lambda q: jax.lax.platform_dependent(q, cpu=matmul, default=direct)  # noqa: E731
+    else:
+        block = matmul if method == "matmul" else direct
+    d2 = jax.lax.map(block, xs).reshape(-1)[:n]
     return jnp.sqrt(jnp.maximum(d2, 0.0))
 
 
