@@ -129,6 +129,7 @@ def main():
             obs = get_observer("widowx200", W, H, be, 8192, 4096)
             q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
             idx = np.arange(B)
+            stage_times(obs, q, f"{W}x{H}_b{B}")  # first: each stage's compile apart
             t = time.perf_counter()
             out = jax.block_until_ready(obs(q, idx, 0))
             first = time.perf_counter() - t
@@ -140,7 +141,6 @@ def main():
             print(
                 f"collect {obs.backend} {W}x{H} batch {B}: first {first:.1f} s, steady {per * 1e3:.1f} ms/batch = {B / per:.1f} poses/s; finite={finite}"
             )
-            stage_times(obs, q, f"{W}x{H}_b{B}")
             top_kernels(
                 lambda obs=obs, q=q, idx=idx: obs(q, idx, 0)["points"],
                 f"collect_{obs.backend}_{W}x{H}_b{B}",
@@ -161,7 +161,9 @@ def stage_times(obs, q, label):
 
     def timed(name, fn, *a):
         f = jax.jit(fn)
+        t = time.perf_counter()
         r = jax.block_until_ready(f(*a))
+        print(f"  stage {label} {name}: compile and first call {time.perf_counter() - t:.1f} s")
         t = time.perf_counter()
         for _ in range(3):
             r = jax.block_until_ready(f(*a))

@@ -1,7 +1,8 @@
 """Closed-form ray casting of MuJoCo's primitive geoms, elementwise in pure JAX.
 
-Each function takes a geom's (static) size and a ray's origin and direction in the geom's
-frame as separate coordinate arrays of any one broadcast shape, and returns the distance
+Each function takes a geom's size (floats, or arrays that broadcast with the rays: several
+geoms of one type at once; a plane's size must be static) and a ray's origin and direction
+in the geom's frame as separate coordinate arrays of any one broadcast shape, and returns the distance
 along the direction to the first hit at or beyond the origin (inf where the ray misses).
 The direction need not be unit: with rays scaled to z = 1 in a camera's frame the distance
 is the z-depth. The rules are MuJoCo's `mj_ray` (and `mjx.ray`): a plane is hit from its
@@ -30,10 +31,11 @@ def _roots(p, v, w, r2):
     first; inf where the ray misses or a root is negative). Solved about the ray's closest
     approach to the centre, q = p + t_c v, rather than from c = |p|^2 - r2, whose
     cancellation costs millimetres in float32 when the camera is metres away."""
-    a = sum(w[i] * v[i] * v[i] for i in range(3) if w[i])
-    b = sum(w[i] * v[i] * p[i] for i in range(3) if w[i])
+    axes = [i for i in range(3) if not (isinstance(w[i], float) and w[i] == 0.0)]
+    a = sum(w[i] * v[i] * v[i] for i in axes)
+    b = sum(w[i] * v[i] * p[i] for i in axes)
     tc = -_div(b, a)
-    qq = sum(w[i] * (p[i] + tc * v[i]) ** 2 for i in range(3) if w[i])
+    qq = sum(w[i] * (p[i] + tc * v[i]) ** 2 for i in axes)
     h = _div(r2 - qq, a)  # squared half chord, in units of t
     s = jnp.sqrt(jnp.maximum(h, 0.0))
     t0, t1 = tc - s, tc + s
@@ -56,16 +58,16 @@ _ALL, _XY = (1.0, 1.0, 1.0), (1.0, 1.0, 0.0)
 
 
 def ray_sphere(size, p, v):
-    r = float(size[0])
+    r = size[0]
     return jnp.minimum(*_roots(p, v, _ALL, r * r))
 
 
 def ray_ellipsoid(size, p, v):
-    return jnp.minimum(*_roots(p, v, tuple(1.0 / float(x) ** 2 for x in size[:3]), 1.0))
+    return jnp.minimum(*_roots(p, v, tuple(1.0 / size[i] ** 2 for i in range(3)), 1.0))
 
 
 def ray_capsule(size, p, v):
-    r, h = float(size[0]), float(size[1])
+    r, h = size[0], size[1]
     t = jnp.minimum(*_roots(p, v, _XY, r * r))
     t = jnp.where(jnp.abs(p[2] + t * v[2]) <= h, t, jnp.inf)  # the side between the caps
     for side in (1.0, -1.0):  # each cap's half sphere only
@@ -76,7 +78,7 @@ def ray_capsule(size, p, v):
 
 
 def ray_cylinder(size, p, v):
-    r, h = float(size[0]), float(size[1])
+    r, h = size[0], size[1]
     t = jnp.full(jnp.broadcast_shapes(*(jnp.shape(x) for x in (*p, *v))), jnp.inf)
     for ts in _roots(p, v, _XY, r * r):
         t = jnp.minimum(t, jnp.where(jnp.abs(p[2] + ts * v[2]) <= h, ts, jnp.inf))
@@ -89,7 +91,7 @@ def ray_cylinder(size, p, v):
 
 
 def ray_box(size, p, v):
-    s = [float(x) for x in size[:3]]
+    s = size
     t = jnp.full(jnp.broadcast_shapes(*(jnp.shape(x) for x in (*p, *v))), jnp.inf)
     for i in range(3):
         j, k = [a for a in range(3) if a != i]

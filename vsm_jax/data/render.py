@@ -148,29 +148,40 @@ def _ray_cylinders(size, pnt, vec):
     return jnp.min(best) if best.shape[0] else jnp.inf
 
 
-def make_analytic_depth(model: mujoco.MjModel, rig: Camera, include_static: bool = True):
+def make_analytic_depth(
+    model: mujoco.MjModel, rig: Camera, include_static: bool = True, per_type: bool = True
+):
     """depth(qpos f32[nq]) -> (C, H, W) z-depth by closed-form ray casting, pure JAX; the
     contract of `make_mjx_depth` for scenes whose drawn geoms are all primitives.
 
     MJX's kinematics places the geoms; then each pixel's ray, scaled to z = 1 in its camera,
     is taken into every geom's frame and intersected there (`raycast`). The per-pixel
-    inputs are only the image's column and row coordinates, so the whole rig's image
-    against every geom is one elementwise expression with a running minimum: no (ray, geom)
-    table in memory, and nothing but the depth written."""
+    inputs are only the image's column and row coordinates, so no (ray, geom) table is read
+    or kept: `per_type` takes the geoms of one type together, a minimum over a leading geom
+    axis (one small expression a type); otherwise every geom is written out in turn into
+    one running minimum (one large expression)."""
     choose_backend(model, "analytic")  # a clear error for geoms it cannot cast
     km = kinematic_copy(model)
     mx = mjx.put_model(km)
     vis = _visible_geoms(model)
     if not include_static:
         vis = vis[model.body_weldid[model.geom_bodyid[vis]] != 0]
-    types = [int(model.geom_type[g]) for g in vis]
-    sizes = [tuple(float(x) for x in model.geom_size[g]) for g in vis]
-    gid = jnp.asarray(vis, jnp.int32)
     C, H, W = rig.T_base_cam.shape[0], rig.height, rig.width
     Rc, oc = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
     # normalised image coordinates, (C, 1, W) and (C, H, 1): a ray is (x, y, 1)
     x = ((jnp.arange(W, dtype=jnp.float32)[None, :] - rig.cx[:, None]) / rig.fx[:, None])[:, None, :]
     y = ((jnp.arange(H, dtype=jnp.float32)[None, :] - rig.cy[:, None]) / rig.fy[:, None])[:, :, None]
+    # the groups cast together: (geom type, indices into vis, sizes (3, n, 1, 1, 1) or floats)
+    groups = []
+    for typ in sorted({int(t) for t in model.geom_type[vis]}):
+        (sel,) = np.nonzero(model.geom_type[vis] == typ)
+        if per_type and typ != int(_T.mjGEOM_PLANE):  # a plane's size decides its code
+            sz = np.asarray(model.geom_size[vis[sel]], np.float32).T[:, :, None, None, None]
+            groups.append((typ, sel, [jnp.asarray(a) for a in sz]))
+        else:
+            groups += [(typ, sel[i : i + 1], [float(a) for a in model.geom_size[vis[g]]])
+                       for i, g in enumerate(sel)]
+    gid = jnp.asarray(vis, jnp.int32)
 
     host = mujoco.MjData(km)
     mujoco.mj_kinematics(km, host)
@@ -179,17 +190,19 @@ def make_analytic_depth(model: mujoco.MjModel, rig: Camera, include_static: bool
     def depth(qpos):
         d = d0 if model.nq == 0 else mjx.kinematics(mx, d0.replace(qpos=qpos))
         Rg, pg = d.geom_xmat[gid], d.geom_xpos[gid]  # (G, 3, 3) geom -> world, (G, 3)
-        # per (camera, geom): camera rays into the geom's frame, M = Rg^T Rc, and the
+        # per (geom, camera): camera rays into the geom's frame, M = Rg^T Rc, and the
         # camera's origin there; elementwise sums keep f32 where a GPU's matmul is TF32
-        M = jnp.sum(Rg[None, :, :, :, None] * Rc[:, None, :, None, :], axis=2)  # (C, G, 3, 3)
-        P = jnp.sum(Rg[None] * (oc[:, None, :] - pg[None])[..., None], axis=2)  # (C, G, 3)
+        M = jnp.sum(Rg[:, None, :, :, None] * Rc[None, :, :, None, :], axis=2)  # (G, C, 3, 3)
+        P = jnp.sum(Rg[:, None] * (oc[None] - pg[:, None])[..., None], axis=2)  # (G, C, 3)
         best = jnp.full((C, H, W), jnp.inf)
-        for g, (typ, size) in enumerate(zip(types, sizes)):
-            m = M[:, g, :, :, None, None]  # (C, 3, 3, 1, 1)
-            vec = [m[:, i, 0] * x + m[:, i, 1] * y + m[:, i, 2] for i in range(3)]
-            pnt = [P[:, g, i, None, None] for i in range(3)]
-            best = jnp.minimum(best, RAY_FUNCS[typ](size, pnt, vec))
-        return best
+        for typ, sel, size in groups:
+            m = M[sel][..., None, None]  # (n, C, 3, 3, 1, 1)
+            vec = [m[:, :, i, 0] * x + m[:, :, i, 1] * y + m[:, :, i, 2] for i in range(3)]
+            pnt = [P[sel][:, :, i, None, None] for i in range(3)]
+            best = jnp.minimum(best, jnp.min(RAY_FUNCS[typ](size, pnt, vec), axis=0))
+        # written out once: XLA would otherwise fuse this whole expression into each of
+        # its consumers (reductions too), duplicating it and compiling for minutes on a GPU
+        return jax.lax.optimization_barrier(best)
 
     return depth
 
