@@ -168,9 +168,10 @@ t = time.perf_counter()
 collect("/tmp/data10k", poses=10000, width=640, height=480, points=8192, off_points=4096,
         progress=False, batch=32)
 dt = time.perf_counter() - t
-print(f"collected 10000 poses at 640x480 in {dt:.1f} s incl. compile and shard writing")
+backend = json.load(open("/tmp/data10k/meta.json"))["backend"]
+print(f"collected 10000 poses at 640x480 in {dt:.1f} s incl. compile and shard writing ({backend})")
 json.dump({"poses": 10000, "width": 640, "height": 480, "points": 8192, "off_points": 4096,
-           "seconds_incl_compile_and_write": dt}, open(sys.argv[1], "w"))
+           "backend": backend, "seconds_incl_compile_and_write": dt}, open(sys.argv[1], "w"))
 pathlib.Path("/tmp/data10k/.complete").touch()
 EOF
 }

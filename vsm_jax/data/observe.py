@@ -207,10 +207,10 @@ def carve_outside(x, depth, rig: Camera, margin: float):
 
 def nearest_distance(x, ref, chunk: int = 512, method: str = "auto"):
     """Distance from each x (N, 3) to its nearest ref (R, 3), brute force in blocks of `chunk`
-    queries. method "matmul": |x - r|^2 = |x|^2 + (|r|^2 - 2 x.r), the cross term a matmul
-    and only a min reduced (fast on a CPU, where argmin is slow too); "direct": the squared
-    differences summed and min-reduced in one fused pass, no (query, ref) table in memory
-    (a GPU's way); "auto": matmul on a CPU, direct elsewhere. Coordinates are centred on
+    queries. method "matmul" (= "auto"): |x - r|^2 = |x|^2 + (|r|^2 - 2 x.r), the cross term
+    a matmul and only a min reduced (argmin is slow on XLA:CPU); "direct": the squared
+    differences summed and min-reduced in one pass (no cancellation, but XLA:GPU compiles
+    that reduction for minutes and XLA:CPU runs it 10x slower). Coordinates are centred on
     the refs first so float32 cancellation in the matmul form stays below ~0.1 mm at mm
     distances."""
     if method not in ("auto", "matmul", "direct"):
@@ -230,10 +230,7 @@ def nearest_distance(x, ref, chunk: int = 512, method: str = "auto"):
         d = q[:, None, :] - ref[None, :, :]
         return jnp.min(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2, -1)
 
-    if method == "auto":
-        block = lambda q: jax.lax.platform_dependent(q, cpu=matmul, default=direct)  # noqa: E731
-    else:
-        block = matmul if method == "matmul" else direct
+    block = direct if method == "direct" else matmul
     d2 = jax.lax.map(block, xs).reshape(-1)[:n]
     return jnp.sqrt(jnp.maximum(d2, 0.0))
 
