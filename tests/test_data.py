@@ -227,9 +227,10 @@ def test_sampling_seed_does_not_recompile_the_observer(robot):
     kw = dict(width=64, height=48, points=256, off_points=128, batch=2, return_depth=False)
     o1 = data.render_observation(robot, q, seed=1, **kw)
     o2 = data.render_observation(robot, q, seed=2, **kw)
-    obs = data.get_observer(robot, 64, 48, "mjx", 256, 128, seed=1)
-    assert obs is data.get_observer(robot, 64, 48, "mjx", 256, 128, seed=2)
-    assert obs._fn._cache_size() == 1
+    obs = data.get_observer(robot, 64, 48, "auto", 256, 128, seed=1)
+    assert obs is data.get_observer(robot, 64, 48, "auto", 256, 128, seed=2)
+    assert list(obs._exe) == [2]  # one compiled batch function
+    assert obs._observe._cache_size() == 0  # ... only ever compiled ahead of time
     assert not np.allclose(o1["points"], o2["points"])
     again = data.render_observation(robot, q, seed=1, **kw)
     assert np.array_equal(again["points"], o1["points"])

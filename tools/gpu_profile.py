@@ -125,11 +125,12 @@ def main():
         from vsm_jax.data import get_observer
 
         be = os.environ.get("COLLECT_BACKEND", "auto")
-        for W, H, B in ((640, 480, 32), (320, 240, 32)):
+        for W, H, B, stages in ((640, 480, 32, True), (640, 480, 64, False), (320, 240, 32, True)):
             obs = get_observer("widowx200", W, H, be, 8192, 4096)
             q = np.random.default_rng(0).uniform(-1, 1, (B, 4)).astype(np.float32)
             idx = np.arange(B)
-            stage_times(obs, q, f"{W}x{H}_b{B}")  # first: each stage's compile apart
+            if stages:
+                stage_times(obs, q, f"{W}x{H}_b{B}")  # first: each stage's compile apart
             t = time.perf_counter()
             out = jax.block_until_ready(obs(q, idx, 0))
             first = time.perf_counter() - t

@@ -129,16 +129,15 @@ class Observer:
             return out
 
         self._jax_render = backend in ("analytic", "mjx")
+        self._exe: dict = {}  # batch size -> compiled q -> observations
+        # depth and observation compile as two programs (in parallel threads, see `lower`);
+        # the depth goes through device memory either way
+        self._observe = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
         if self._jax_render:
             render = make_depth(robot.model, rig_true, backend, include_static)
-
-            def full(q, index, seed):
-                return from_depth(render(qpos0.at[adr].set(q)), index, seed)
-
-            self._fn = jax.jit(_over_poses_seeded(full))
+            self._render = jax.jit(_over_poses(lambda q: render(qpos0.at[adr].set(q))))
         else:
             self._gl = GLDepth(robot.model, self.true_cams)
-            self._fn = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
 
     def __call__(self, qpos, index, seed: int):
         """qpos (B, J) f32 moved-joint radians, index (B,) int pose ids and seed (the noise and
@@ -148,27 +147,38 @@ class Observer:
         q = jnp.asarray(qpos, jnp.float32)
         idx = jnp.asarray(index, jnp.int32)
         s = _seed_array(seed)
+        if q.ndim != 2 or q.shape[1] != self.robot.num_joints or idx.shape != q.shape[:1]:
+            raise ValueError(
+                f"qpos must be (B, {self.robot.num_joints}) and index (B,); got {q.shape}, {idx.shape}"
+            )
         if self._jax_render:
-            return self._fn(q, idx, s)
+            return self.lower(q.shape[0])(q, idx, s)
         full = full_qpos(self.robot, np.asarray(qpos))
         depth = np.stack([self._gl(f) for f in full])
-        return self._fn(jnp.asarray(depth), idx, s)
+        return self.lower(q.shape[0])(jnp.asarray(depth), idx, s)
 
     def lower(self, batch: int):
-        """The compiled batch function (for benchmarks that time compilation apart)."""
+        """The compiled batch function, (q (B, J) f32 for the JAX renderers, else depth
+        (B, C, H, W) f32; index (B,) i32; seed u32 scalar) -> observations; compiled once
+        per batch size, depth and observation in two threads at once."""
+        hit = self._exe.get(batch)
+        if hit is not None:
+            return hit
         J = self.robot.num_joints
-        if self._jax_render:
-            return self._fn.lower(
-                jax.ShapeDtypeStruct((batch, J), jnp.float32),
-                jax.ShapeDtypeStruct((batch,), jnp.int32),
-                jax.ShapeDtypeStruct((), jnp.uint32),
-            ).compile()
         C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
-        return self._fn.lower(
-            jax.ShapeDtypeStruct((batch, C, H, W), jnp.float32),
-            jax.ShapeDtypeStruct((batch,), jnp.int32),
-            jax.ShapeDtypeStruct((), jnp.uint32),
-        ).compile()
+        spec = jax.ShapeDtypeStruct
+        depth = spec((batch, C, H, W), jnp.float32)
+        rest = spec((batch,), jnp.int32), spec((), jnp.uint32)
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            f_obs = pool.submit(lambda: self._observe.lower(depth, *rest).compile())
+            if self._jax_render:
+                f_ren = pool.submit(lambda: self._render.lower(spec((batch, J), jnp.float32)).compile())
+                ren, obs = f_ren.result(), f_obs.result()
+                hit = lambda q, index, seed: obs(ren(q), index, seed)  # noqa: E731
+            else:
+                hit = f_obs.result()
+        self._exe[batch] = hit
+        return hit
 
 
 def _seed_array(seed) -> jax.Array:

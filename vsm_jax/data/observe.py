@@ -85,7 +85,8 @@ class Cloud(NamedTuple):
 
 def _in_box(p, cfg: ObserveConfig):
     lo, hi = jnp.asarray(cfg.box_min, jnp.float32), jnp.asarray(cfg.box_max, jnp.float32)
-    return jnp.all((p >= lo) & (p <= hi), -1)  # False for NaN
+    inside = (p >= lo) & (p <= hi)  # False for NaN
+    return inside[..., 0] & inside[..., 1] & inside[..., 2]
 
 
 def _sample_depth(depth, u, v, fill):
@@ -98,16 +99,18 @@ def _sample_depth(depth, u, v, fill):
 def _coverage(pts, depth, ok, rig: Camera, cfg: ObserveConfig):
     """How many cameras see each fused point (>= 1), so overlapping views are not counted twice."""
 
-    def seen_by(d2, ok2, cam):
+    def seen_by(d2, cam):
         uv, z2 = camlib.project(pts, cam)
         u, v = jnp.round(uv[..., 0]).astype(jnp.int32), jnp.round(uv[..., 1]).astype(jnp.int32)
-        dd, inimg = _sample_depth(d2, u, v, jnp.nan)
-        okk, _ = _sample_depth(ok2, u, v, False)
+        dd, _ = _sample_depth(d2, u, v, jnp.nan)  # NaN outside the image or off the mask
         tol = cfg.coverage_tol + 2.0 * z2 / jnp.minimum(cam.fx, cam.fy)
-        return inimg & okk & (z2 > 0) & (jnp.abs(dd - z2) < tol)
+        return ((z2 > 0) & (jnp.abs(dd - z2) < tol)).astype(jnp.int32)
 
-    seen = jax.vmap(seen_by)(depth, ok, rig)  # (C, N) for N points
-    return jnp.maximum(seen.sum(0), 1)
+    # one gather a camera (the mask folded into the depth as NaN), the cameras unrolled so
+    # the count is one elementwise pass rather than a (C, N) table and a reduction
+    masked = jnp.where(ok, depth, jnp.nan)
+    seen = sum(seen_by(masked[c], jax.tree.map(lambda a: a[c], rig)) for c in range(depth.shape[0]))
+    return jnp.maximum(seen, 1)
 
 
 def _systematic(cdf, n, u0):
@@ -148,7 +151,7 @@ def fuse(views: Views, depth, rig: Camera, cfg: ObserveConfig) -> Cloud:
     pts, nrm, ok = views
     mask = ok & _in_box(pts, cfg) & (pts[..., 2] >= cfg.clip_z)
     view = pts - rig.T_base_cam[:, None, None, :3, 3]
-    cos = jnp.abs(jnp.sum(nrm * view, -1)) / jnp.linalg.norm(view, axis=-1).clip(1e-9)
+    cos = jnp.abs(camlib.dot3(nrm, view)) / camlib.norm3(view).clip(1e-9)
     area = depth**2 / (rig.fx * rig.fy)[:, None, None] / jnp.maximum(cos, cfg.min_cos)
     flat = lambda a: a.reshape((C * H * W,) + a.shape[3:])  # noqa: E731
     pts_f, mask_f = flat(pts), flat(mask)

@@ -308,9 +308,41 @@ def pixel_rays(cam: Camera):
     return jnp.stack([x, y, jnp.ones_like(x)], -1)
 
 
+# Per-pixel geometry in explicit float32 multiply-adds over the last (x, y, z) axis: no
+# matmul (a GPU's is TF32 by default; one of K = 3 is its own kernel) and no reduction over a
+# 3-long axis (slow on a GPU), so each stage fuses into elementwise passes over the image.
+
+
+def dot3(a, b):
+    """a . b over the last axis of length 3."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def norm3(a):
+    """|a| over the last axis of length 3."""
+    return jnp.sqrt(dot3(a, a))
+
+
+def cross3(a, b):
+    """a x b over the last axis of length 3."""
+    return jnp.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        -1,
+    )
+
+
+def rotate(R, p):
+    """R (3, 3) applied to points p (..., 3)."""
+    return jnp.stack([R[i, 0] * p[..., 0] + R[i, 1] * p[..., 1] + R[i, 2] * p[..., 2] for i in range(3)], -1)
+
+
 def _to_base(cam: Camera, p_cam):
     T = jnp.asarray(cam.T_base_cam, jnp.float32)
-    return p_cam @ T[:3, :3].T + T[:3, 3]
+    return rotate(T[:3, :3], p_cam) + T[:3, 3]
 
 
 def backproject_cam(depth, cam: Camera):
@@ -328,7 +360,7 @@ def backproject(depth, cam: Camera):
 def project(points, cam: Camera):
     """Base-frame points (..., 3) -> (pixel coords (..., 2) as (u, v), z-depth (...,))."""
     T = jnp.asarray(cam.T_base_cam, jnp.float32)
-    p = (points - T[:3, 3]) @ T[:3, :3]  # R^T (p - t)
+    p = rotate(T[:3, :3].T, points - T[:3, 3])  # R^T (p - t)
     z = p[..., 2]
     zs = jnp.where(jnp.abs(z) > 1e-9, z, 1e-9)
     uv = jnp.stack([cam.fx * p[..., 0] / zs + cam.cx, cam.fy * p[..., 1] / zs + cam.cy], -1)
@@ -371,15 +403,15 @@ def depth_normals(
 
     du, ok_u = axis_diff(1)  # along image x (columns)
     dv, ok_v = axis_diff(0)  # along image y (rows)
-    n = jnp.cross(du, dv)
-    norm = jnp.linalg.norm(n, axis=-1, keepdims=True)
+    n = cross3(du, dv)
+    norm = norm3(n)[..., None]
     n = n / jnp.where(norm > 0, norm, 1.0)
-    view = p / jnp.linalg.norm(jnp.nan_to_num(p), axis=-1, keepdims=True).clip(1e-9)
-    cos = jnp.sum(jnp.nan_to_num(n * view), -1)
+    view = p / norm3(jnp.nan_to_num(p))[..., None].clip(1e-9)
+    cos = jnp.nan_to_num(dot3(n, view))
     n = jnp.where((cos > 0)[..., None], -n, n)  # face the camera
     valid = ok_u & ok_v & (norm[..., 0] > 0) & (jnp.abs(cos) >= min_cos) & jnp.isfinite(z)
     R = jnp.asarray(cam.T_base_cam, jnp.float32)[:3, :3]
-    n_base = jnp.where(valid[..., None], n @ R.T, 0.0)
+    n_base = jnp.where(valid[..., None], rotate(R, n), 0.0)
     return n_base, valid
 
 
