@@ -19,6 +19,7 @@ from vsm_jax.cli.common import add_config_args, config_from_args, parser, run
 from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
 from vsm_jax.data.collect import CollectConfig
+from vsm_jax.data.render import BACKENDS
 from vsm_jax.evaluation.runs import summary_lines, train_run
 from vsm_jax.training.loop import GRAD_IMPLS, TrainConfig
 from vsm_jax.training.presets import PRESETS, TrainPreset
@@ -82,7 +83,7 @@ def build_parser():
         skip=("seed",),  # the training's seed
         names={"poses": "poses"},
         defaults={k: v.collect for k, v in presets.items()},
-        choices={"backend": ("auto", "mjx", "opengl")},
+        choices={"backend": BACKENDS},
         title="dataset collected when no --data is given (CollectConfig)",
     )
     return p

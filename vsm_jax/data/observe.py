@@ -14,6 +14,7 @@ The stages chain like MJX's `fwd_position`, each a pure function with its own te
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -205,7 +206,9 @@ def carve_outside(x, depth, rig: Camera, margin: float):
                 dmin = jnp.minimum(dmin, _sample_depth(dd, u0 + du, v0 + dv, jnp.inf)[0])
         return inimg & (z < dmin - margin)
 
-    return jnp.any(jax.vmap(free_in, in_axes=(0, 0))(depth, rig), 0)
+    # the cameras unrolled: one elementwise pass, no (C, N) table and reduction
+    free = [free_in(depth[c], jax.tree.map(lambda a: a[c], rig)) for c in range(depth.shape[0])]
+    return functools.reduce(jnp.logical_or, free)
 
 
 def nearest_distance(x, ref, chunk: int = 512, method: str = "auto"):
