@@ -30,10 +30,11 @@ TINY = dict(
 
 @pytest.fixture(scope="module")
 def observed(robot):
-    """Three poses observed at 160x120 through both backends (one compile each)."""
+    """Three poses observed at 160x120 through every backend (one compile each)."""
     q = data.pose_qpos(robot, 11, range(3))
     kw = dict(width=160, height=120, points=2048, off_points=2048, batch=3)
-    return q, {be: data.render_observation(robot, q, backend=be, **kw) for be in ("mjx", "opengl")}
+    backends = ("analytic", "mjx", "opengl")
+    return q, {be: data.render_observation(robot, q, backend=be, **kw) for be in backends}
 
 
 @pytest.fixture(scope="module")
@@ -42,16 +43,17 @@ def reference(tmp_path_factory):
     return data.collect(out, **TINY)
 
 
-def test_backends_agree_on_robot_pixels(observed):
+@pytest.mark.parametrize("backend", ["analytic", "mjx"])
+def test_backends_agree_on_robot_pixels(observed, backend):
     _, obs = observed
-    a, b = obs["mjx"]["depth"], obs["opengl"]["depth"]
+    a, b = obs[backend]["depth"], obs["opengl"]["depth"]
     robot_px = np.isfinite(a) & np.isfinite(b) & (a < 1.6)  # the robot and nearby floor
     assert robot_px.sum() > 1000
     assert np.median(np.abs(a[robot_px] - b[robot_px])) <= 1e-3
     assert np.mean(np.isfinite(a) != np.isfinite(b)) < 0.01
 
 
-@pytest.mark.parametrize("backend", ["mjx", "opengl"])
+@pytest.mark.parametrize("backend", ["analytic", "mjx", "opengl"])
 def test_points_lie_on_the_true_surface(robot, observed, backend):
     q, obs = observed
     o = obs[backend]
@@ -64,9 +66,10 @@ def test_points_lie_on_the_true_surface(robot, observed, backend):
         assert np.mean(np.abs(s) <= 2e-3) >= 0.95
 
 
-def test_off_surface_targets_match_exact_sdf(robot, observed):
+@pytest.mark.parametrize("backend", ["analytic", "mjx"])
+def test_off_surface_targets_match_exact_sdf(robot, observed, backend):
     q, obs = observed
-    o = obs["mjx"]
+    o = obs[backend]
     true = np.concatenate([gt_sdf_numpy(robot, o["off_points"][i], q[i]) for i in range(len(q))])
     est = o["off_sdf"].reshape(-1)
     far = np.abs(true) >= 5e-3
@@ -131,6 +134,21 @@ def test_resume_after_interruption_is_identical(reference, tmp_path):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
     with pytest.raises(ValueError, match="other settings"):
         data.collect(out, **{**TINY, "seed": 4})
+
+
+def test_an_auto_resume_keeps_the_backend_the_dataset_was_collected_with(tmp_path):
+    """A dataset begun through MJX (the default before the closed-form backend) resumes
+    through MJX under `auto`, bit for bit as one collected through MJX in one go."""
+    kw = {**TINY, "poses": 8, "shard_size": 4}
+    whole = data.collect(tmp_path / "whole", backend="mjx", **kw)
+    out = tmp_path / "ds"
+    data.collect(out, backend="mjx", max_shards=1, **kw)
+    data.collect(out, **kw)  # backend "auto"
+    assert json.loads((out / "meta.json").read_text())["backend"] == "mjx"
+    a, b = data.load_dataset(whole), data.load_dataset(out)
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.off_sdf, b.off_sdf)
+    fresh = data.collect(tmp_path / "fresh", **kw)
+    assert json.loads((fresh / "meta.json").read_text())["backend"] == "analytic"
 
 
 def _copy(src, dst):
@@ -225,11 +243,12 @@ def test_sampling_seed_does_not_recompile_the_observer(robot):
     lie on the true surface (MuJoCo's exact distances)."""
     q = data.pose_qpos(robot, 5, range(2))
     kw = dict(width=64, height=48, points=256, off_points=128, batch=2, return_depth=False)
-    o1 = data.render_observation(robot, q, seed=1, **kw)
-    o2 = data.render_observation(robot, q, seed=2, **kw)
     obs = data.get_observer(robot, 64, 48, "auto", 256, 128, seed=1)
     assert obs is data.get_observer(robot, 64, 48, "auto", 256, 128, seed=2)
-    assert list(obs._exe) == [2]  # one compiled batch function
+    o1 = data.render_observation(robot, q, seed=1, **kw)
+    exe = obs.lower(2)
+    o2 = data.render_observation(robot, q, seed=2, **kw)
+    assert obs.lower(2) is exe  # the second seed ran the same compiled function
     assert obs._observe._cache_size() == 0  # ... only ever compiled ahead of time
     assert not np.allclose(o1["points"], o2["points"])
     again = data.render_observation(robot, q, seed=1, **kw)

@@ -43,7 +43,7 @@ _SCENE = """
 """
 
 
-def _mj_depth(model, qpos, cam):
+def _mj_depth(model, qpos, cam, flg_static=1):
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
     mujoco.mj_kinematics(model, d)
@@ -54,20 +54,25 @@ def _mj_depth(model, qpos, cam):
     geomid, dist = np.zeros(n, np.int32), np.zeros(n)
     group = np.array(R.GEOM_GROUPS, np.uint8)
     mujoco.mj_multiRay(model, d, np.asarray(cam.T_base_cam, np.float64)[:3, 3], vec.reshape(-1),
-                       group, 1, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
+                       group, flg_static, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
     return np.where(dist >= 0, dist, np.inf).reshape(cam.height, cam.width), geomid
 
 
-@pytest.mark.parametrize("q", [(0.0, 0.0), (1.1, -0.7), (-2.5, 0.9)])
-def test_analytic_depth_matches_mj_ray_everywhere(q):
+@pytest.mark.parametrize(
+    "q, per_type, static",
+    [((0.0, 0.0), True, True), ((1.1, -0.7), True, True), ((-2.5, 0.9), True, True),
+     ((1.1, -0.7), False, True), ((0.4, 0.3), True, False)],
+)
+def test_analytic_depth_matches_mj_ray_everywhere(q, per_type, static):
     model = mujoco.MjModel.from_xml_string(_SCENE)
     W, H = 64, 48
     cams = camlib.cameras_from_model(model, W, H)
-    depth = jax.jit(R.make_analytic_depth(model, R.stack_cameras(cams)))
+    rig = R.stack_cameras(cams)
+    depth = jax.jit(R.make_analytic_depth(model, rig, include_static=static, per_type=per_type))
     got = np.asarray(depth(jnp.asarray(q, jnp.float32)))
     hits, seen = 0, set()
     for c, cam in enumerate(cams):
-        want, geomid = _mj_depth(model, np.asarray(q, np.float64), cam)
+        want, geomid = _mj_depth(model, np.asarray(q, np.float64), cam, int(static))
         seen |= set(model.geom_type[geomid[geomid >= 0]].tolist())
         both = np.isfinite(want) & np.isfinite(got[c])
         close = np.abs(got[c] - np.where(both, want, 0)) <= 2e-5 + 1e-5 * np.where(both, want, 0)
@@ -77,8 +82,12 @@ def test_analytic_depth_matches_mj_ray_everywhere(q):
         assert np.median(np.abs(got[c][both] - want[both])) < 1e-6
         assert np.percentile(np.abs(got[c][both] - want[both]), 99) < 2e-5
         hits += both.sum()
-    assert hits > len(cams) * W * H * 0.5
-    assert seen == set(raycast.RAY_FUNCS)  # every primitive type is hit somewhere
+    if static:  # the floor fills most of each view; without it, the robot part of them
+        assert hits > len(cams) * W * H * 0.5
+        assert seen == set(raycast.RAY_FUNCS)  # every primitive type is hit somewhere
+    else:
+        assert 0 < hits < len(cams) * W * H * 0.5
+        assert int(mujoco.mjtGeom.mjGEOM_PLANE) not in seen
 
 
 def test_analytic_backend_rejects_meshes_and_auto_falls_back():
@@ -91,3 +100,15 @@ def test_analytic_backend_rejects_meshes_and_auto_falls_back():
     assert R.choose_backend(model, "auto", platform="cpu") == "opengl"
     prim = mujoco.MjModel.from_xml_string(_SCENE)
     assert R.choose_backend(prim, "auto", platform="gpu") == "analytic"
+
+
+def test_analytic_depth_of_a_scene_with_nothing_drawn_is_all_misses():
+    xml = """<mujoco><worldbody><camera name="c" pos="0 0 1" fovy="60"/>
+    <body><joint type="hinge"/><geom type="box" size="0.1 0.1 0.1" group="3"/>
+    <geom type="sphere" size="0.1" rgba="1 1 1 0"/></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    cams = camlib.cameras_from_model(model, 8, 6)
+    got = np.asarray(R.make_analytic_depth(model, R.stack_cameras(cams))(jnp.zeros(1)))
+    assert got.shape == (1, 6, 8) and np.all(np.isinf(got))
+    # mj_ray sees nothing either
+    assert np.all(np.isinf(_mj_depth(model, np.zeros(1), cams[0])[0]))

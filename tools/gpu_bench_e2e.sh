@@ -2,7 +2,7 @@
 # Speed benchmarks of one GPU in one run (issue "Speed to the limit"), each writing JSON:
 #   torch   our train step beside the PyTorch reference of the paper's recipe (fp32, TF32)
 #   e2e     empty directory -> checkpoint for each candidate recipe, held-out travelling links
-#   render  depth throughput, MJX ray casting (and MuJoCo Warp when importable), agreement
+#   render  depth throughput, closed-form and MJX ray casting (and MuJoCo Warp when importable), agreement
 #
 #   bash tools/gpu_bench_e2e.sh [--tiny] [--out DIR] [--stages torch,e2e,render]
 #                               [--candidates gpu-g,gpu-f,gpu-d] [--budget SECONDS]

@@ -4,9 +4,9 @@
 #   bash tools/gpu_run.sh [--out DIR] [--pack] JOB [ARGS...]
 #   bash tools/gpu_run.sh --list
 #
-# Set-up, once per machine (later jobs skip it): installs the wheels carried in .whl/ (mujoco,
+# Set-up, once per machine (later jobs skip it): installs the wheels in .whl/ (mujoco,
 # mujoco-mjx, trimesh, ompl, ... that a CUDA image of jax lacks) into /tmp/site, unpacks the
-# GL loader packages carried in .gl/ (MuJoCo's EGL renderer) and sets MUJOCO_GL=egl. Without
+# GL loader packages in .gl/ (MuJoCo's EGL renderer) and sets MUJOCO_GL=egl. Without
 # .whl/ the current Python environment is used as is. Every job's folder gets machine.txt:
 # the card, its driver, jax and its devices, the commit.
 #
@@ -60,22 +60,20 @@
 #                        process each under its own limit, within BUDGET (400) s -> summary.jsonl,
 #                        one folder of logs a variant; ARGS e.g. --only forward --tags fwd-pipe
 #   robots [ARGS]        tools/gpu_robots.py: the WidowX URDF, the Jaco and dm_control's manipulator
-#                        (fetched into runs/robots by tools/fetch_robots.sh, carried with the tree):
+#                        (fetched into runs/robots by tools/fetch_robots.sh, sent with the tree):
 #                        collect, train the gpu preset, held-out report against the scene box
 #                        -> robots.json, models.tgz                      [tools/robots_cpu.sh]
 #                        (up to 120 s of collection and 3 min of training a robot: one robot a
 #                        command, e.g. --robots jaco=runs/robots/kinova/jaco_arm.xml, fits T=560)
 #   depth-check FILE [ARGS]  tools/depth_check.py: the MJX depth of a robot file against its exact
 #                        SDF, in f32 and in the device's default (TF32) products -> depth_check.json
-#   warp [ARGS]          MuJoCo Warp's batch renderer beside MJX ray casting (`experiments.bench
-#                        render`): the WidowX at 640x480 (2048 poses, batch 32), then every mesh
-#                        robot in runs/robots at 160x120 -> render*.json, render*.log. Needs the
-#                        parts of tools/warp_bundle.sh, one part folder carried per command on
-#                        the same warm machine, after a command that carried .whl (with .whl a
-#                        part would pass the carry limit): e.g. `info` carrying .whl and
-#                        runs/robots, then `warp` carrying .warp/p0, then `warp` carrying
-#                        .warp/p1; a command that finds parts missing says which it has, keeps
-#                        them and stops
+#   warp [ARGS]          MuJoCo Warp's batch renderer beside the closed-form and MJX depth
+#                        (`experiments.bench render`): the WidowX at 640x480 (2048 poses, batch
+#                        32), then every mesh robot in runs/robots at 160x120 -> render*.json,
+#                        render*.log. Needs the wheels set up and the parts of
+#                        tools/warp_bundle.sh in .warp/; the parts may come in separate runs on
+#                        one machine (each run adds what its .warp/ holds to /tmp/warp-parts; a
+#                        run that finds parts missing says which it has, keeps them and stops)
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
@@ -127,8 +125,8 @@ setup() {
       ldconfig
     fi
     mkdir -p /tmp/site
-    # only a command that brought the wheels marks the machine set up (one that carried
-    # something else, e.g. a part of MuJoCo Warp, leaves the wheels to a later command)
+    # only a run that brought the wheels marks the machine set up (one that brought
+    # something else, e.g. a part of MuJoCo Warp, leaves the wheels to a later run)
     [ -n "$installed" ] && touch $stamp
   fi
   export PYTHONPATH=/tmp/site:$ROOT${PYTHONPATH:+:$PYTHONPATH}
@@ -187,7 +185,7 @@ warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, o
     cp -n "$d"bundle.part.* "$d"MANIFEST $store/ 2>/dev/null
   done
   if [ ! -e $store/MANIFEST ]; then
-    echo "warp: no parts here (bash tools/warp_bundle.sh, then carry .warp/p0, .warp/p1, ..., one a command)"
+    echo "warp: no parts here (bash tools/warp_bundle.sh, then bring .warp/p0, .warp/p1, ...)"
     return 1
   fi
   n=$(awk '/^parts/{print $2}' $store/MANIFEST)
@@ -195,12 +193,12 @@ warp_install() {  # puts tools/warp_bundle.sh's parts together into /tmp/site, o
   case $n in ''|*[!0-9]*) echo "warp: $store/MANIFEST names no part count"; rm -f $store/*; return 1 ;; esac
   have=$(ls $store | grep -c '^bundle.part.')
   if [ "$have" -lt "$n" ]; then
-    echo "warp: $have of $n parts here ($(ls $store | grep '^bundle.part.' | tr '\n' ' ')); carry the others"
+    echo "warp: $have of $n parts here ($(ls $store | grep '^bundle.part.' | tr '\n' ' ')); bring the others"
     return 1
   fi
   cat $store/bundle.part.* >/tmp/warp-bundle.tar.xz
   if ! echo "$sha  /tmp/warp-bundle.tar.xz" | sha256sum -c --quiet; then
-    echo "warp: the parts do not make the bundle (sha256 differs); carry them again"
+    echo "warp: the parts do not make the bundle (sha256 differs); bring them again"
     rm -f $store/*
     return 1
   fi
@@ -306,7 +304,7 @@ case $JOB in
     pack ;;
   warp)
     if ! $PY -c "from mujoco import mjx" >/dev/null 2>&1; then
-      echo "warp: mujoco / mujoco-mjx are not installed here; run a command that carries .whl first"
+      echo "warp: mujoco / mujoco-mjx are not installed here; run one with the wheels in .whl first"
     elif warp_install; then
       step render.log "$PY" -m experiments.bench render --size 640x480 --poses 2048 --batch 32 --out "$W" "$@"
       for f in runs/robots/wx200/wx200_gripper.urdf runs/robots/kinova/jaco_arm.xml; do

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# MuJoCo Warp for a GPU machine whose working tree may carry only so much at a time: packs
+# MuJoCo Warp for a GPU machine that receives files in pieces of limited size: packs
 # mujoco-warp and warp-lang (CPython 3.12, manylinux x86-64) into one xz archive of their
-# unpacked files and splits it into parts, each in its own folder, so that each travels with
-# one command and the machine puts them back together (`bash tools/gpu_run.sh warp`).
+# unpacked files and splits it into parts, each in its own folder, so that the parts can
+# arrive one at a time and the machine puts them back together (`bash tools/gpu_run.sh warp`).
 #
 #   bash tools/warp_bundle.sh [--part-mb 40] [--out .warp]
 #

@@ -20,12 +20,12 @@ from vsm_jax.robot.description import load_robot
 @dataclasses.dataclass(frozen=True)
 class CollectBenchConfig:
     sizes: str = "160x120,640x480"  # comma list of WIDTHxHEIGHT
-    backends: str = "analytic,mjx,opengl"  # comma list: analytic, mjx, opengl
+    backends: str | None = None  # comma list of analytic, mjx, opengl (default: all the scene can use)
     poses: int = 8  # poses timed per backend and size
     batch: int | None = None  # poses per device call (None: by resolution and device)
     points: int = 8192  # surface points per pose
     off_points: int = 4096  # off-surface samples per pose
-    full: bool = False  # also time the full 640x480 MJX collection
+    full: bool = False  # also time the full 640x480 collection (the scene's default backend)
     full_poses: int = 10000  # poses of the full collection
     robot: str = "widowx200"  # scene name or MJCF path
     out: str = "bench"  # directory of the JSON record
@@ -138,7 +138,8 @@ def run(c: CollectBenchConfig = CollectBenchConfig(), log=print) -> dict:
     robot = load_robot(c.robot)
     rows = []
     for w, h in _sizes(c.sizes):
-        for be in c.backends.split(","):
+        prim = data.choose_backend(robot.model) == "analytic"
+        for be in (c.backends or ("analytic,mjx,opengl" if prim else "mjx,opengl")).split(","):
             faces = data.mesh_faces(robot.model) if be == "mjx" else 0
             batch = c.batch or min(data.default_batch(w, h, faces=faces), max(1, c.poses))
             r = bench_backend(robot, be, w, h, c.poses, batch, c.points, c.off_points)

@@ -3,7 +3,8 @@ travelling-link report on the test split.
 
 Stages: setup (robot, observer), compile (the observer, the initial state and the train step
 start at once in three threads, all known before any data exists; the stage ends when the
-observer and the state are ready), collect (MJX ray casting while the step goes on compiling;
+observer and the state are ready), collect (closed-form depth, or MJX ray casting for
+meshes, while the step goes on compiling;
 each batch's arrays go into host memory, and complete shards are written to disk by a
 background thread while collection and training go on), step_compile_wait (what the step's
 compile took beyond the collection; its own time is the record's `step_compile_s`), train
@@ -344,7 +345,8 @@ def run(cfg: E2EConfig, out_dir, log=print, startup_s: float = 0.0) -> dict:
     # setup: what needs no compiling (robot, split, mesh, the step's definition)
     rob = load_robot(cfg.robot)
     n_cams = len(camlib.cameras_from_model(rob.model, cfg.width, cfg.height))
-    backend = D.choose_backend(rob.model)  # the scene's depth backend, as `collect` picks it
+    # the observer renders on the device: closed form where the scene allows, else MJX
+    backend = "analytic" if D.choose_backend(rob.model) == "analytic" else "mjx"
     faces = D.mesh_faces(rob.model) if backend == "mjx" else 0
     batch = cfg.collect_batch or D.default_batch(cfg.width, cfg.height, n_cams, faces)
     batch = max(1, min(batch, cfg.poses))

@@ -1,7 +1,7 @@
 """Collect: the collection job. Joint angles -> rendered depth -> observed samples -> shards.
 
-`Observer` composes the stages (render, then observe) into one compiled batch function per
-robot and settings; `collect` runs it over a pose schedule that depends only on (seed, pose
+`Observer` composes the stages (render, then observe) into a compiled batch function per
+robot, settings and batch size (the depth and the observation compiled as two programs at once); `collect` runs it over a pose schedule that depends only on (seed, pose
 id), so an interrupted run resumes bit for bit.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import json
+import threading
 import time
 import warnings
 from collections import deque
@@ -130,6 +131,7 @@ class Observer:
 
         self._jax_render = backend in ("analytic", "mjx")
         self._exe: dict = {}  # batch size -> compiled q -> observations
+        self._lock = threading.Lock()
         # depth and observation compile as two programs (in parallel threads, see `lower`);
         # the depth goes through device memory either way
         self._observe = jax.jit(_over_poses_seeded(from_depth), donate_argnums=0)
@@ -161,9 +163,13 @@ class Observer:
         """The compiled batch function, (q (B, J) f32 for the JAX renderers, else depth
         (B, C, H, W) f32; index (B,) i32; seed u32 scalar) -> observations; compiled once
         per batch size, depth and observation in two threads at once."""
-        hit = self._exe.get(batch)
-        if hit is not None:
-            return hit
+        with self._lock:  # one compile per batch size when threads share the observer
+            hit = self._exe.get(batch)
+            if hit is None:
+                hit = self._exe[batch] = self._compile(batch)
+        return hit
+
+    def _compile(self, batch: int):
         J = self.robot.num_joints
         C, H, W = len(self.cams), self.cams[0].height, self.cams[0].width
         spec = jax.ShapeDtypeStruct
@@ -177,7 +183,6 @@ class Observer:
                 hit = lambda q, index, seed: obs(ren(q), index, seed)  # noqa: E731
             else:
                 hit = f_obs.result()
-        self._exe[batch] = hit
         return hit
 
 
@@ -335,6 +340,8 @@ def collect(
     clipped = clipping_message(rob)
     if clipped:
         warnings.warn(clipped, stacklevel=2)
+    if backend == "auto":  # a dataset being resumed keeps the backend it was collected with
+        backend = _recorded_backend(out / "meta.json", rob) or backend
     obs = get_observer(rob, width, height, backend, points, off_points, noise, seed, **cfg_kw)
     if batch is None:
         faces = mesh_faces(rob.model) if obs.backend == "mjx" else 0
@@ -454,6 +461,16 @@ def collect(
         writer.shutdown(wait=True)
         bar.close()
     return out
+
+
+def _recorded_backend(meta_path: Path, rob: Robot) -> str | None:
+    """The depth backend an existing dataset's meta.json names, where this scene can use it
+    (None when there is none, or it is unreadable: the settings check reports that)."""
+    try:
+        old = json.loads(meta_path.read_text()).get("backend")
+        return old if old in BACKENDS and choose_backend(rob.model, old) == old else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def default_batch(width: int, height: int, n_cams: int = 5, faces: int = 0) -> int:

@@ -45,7 +45,7 @@ _T = mujoco.mjtGeom
 _MJX_RAY_TYPES = {int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAPSULE)}
 _MJX_RAY_TYPES |= {int(_T.mjGEOM_ELLIPSOID), int(_T.mjGEOM_BOX), int(_T.mjGEOM_MESH)}
 _CYLINDER = int(_T.mjGEOM_CYLINDER)
-GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # what MuJoCo's renderer draws by default; both backends see it
+GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # what MuJoCo's renderer draws by default; every backend sees it
 BACKENDS = ("auto", "analytic", "mjx", "opengl")
 
 
@@ -149,7 +149,10 @@ def _ray_cylinders(size, pnt, vec):
 
 
 def make_analytic_depth(
-    model: mujoco.MjModel, rig: Camera, include_static: bool = True, per_type: bool = True
+    model: mujoco.MjModel,
+    rig: Camera,
+    include_static: bool = True,
+    per_type: bool | None = None,
 ):
     """depth(qpos f32[nq]) -> (C, H, W) z-depth by closed-form ray casting, pure JAX; the
     contract of `make_mjx_depth` for scenes whose drawn geoms are all primitives.
@@ -159,13 +162,22 @@ def make_analytic_depth(
     inputs are only the image's column and row coordinates, so no (ray, geom) table is read
     or kept: `per_type` takes the geoms of one type together, a minimum over a leading geom
     axis (one small expression a type); otherwise every geom is written out in turn into
-    one running minimum (one large expression)."""
-    choose_backend(model, "analytic")  # a clear error for geoms it cannot cast
-    km = kinematic_copy(model)
-    mx = mjx.put_model(km)
+    one running minimum (one large expression). None: per type on accelerators (as fast,
+    and it compiles in seconds where the other takes half a minute), one geom after another
+    on a CPU (3x faster there)."""
+    if per_type is None:
+        per_type = jax.default_backend() != "cpu"
     vis = _visible_geoms(model)
     if not include_static:
         vis = vis[model.body_weldid[model.geom_bodyid[vis]] != 0]
+    others = [f"{model.geom(g).name or g}" for g in vis if int(model.geom_type[g]) not in RAY_FUNCS]
+    if others:  # the geoms it would cast, after the static ones are left out
+        raise ValueError(
+            f"the analytic depth backend casts primitive geoms only; {others} are not "
+            "(use backend 'mjx' or 'opengl')"
+        )
+    km = kinematic_copy(model)
+    mx = mjx.put_model(km)
     C, H, W = rig.T_base_cam.shape[0], rig.height, rig.width
     Rc, oc = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
     # normalised image coordinates, (C, 1, W) and (C, H, 1): a ray is (x, y, 1)
