@@ -339,3 +339,34 @@ def test_nearest_distance_matches_a_kd_tree(method):
     np.testing.assert_allclose(got, want, atol=1e-5)
     with pytest.raises(ValueError, match="method"):
         data.nearest_distance(jnp.asarray(x), jnp.asarray(ref), 256, "kd")
+
+
+def _warp_missing():
+    from vsm_jax.data.warp_depth import warp_available
+
+    return warp_available()
+
+
+@pytest.mark.skipif(_warp_missing() is not None, reason="mujoco_warp / warp not installed")
+def test_warp_backend_observes_what_the_analytic_one_does(robot):
+    """MuJoCo Warp's depth handed to the observer on the device: the same images as the
+    closed form (itself checked against mj_ray), and points on the exact surface."""
+    q = data.pose_qpos(robot, 11, range(2))
+    kw = dict(width=64, height=48, points=256, off_points=128, batch=2)
+    a = data.render_observation(robot, q, backend="analytic", **kw)
+    w = data.render_observation(robot, q, backend="warp", **kw)
+    ha, hw = np.isfinite(a["depth"]), np.isfinite(w["depth"])
+    assert np.mean(ha == hw) > 0.999
+    both = ha & hw
+    assert np.max(np.abs(a["depth"][both] - w["depth"][both])) < 1e-4
+    for i in range(len(q)):
+        assert np.mean(np.abs(gt_sdf_numpy(robot, w["points"][i], q[i])) <= 2e-3) >= 0.95
+    again = data.render_observation(robot, q, backend="warp", **kw)  # the renderer reused
+    assert np.array_equal(again["points"], w["points"])
+
+
+def test_warp_backend_without_warp_is_a_clear_error(robot):
+    if _warp_missing() is None:
+        pytest.skip("mujoco_warp is installed")
+    with pytest.raises(ValueError, match="needs mujoco-warp"):
+        data.get_observer(robot, 64, 48, "warp", 256, 128)

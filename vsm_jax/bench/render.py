@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import vsm_jax.data as D
+from vsm_jax.data.warp_depth import WarpDepth as WarpDepth
+from vsm_jax.data.warp_depth import warp_available as warp_available
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import Robot, full_qpos
 
@@ -34,71 +36,6 @@ def jax_depth(robot: Robot, width: int, height: int, backend: str = "mjx"):
     if jax.default_backend() == "cpu":  # as the observer: sequential poses on a CPU
         return jax.jit(lambda q: jax.lax.map(one, q))
     return jax.jit(jax.vmap(one))
-
-
-def warp_available() -> str | None:
-    """None if MuJoCo Warp can be imported, else why not (one line)."""
-    try:
-        import mujoco_warp  # noqa: F401
-        import warp  # noqa: F401
-    except Exception as e:  # ImportError, or a warp that finds no usable device
-        return f"{type(e).__name__}: {e}"
-    return None
-
-
-class WarpDepth:
-    """MuJoCo Warp's batch renderer for `nworld` poses at a time, depth only: kinematics,
-    camera poses, BVH refit, one render launch over every world and camera."""
-
-    def __init__(self, robot: Robot, width: int, height: int, nworld: int):
-        import mujoco_warp as mjw
-        import warp as wp
-
-        self.wp, self.mjw, self.robot = wp, mjw, robot
-        mjm = robot.model
-        cams = camlib.cameras_from_model(mjm, width, height)
-        self.names = [c.name for c in cams]
-        ids = [mjm.camera(n).id for n in self.names]
-        if ids != sorted(ids):  # the context lists active cameras in model order
-            raise ValueError(f"cameras {self.names} are not in the model's order")
-        self.W, self.H, self.nworld = width, height, nworld
-        self.m = mjw.put_model(mjm)
-        self.d = mjw.make_data(mjm, nworld=nworld)
-        self.rc = mjw.create_render_context(
-            mjm,
-            nworld=nworld,
-            cam_res=(width, height),
-            render_rgb=False,
-            render_depth=True,
-            use_textures=False,
-            use_shadows=False,
-            cam_active=self.names,
-        )
-        self.adr = np.asarray(self.rc.depth_adr.numpy(), np.int64)
-
-    def render(self, qpos_full: np.ndarray) -> None:
-        """Renders (asynchronously on a GPU) nworld poses of full qpos (nworld, nq)."""
-        wp, mjw = self.wp, self.mjw
-        q = np.asarray(qpos_full, np.float32)
-        if q.shape != (self.nworld, self.robot.model.nq):
-            raise ValueError(f"qpos must be ({self.nworld}, {self.robot.model.nq}); got {q.shape}")
-        wp.copy(self.d.qpos, wp.array(q, dtype=float, device=self.d.qpos.device))
-        mjw.kinematics(self.m, self.d)
-        mjw.camlight(self.m, self.d)  # cam_xpos / cam_xmat
-        mjw.refit_bvh(self.m, self.d, self.rc)
-        mjw.render(self.m, self.d, self.rc)
-
-    def depth(self) -> np.ndarray:
-        """The last render's depth (nworld, C, H, W), inf where nothing was hit. The raw
-        planar depth buffer (get_depth would clamp it to [0, 1] for images)."""
-        raw = self.rc.depth_data.numpy()
-        n = self.W * self.H
-        out = np.stack([raw[:, a : a + n] for a in self.adr], 1)
-        out = out.reshape(self.nworld, len(self.adr), self.H, self.W)
-        return np.where(out > 0, out, np.inf).astype(np.float32)
-
-    def synchronize(self) -> None:
-        self.wp.synchronize()
 
 
 def _poses(robot: Robot, n: int, seed: int = 0) -> np.ndarray:

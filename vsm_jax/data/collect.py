@@ -32,6 +32,7 @@ from vsm_jax.data.render import (
     mesh_ray_chunk,
     stack_cameras,
 )
+from vsm_jax.data.warp_depth import WarpDepth
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.description import (
     Robot,
@@ -51,7 +52,7 @@ class CollectConfig:
     poses: int = 10000  # number of poses (paper: 10,000)
     width: int = 640  # depth image width (D435i: 640)
     height: int = 480  # depth image height (D435i: 480)
-    backend: str = "auto"  # auto | analytic (primitives, closed form) | mjx (MJX ray casting) | opengl
+    backend: str = "auto"  # auto | analytic (primitives, closed form) | mjx (MJX ray casting) | opengl | warp (MuJoCo Warp)
     seed: int = 0  # fixes the poses, the sampling and the 90/5/5 split
     points: int = 8192  # surface points per pose (P)
     off_points: int = 4096  # off-surface samples per pose (M)
@@ -138,6 +139,8 @@ class Observer:
         if self._jax_render:
             render = make_depth(robot.model, rig_true, backend, include_static)
             self._render = jax.jit(_over_poses(lambda q: render(qpos0.at[adr].set(q))))
+        elif backend == "warp":
+            self._warp: dict = {}  # batch size -> its renderer (Warp fixes the worlds at build)
         else:
             self._gl = GLDepth(robot.model, self.true_cams)
 
@@ -156,8 +159,21 @@ class Observer:
         if self._jax_render:
             return self.lower(q.shape[0])(q, idx, s)
         full = full_qpos(self.robot, np.asarray(qpos))
+        if self.backend == "warp":
+            depth = self._warp_renderer(len(full))
+            depth.render(full)
+            return self.lower(q.shape[0])(depth.depth_jax(), idx, s)
         depth = np.stack([self._gl(f) for f in full])
         return self.lower(q.shape[0])(jnp.asarray(depth), idx, s)
+
+    def _warp_renderer(self, batch: int):
+        with self._lock:
+            if batch not in self._warp:
+                cams = self.true_cams
+                self._warp[batch] = WarpDepth(
+                    self.robot, cams[0].width, cams[0].height, batch, names=[c.name for c in cams]
+                )
+            return self._warp[batch]
 
     def lower(self, batch: int):
         """The compiled batch function, (q (B, J) f32 for the JAX renderers, else depth

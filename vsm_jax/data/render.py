@@ -1,9 +1,10 @@
 """Render: joint angles -> depth images through a rig of cameras.
 
-Three backends of one contract, depth (C, H, W) z-depth in metres with inf where nothing is
-hit: closed-form ray casting of primitive geoms (pure JAX, one fused elementwise pass over
-every pixel and geom; scenes without meshes), MJX ray casting (pure JAX; meshes too) and
-MuJoCo's OpenGL renderer (host side, one pose at a time; the reference).
+Backends of one contract, depth (C, H, W) z-depth in metres with inf where nothing is hit:
+closed-form ray casting of primitive geoms (pure JAX, fused elementwise passes over every
+pixel and geom; scenes without meshes), MJX ray casting (pure JAX; meshes too), MuJoCo's
+OpenGL renderer (host side, one pose at a time; the reference) and MuJoCo Warp's batch
+renderer where installed (`warp_depth`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from mujoco import mjx
 
 from vsm_jax.data.raycast import RAY_FUNCS
+from vsm_jax.data.warp_depth import warp_available
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.cameras import Camera
 from vsm_jax.robot.kinematics import kinematic_copy
@@ -46,7 +48,7 @@ _MJX_RAY_TYPES = {int(_T.mjGEOM_PLANE), int(_T.mjGEOM_SPHERE), int(_T.mjGEOM_CAP
 _MJX_RAY_TYPES |= {int(_T.mjGEOM_ELLIPSOID), int(_T.mjGEOM_BOX), int(_T.mjGEOM_MESH)}
 _CYLINDER = int(_T.mjGEOM_CYLINDER)
 GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # what MuJoCo's renderer draws by default; every backend sees it
-BACKENDS = ("auto", "analytic", "mjx", "opengl")
+BACKENDS = ("auto", "analytic", "mjx", "opengl", "warp")
 
 
 def _visible_geoms(model: mujoco.MjModel) -> np.ndarray:
@@ -94,7 +96,8 @@ def choose_backend(
     """The depth backend for a scene. "auto": closed-form ray casting where every drawn geom
     is a primitive; else MJX, unless the scene holds geometry MJX cannot ray-cast (height
     fields, SDF geoms) or meshes on a CPU, where MJX tests every ray against every triangle
-    (minutes per pose) and OpenGL takes milliseconds."""
+    (minutes per pose) and OpenGL takes milliseconds. "warp" (MuJoCo Warp's batch renderer,
+    where installed) is never picked by "auto"."""
     if backend not in BACKENDS:
         raise ValueError(f"depth backend must be one of {BACKENDS}; got {backend!r}")
     vis = _visible_geoms(model)
@@ -114,6 +117,12 @@ def choose_backend(
             raise ValueError(
                 f"the analytic depth backend casts primitive geoms only; {others} are not "
                 "(use backend 'mjx' or 'opengl')"
+            )
+    if backend == "warp":
+        why = warp_available()
+        if why is not None:
+            raise ValueError(
+                f"depth backend 'warp' needs mujoco-warp and warp-lang (pip install '.[warp]'): {why}"
             )
     if backend != "auto":
         return backend
