@@ -27,6 +27,7 @@ class CollectBenchConfig:
     off_points: int = 4096  # off-surface samples per pose
     full: bool = False  # also time the full 640x480 collection (the scene's default backend)
     full_poses: int = 10000  # poses of the full collection
+    full_backend: str = "auto"  # depth backend of the full collection
     robot: str = "widowx200"  # scene name or MJCF path
     out: str = "bench"  # directory of the JSON record
 
@@ -64,7 +65,9 @@ def bench_backend(robot, backend, width, height, poses, batch, points, off_point
     }
 
 
-def bench_full(robot, poses, width, height, batch, points, off_points, log=print) -> dict:
+def bench_full(
+    robot, poses, width, height, batch, points, off_points, log=print, backend="auto"
+) -> dict:
     """The real collection, warmed up on a tiny run with the same settings (compile apart)."""
     while True:
         try:
@@ -79,6 +82,7 @@ def bench_full(robot, poses, width, height, batch, points, off_points, log=print
                     points=points,
                     off_points=off_points,
                     batch=batch,
+                    backend=backend,
                     progress=False,
                 )
                 warm_s = time.perf_counter() - t0
@@ -99,6 +103,7 @@ def bench_full(robot, poses, width, height, batch, points, off_points, log=print
             points=points,
             off_points=off_points,
             batch=batch,
+            backend=backend,
             progress=True,
         )
         wall = time.perf_counter() - t0
@@ -107,7 +112,7 @@ def bench_full(robot, poses, width, height, batch, points, off_points, log=print
         if len(ds) != poses:
             raise RuntimeError(f"the collection holds {len(ds)} poses, not {poses}")
     return {
-        "backend": data.choose_backend(robot.model),
+        "backend": data.choose_backend(robot.model, backend),
         "width": width,
         "height": height,
         "batch": batch,
@@ -150,9 +155,12 @@ def run(c: CollectBenchConfig = CollectBenchConfig(), log=print) -> dict:
             )
     record = {"machine_label": machine_name(), "rows": rows}
     if c.full:
-        faces = data.mesh_faces(robot.model) if data.choose_backend(robot.model) == "mjx" else 0
+        full_be = data.choose_backend(robot.model, c.full_backend)
+        faces = data.mesh_faces(robot.model) if full_be == "mjx" else 0
         batch = c.batch or data.default_batch(640, 480, faces=faces)
-        f = bench_full(robot, c.full_poses, 640, 480, batch, c.points, c.off_points, log)
+        f = bench_full(
+            robot, c.full_poses, 640, 480, batch, c.points, c.off_points, log, c.full_backend
+        )
         record["full"] = f
         log(
             f"full {f['poses']} poses 640x480: {f['wall_s']:.1f} s ({f['poses_per_s']:.1f} "
