@@ -18,8 +18,8 @@ import sys
 
 import jax
 
-from experiments._benchutil import machine_name, write_json
 import vsm_jax.data as D
+from experiments._benchutil import machine_name, write_json
 from vsm_jax.bench import render as RB
 from vsm_jax.robot.description import load_robot
 
@@ -30,7 +30,9 @@ def main(argv=None) -> dict:
     p.add_argument("--poses", type=int, default=None, help="poses timed per backend")
     p.add_argument("--batch", type=int, default=None, help="poses per call")
     p.add_argument("--warp-batch", type=int, default=None, help="worlds per Warp render")
-    p.add_argument("--backends", default=None, help="default analytic,mjx,warp; mjx,warp for a mesh robot")
+    p.add_argument(
+        "--backends", default=None, help="default analytic,mjx,warp; mjx,warp for a mesh robot"
+    )
     p.add_argument("--agree-poses", type=int, default=4, help="poses compared (0: none)")
     p.add_argument("--robot", default="widowx200")
     p.add_argument("--out", default="bench")
@@ -48,12 +50,16 @@ def main(argv=None) -> dict:
     except (OSError, ValueError) as e:
         sys.exit(f"bench render: error: {e}")
     prim = D.choose_backend(robot.model) == "analytic"
-    backends = [b for b in (a.backends or ("analytic,mjx,warp" if prim else "mjx,warp")).split(",") if b]
+    backends = [
+        b for b in (a.backends or ("analytic,mjx,warp" if prim else "mjx,warp")).split(",") if b
+    ]
     names = ("analytic", "analytic-per-type", "analytic-unrolled", "mjx", "warp")
     if any(b not in names for b in backends) or min(poses, batch, w, h) < 1:
         sys.exit(f"bench render: error: backends are {', '.join(names)}; sizes must be positive")
     if any(b.startswith("analytic") for b in backends) and not prim:
-        sys.exit(f"bench render: error: {a.robot} has meshes; the analytic backend casts primitives only")
+        sys.exit(
+            f"bench render: error: {a.robot} has meshes; the analytic backend casts primitives only"
+        )
     rows, notes = [], {}
     why = RB.warp_available()
     for b in backends:

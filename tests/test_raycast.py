@@ -3,12 +3,11 @@ MuJoCo's own ray caster, every pixel, on a scene of every primitive type at odd 
 camera 14 m away, where float32 quadratics solved from |p|^2 - r^2 (as MJX does) lose
 millimetres."""
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-
-import jax
-import jax.numpy as jnp
 
 from vsm_jax.data import raycast
 from vsm_jax.data import render as R
@@ -53,15 +52,32 @@ def _mj_depth(model, qpos, cam, flg_static=1):
     n = len(vec)
     geomid, dist = np.zeros(n, np.int32), np.zeros(n)
     group = np.array(R.GEOM_GROUPS, np.uint8)
-    mujoco.mj_multiRay(model, d, np.asarray(cam.T_base_cam, np.float64)[:3, 3], vec.reshape(-1),
-                       group, flg_static, -1, geomid, dist, None, n, mujoco.mjMAXVAL)
+    mujoco.mj_multiRay(
+        model,
+        d,
+        np.asarray(cam.T_base_cam, np.float64)[:3, 3],
+        vec.reshape(-1),
+        group,
+        flg_static,
+        -1,
+        geomid,
+        dist,
+        None,
+        n,
+        mujoco.mjMAXVAL,
+    )
     return np.where(dist >= 0, dist, np.inf).reshape(cam.height, cam.width), geomid
 
 
 @pytest.mark.parametrize(
     "q, per_type, static",
-    [((0.0, 0.0), True, True), ((1.1, -0.7), True, True), ((-2.5, 0.9), True, True),
-     ((1.1, -0.7), False, True), ((0.4, 0.3), True, False)],
+    [
+        ((0.0, 0.0), True, True),
+        ((1.1, -0.7), True, True),
+        ((-2.5, 0.9), True, True),
+        ((1.1, -0.7), False, True),
+        ((0.4, 0.3), True, False),
+    ],
 )
 def test_analytic_depth_matches_mj_ray_everywhere(q, per_type, static):
     model = mujoco.MjModel.from_xml_string(_SCENE)

@@ -176,16 +176,29 @@ def stage_times(obs, q, label):
         depth = timed("render", render, qf)
         views = timed("backproject+normals", V(lambda d: O.backproject_views(d, rig)), depth)
         cloud = timed("fuse (incl. coverage)", V(lambda v, d: O.fuse(v, d, rig, cfg)), views, depth)
-        timed("coverage", V(lambda p, d, m: O._coverage(p.reshape(-1, 3), d, m, rig, cfg)),
-              views.points, depth, views.valid)
+        timed(
+            "coverage",
+            V(lambda p, d, m: O._coverage(p.reshape(-1, 3), d, m, rig, cfg)),
+            views.points,
+            depth,
+            views.valid,
+        )
         idx = timed("resample", V(lambda c: O.resample_indices(c, 0.3, cfg.points)), cloud)
-        ref = timed("resample ref", V(lambda c: c.points[O.resample_indices(c, 0.5, cfg.ref_points)]), cloud)
+        ref = timed(
+            "resample ref", V(lambda c: c.points[O.resample_indices(c, 0.5, cfg.ref_points)]), cloud
+        )
         pts = V(lambda c, i: c.points[i])(cloud, idx)
         off = V(lambda p, k: O.off_surface_samples(p, k, cfg))(pts, keys)
         for m in ("matmul", "direct"):
-            timed(f"nearest {m}", V(lambda x, r, m=m: O.nearest_distance(x, r, cfg.nn_chunk, m)), off, ref)
+            timed(
+                f"nearest {m}",
+                V(lambda x, r, m=m: O.nearest_distance(x, r, cfg.nn_chunk, m)),
+                off,
+                ref,
+            )
         timed("carve", V(lambda x, d: O.carve_outside(x, d, rig, 0.003)), off, depth)
         timed("observe_depth", V(lambda d, k: O.observe_depth(d, rig, k, cfg)), depth, keys)
+
 
 if __name__ == "__main__":
     main()

@@ -39,6 +39,9 @@ for name in sys.argv[1:] or list(forms):
     t = time.perf_counter()
     for _ in range(5):
         jax.block_until_ready(f(x, ref))
-    print(f"nearest {name}: compile and first call {c:.1f} s, {(time.perf_counter() - t) / 5 * 1e3:.2f} ms a batch of {B}", flush=True)
+    print(
+        f"nearest {name}: compile and first call {c:.1f} s, {(time.perf_counter() - t) / 5 * 1e3:.2f} ms a batch of {B}",
+        flush=True,
+    )
 if len(out) == 2:
     print("max |difference| m:", float(jnp.max(jnp.abs(out["matmul"] - out["direct2"]))))

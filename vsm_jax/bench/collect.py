@@ -20,7 +20,9 @@ from vsm_jax.robot.description import load_robot
 @dataclasses.dataclass(frozen=True)
 class CollectBenchConfig:
     sizes: str = "160x120,640x480"  # comma list of WIDTHxHEIGHT
-    backends: str | None = None  # comma list of analytic, mjx, opengl (default: all the scene can use)
+    backends: str | None = (
+        None  # comma list of analytic, mjx, opengl (default: all the scene can use)
+    )
     poses: int = 8  # poses timed per backend and size
     batch: int | None = None  # poses per device call (None: by resolution and device)
     points: int = 8192  # surface points per pose

@@ -1,6 +1,7 @@
 """Batched depth rendering: closed-form ray casting of primitive geoms (the collection's
-backend where a scene has no meshes) and MJX ray casting beside MuJoCo Warp's batch renderer (PyPI `mujoco-warp` with `warp-lang`, optional), their throughput and their
-agreement pixel by pixel. Depth is z-depth in metres along each camera's optical axis, inf
+backend where a scene has no meshes) and MJX ray casting beside MuJoCo Warp's batch renderer
+(PyPI `mujoco-warp` with `warp-lang`, optional), their throughput and their agreement pixel
+by pixel. Depth is z-depth in metres along each camera's optical axis, inf
 where a pixel has no return, (B, C, H, W) for B poses and the scene's C cameras.
 
 warp and mujoco_warp are imported on first use only: neither is a dependency of vsm_jax.

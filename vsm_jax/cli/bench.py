@@ -45,7 +45,10 @@ DELEGATED = {
     "damage": ("experiments.bench_damage", "damage identification and recovery, timed"),
     "e2e": ("experiments.bench_e2e", "empty directory to a checkpoint, each stage timed"),
     "torch": ("experiments.bench_torch", "our train step beside the PyTorch reference"),
-    "render": ("experiments.bench_render", "closed-form and MJX depth beside MuJoCo Warp's renderer"),
+    "render": (
+        "experiments.bench_render",
+        "closed-form and MJX depth beside MuJoCo Warp's renderer",
+    ),
     "view": ("experiments.bench_view", "the viewer's re-mesh per slider change"),
 }
 

@@ -1,8 +1,9 @@
 """Collect: the collection job. Joint angles -> rendered depth -> observed samples -> shards.
 
 `Observer` composes the stages (render, then observe) into a compiled batch function per
-robot, settings and batch size (the depth and the observation compiled as two programs at once); `collect` runs it over a pose schedule that depends only on (seed, pose
-id), so an interrupted run resumes bit for bit.
+robot, settings and batch size (the depth and the observation compiled as two programs at
+once); `collect` runs it over a pose schedule that depends only on (seed, pose id), so an
+interrupted run resumes bit for bit.
 """
 
 from __future__ import annotations
@@ -194,7 +195,9 @@ class Observer:
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             f_obs = pool.submit(lambda: self._observe.lower(depth, *rest).compile())
             if self._jax_render:
-                f_ren = pool.submit(lambda: self._render.lower(spec((batch, J), jnp.float32)).compile())
+                f_ren = pool.submit(
+                    lambda: self._render.lower(spec((batch, J), jnp.float32)).compile()
+                )
                 ren, obs = f_ren.result(), f_obs.result()
                 hit = lambda q, index, seed: obs(ren(q), index, seed)  # noqa: E731
             else:

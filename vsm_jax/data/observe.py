@@ -90,6 +90,11 @@ def _in_box(p, cfg: ObserveConfig):
     return inside[..., 0] & inside[..., 1] & inside[..., 2]
 
 
+def _camera(rig: Camera, c: int) -> Camera:
+    """Camera c of a stacked rig."""
+    return jax.tree.map(lambda a: a[c], rig)
+
+
 def _sample_depth(depth, u, v, fill):
     """depth (H, W) at integer pixel coords, `fill` outside the image."""
     H, W = depth.shape
@@ -110,7 +115,7 @@ def _coverage(pts, depth, ok, rig: Camera, cfg: ObserveConfig):
     # one gather a camera (the mask folded into the depth as NaN), the cameras unrolled so
     # the count is one elementwise pass rather than a (C, N) table and a reduction
     masked = jnp.where(ok, depth, jnp.nan)
-    seen = sum(seen_by(masked[c], jax.tree.map(lambda a: a[c], rig)) for c in range(depth.shape[0]))
+    seen = sum(seen_by(masked[c], _camera(rig, c)) for c in range(depth.shape[0]))
     return jnp.maximum(seen, 1)
 
 
@@ -207,7 +212,7 @@ def carve_outside(x, depth, rig: Camera, margin: float):
         return inimg & (z < dmin - margin)
 
     # the cameras unrolled: one elementwise pass, no (C, N) table and reduction
-    free = [free_in(depth[c], jax.tree.map(lambda a: a[c], rig)) for c in range(depth.shape[0])]
+    free = [free_in(depth[c], _camera(rig, c)) for c in range(depth.shape[0])]
     return functools.reduce(jnp.logical_or, free)
 
 

@@ -97,7 +97,11 @@ def ray_box(size, p, v):
         j, k = [a for a in range(3) if a != i]
         for side in (1.0, -1.0):
             tf = _div(side * s[i] - p[i], v[i])
-            ok = (tf >= 0) & (jnp.abs(p[j] + tf * v[j]) <= s[j]) & (jnp.abs(p[k] + tf * v[k]) <= s[k])
+            ok = (
+                (tf >= 0)
+                & (jnp.abs(p[j] + tf * v[j]) <= s[j])
+                & (jnp.abs(p[k] + tf * v[k]) <= s[k])
+            )
             t = jnp.minimum(t, jnp.where(ok, tf, jnp.inf))
     return t
 

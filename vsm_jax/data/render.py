@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from vsm_jax.data.raycast import RAY_FUNCS
+from vsm_jax.data.raycast import RAY_FUNCS, ray_cylinder
 from vsm_jax.data.warp_depth import warp_available
 from vsm_jax.robot import cameras as camlib
 from vsm_jax.robot.cameras import Camera
@@ -112,12 +112,7 @@ def choose_backend(
             f"MJX ray casting cannot see geoms {unsupported} (height field or SDF); use backend 'opengl'"
         )
     if backend == "analytic":
-        others = [f"{model.geom(g).name or g}" for g, t in zip(vis, types) if t not in RAY_FUNCS]
-        if others:
-            raise ValueError(
-                f"the analytic depth backend casts primitive geoms only; {others} are not "
-                "(use backend 'mjx' or 'opengl')"
-            )
+        _non_primitive(model, vis)
     if backend == "warp":
         why = warp_available()
         if why is not None:
@@ -136,25 +131,26 @@ def choose_backend(
 
 def _ray_cylinders(size, pnt, vec):
     """Distance along local rays (G, 3) to cylinders of (radius, half-length) size (G, 3),
-    inf where missed; MJX's ray casting has no cylinder, so the robot's are cast here."""
-    r, h = size[:, 0], size[:, 1]
-    a = vec[:, 0] ** 2 + vec[:, 1] ** 2
-    b = 2.0 * (pnt[:, 0] * vec[:, 0] + pnt[:, 1] * vec[:, 1])
-    c = pnt[:, 0] ** 2 + pnt[:, 1] ** 2 - r**2
-    disc = b * b - 4.0 * a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.where(a > 1e-12, a, 1.0)
-    best = jnp.full(r.shape, jnp.inf)
-    for t in ((-b - sq) / (2 * a_safe), (-b + sq) / (2 * a_safe)):
-        ok = (disc >= 0) & (a > 1e-12) & (t >= 0) & (jnp.abs(pnt[:, 2] + t * vec[:, 2]) <= h)
-        best = jnp.minimum(best, jnp.where(ok, t, jnp.inf))
-    vz = jnp.where(jnp.abs(vec[:, 2]) > 1e-12, vec[:, 2], 1.0)
-    for cap in (h, -h):
-        t = (cap - pnt[:, 2]) / vz
-        x, y = pnt[:, 0] + t * vec[:, 0], pnt[:, 1] + t * vec[:, 1]
-        ok = (jnp.abs(vec[:, 2]) > 1e-12) & (t >= 0) & (x * x + y * y <= r * r)
-        best = jnp.minimum(best, jnp.where(ok, t, jnp.inf))
-    return jnp.min(best) if best.shape[0] else jnp.inf
+    the nearest over all G (inf where every one is missed); MJX's ray casting has no
+    cylinder, so the robot's are cast here, in closed form (`raycast.ray_cylinder`)."""
+    if not size.shape[0]:
+        return jnp.inf
+    t = ray_cylinder(
+        (size[:, 0], size[:, 1]), [pnt[:, i] for i in range(3)], [vec[:, i] for i in range(3)]
+    )
+    return jnp.min(t)
+
+
+def _non_primitive(model: mujoco.MjModel, geoms) -> None:
+    """A one-line error naming the geoms among `geoms` the closed-form caster cannot cast."""
+    others = [
+        f"{model.geom(g).name or g}" for g in geoms if int(model.geom_type[g]) not in RAY_FUNCS
+    ]
+    if others:
+        raise ValueError(
+            f"the analytic depth backend casts primitive geoms only; {others} are not "
+            "(use backend 'mjx' or 'opengl')"
+        )
 
 
 def make_analytic_depth(
@@ -179,19 +175,18 @@ def make_analytic_depth(
     vis = _visible_geoms(model)
     if not include_static:
         vis = vis[model.body_weldid[model.geom_bodyid[vis]] != 0]
-    others = [f"{model.geom(g).name or g}" for g in vis if int(model.geom_type[g]) not in RAY_FUNCS]
-    if others:  # the geoms it would cast, after the static ones are left out
-        raise ValueError(
-            f"the analytic depth backend casts primitive geoms only; {others} are not "
-            "(use backend 'mjx' or 'opengl')"
-        )
+    _non_primitive(model, vis)  # the geoms it would cast, the static ones left out or not
     km = kinematic_copy(model)
     mx = mjx.put_model(km)
     C, H, W = rig.T_base_cam.shape[0], rig.height, rig.width
     Rc, oc = rig.T_base_cam[:, :3, :3], rig.T_base_cam[:, :3, 3]
     # normalised image coordinates, (C, 1, W) and (C, H, 1): a ray is (x, y, 1)
-    x = ((jnp.arange(W, dtype=jnp.float32)[None, :] - rig.cx[:, None]) / rig.fx[:, None])[:, None, :]
-    y = ((jnp.arange(H, dtype=jnp.float32)[None, :] - rig.cy[:, None]) / rig.fy[:, None])[:, :, None]
+    x = ((jnp.arange(W, dtype=jnp.float32)[None, :] - rig.cx[:, None]) / rig.fx[:, None])[
+        :, None, :
+    ]
+    y = ((jnp.arange(H, dtype=jnp.float32)[None, :] - rig.cy[:, None]) / rig.fy[:, None])[
+        :, :, None
+    ]
     # the groups cast together: (geom type, indices into vis, sizes (3, n, 1, 1, 1) or floats)
     groups = []
     for typ in sorted({int(t) for t in model.geom_type[vis]}):
@@ -200,8 +195,10 @@ def make_analytic_depth(
             sz = np.asarray(model.geom_size[vis[sel]], np.float32).T[:, :, None, None, None]
             groups.append((typ, sel, [jnp.asarray(a) for a in sz]))
         else:
-            groups += [(typ, sel[i : i + 1], [float(a) for a in model.geom_size[vis[g]]])
-                       for i, g in enumerate(sel)]
+            groups += [
+                (typ, sel[i : i + 1], [float(a) for a in model.geom_size[vis[g]]])
+                for i, g in enumerate(sel)
+            ]
     gid = jnp.asarray(vis, jnp.int32)
 
     host = mujoco.MjData(km)

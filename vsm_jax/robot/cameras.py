@@ -337,7 +337,9 @@ def cross3(a, b):
 
 def rotate(R, p):
     """R (3, 3) applied to points p (..., 3)."""
-    return jnp.stack([R[i, 0] * p[..., 0] + R[i, 1] * p[..., 1] + R[i, 2] * p[..., 2] for i in range(3)], -1)
+    return jnp.stack(
+        [R[i, 0] * p[..., 0] + R[i, 1] * p[..., 1] + R[i, 2] * p[..., 2] for i in range(3)], -1
+    )
 
 
 def _to_base(cam: Camera, p_cam):
