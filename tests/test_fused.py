@@ -69,14 +69,21 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False):
+def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=()):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
     order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads
     an input block before its sines, reuses an accumulator before its block is done or takes
     a block's sines before its GEMM groups have completed (wgmma.wait_group semantics: all
-    but the n most recent groups)."""
-    from vsm_jax.kernels.wgmma import _CH, blocks, rows, schedule
+    but the n most recent groups). poly: the sine blocks taken by the float32 polynomial
+    (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes."""
+    from vsm_jax.core.sine import turn_sin
+    from vsm_jax.kernels.wgmma import _CH, _INV_2PI, blocks, rows, schedule
+
+    def sine(z, block):
+        if block not in poly:
+            return np.sin(z)
+        return turn_sin((z * _INV_2PI).astype(np.float32)).astype(np.float64)
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
     kc, kh = C // _CH, H // _CH
@@ -87,8 +94,8 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False):
         v = vec[p]
         w0 = np.stack([np.concatenate([v[r_w0[d] + k] for k in range(kc)]) for d in range(3)])
         b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
-        h0 = np.sin(x[p] @ w0 + b0)
-        h = {(-1, k): h0[:, k * _CH : (k + 1) * _CH] for k in range(kc)}
+        z0 = x[p] @ w0 + b0
+        h = {(-1, k): sine(z0[:, k * _CH : (k + 1) * _CH], k) for k in range(kc)}
         acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
         for op, j, k in schedule(kc, kh, n_hidden, pipeline):
             li, n, nk, first = bl[j]
@@ -104,7 +111,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False):
                 continue
             in_flight = in_flight[len(in_flight) - k :] if k else []
             assert j not in in_flight, f"block {j}'s sines before its GEMMs completed"
-            a = np.sin(acc[s] + (0.0 if pipeline else bias))
+            a = sine(acc[s] + (0.0 if pipeline else bias), kc + j)
             owner[s] = None
             if li < n_hidden:
                 h[(li, n)] = a
@@ -164,6 +171,47 @@ def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
     assert W.ring_need(1, 2, 2, True, resident=2) == 4
 
 
+def test_turn_sin_against_numpy_sine():
+    """The FMA-pipe sine of the Mosaic kernel's `poly` blocks, evaluated in float32 as the
+    kernel does, against float64 sin(2 pi t) over the phases the layers reach (|z| up to
+    ~300 rad at omega0 = 30)."""
+    from vsm_jax.core.sine import turn_sin
+
+    t = np.linspace(-50.0, 50.0, 1_000_001, dtype=np.float32)
+    got = turn_sin(t)
+    assert got.dtype == np.float32
+    err = np.abs(got.astype(np.float64) - np.sin(2 * np.pi * t.astype(np.float64)))
+    assert err.max() < 2.6e-4, err.max()
+    # the reduction hits every half-turn boundary without a jump
+    edges = np.arange(-20, 21, dtype=np.float32) * np.float32(0.5)
+    for d in (0.0, 1e-6, -1e-6):
+        e = edges + np.float32(d)
+        assert np.abs(turn_sin(e) - np.sin(2 * np.pi * e.astype(np.float64))).max() < 2.6e-4
+
+
+def test_wgmma_poly_blocks_keep_the_field(trained):
+    """Sine blocks moved to the float32 polynomial (`WgmmaConfig.poly`) keep the kernel's
+    field within the bf16 kernel's own error of the f32 model, in both schedules."""
+    from vsm_jax.kernels import wgmma as W
+
+    rng = np.random.default_rng(9)
+    x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 300, 3)).astype(np.float32)
+    a = rng.uniform(-1.5, 1.5, (2, 4)).astype(np.float32)
+    folded = fused.fold(trained, jnp.asarray(a), "float32")
+    chunks, vec = W.pack(folded)
+    C, H = folded["w1"].shape
+    nh = len(folded["hidden"])
+    ref = np.asarray(_reference(trained, x, a))
+    for pipeline, poly in ((False, (0, 2, 4)), (True, tuple(range(7)))):
+        got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, poly) + float(folded["b_out"][0])
+        err = np.abs(got - ref)
+        assert np.median(err) < 3e-4 and err.max() < 3e-3, (poly, np.median(err), err.max())
+    with pytest.raises(ValueError, match="sine blocks"):
+        W.check_config(C, H, nh, WgmmaConfig(poly=(7,)))
+    with pytest.raises(ValueError, match="poly"):
+        WgmmaConfig(poly=[1])
+
+
 def _kernel_mlir(cfg, folded):
     """The Mosaic GPU kernel's MLIR for cfg, as the lowering hands it to its serialiser."""
     from jax import export
@@ -195,8 +243,10 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(pipeline=True),
         WgmmaConfig(resident=2),
         WgmmaConfig(pipeline=True, resident=2, regs=240),
+        WgmmaConfig(pipeline=True, poly=(2, 4, 6)),
+        WgmmaConfig(poly=(0, 3)),
     ],
-    ids=["pipeline", "resident2", "pipeline-resident2-regs240"],
+    ids=["pipeline", "resident2", "pipeline-resident2-regs240", "pipeline-poly", "poly"],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     """Each schedule variant lowers for CUDA, and its compute warpgroups commit wgmma groups
@@ -214,6 +264,11 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     ]
     want = ["C" if op == "mma" else f"W{n}" for op, _, n in W.schedule(1, 2, 2, cfg.pipeline)]
     assert got == want
+    # the MUFU takes the sines of the blocks not given to the polynomial: 64 values a thread
+    # a 64 x 128 block, per compute warpgroup's code path; the polynomial's range reduction
+    # reaches the module unfolded (t + 1.5 * 2**23, then minus it)
+    assert text.count("sin.approx.f32") == 64 * (7 - len(cfg.poly))
+    assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 

@@ -80,6 +80,11 @@
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
+#   ncu [CONFIG...]      the forward kernel under Nsight Compute, one process per configuration
+#                        (default: wgmma:5 wgmma:pipe), NCU_POINTS (4194304) points: the
+#                        third launch's speed of light, pipe and warp-stall sections, then the
+#                        per-pipe instruction rates; Mosaic GPU's PTX, ptxas report and SASS
+#                        -> ncu-CONFIG.txt, pipes-CONFIG.txt, dump-CONFIG/, fused_probe.jsonl
 #
 # Every step runs under `timeout` (T seconds, default 540), so a hung compile cannot take the
 # job's other outputs with it.
@@ -105,7 +110,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
+JOBS=" ncu warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -330,6 +335,30 @@ case $JOB in
     pack ;;
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
+  ncu)
+    [ $# -gt 0 ] || set -- wgmma:5 wgmma:pipe
+    NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
+    [ -n "$NCU" ] || { echo "gpu_run.sh: error: ncu not found" | tee -a "$W/ncu.log"; pack; exit 1; }
+    # the per-pipe counters this ncu knows, as percentages of their peaks
+    pipes=$("$NCU" --query-metrics 2>/dev/null | awk '{print $1}' \
+      | grep -E '^(sm__inst_executed_pipe_[a-z0-9_]+|sm__pipe_[a-z0-9_]+_cycles_active)$' \
+      | sed 's/$/.avg.pct_of_peak_sustained_active/' | paste -sd, -)
+    for c in "$@"; do
+      tag=$(echo "$c" | tr ':,' '-_')
+      mkdir -p "$W/dump-$tag"
+      # launches: 1 the error check, 2 three poses, 3 the first timed one (profiled)
+      step "ncu-$tag.txt" env MOSAIC_GPU_DUMP_TO="$W/dump-$tag" MOSAIC_GPU_DUMP_PTX=1 \
+        MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 "$NCU" --clock-control none \
+        -k regex:mosaic_gpu --launch-skip 2 --launch-count 1 --section SpeedOfLight \
+        --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
+        --section WarpStateStats --section InstructionStats --section SchedulerStats \
+        --section Occupancy --section LaunchStats --section SourceCounters \
+        --print-details all "$PY" tools/gpu_fused_probe.py "$W" "$c" "${NCU_POINTS:-4194304}"
+      mkdir -p "$W/pipes"
+      [ -z "$pipes" ] || step "pipes-$tag.txt" "$NCU" --clock-control none -k regex:mosaic_gpu \
+        --launch-skip 2 --launch-count 1 --metrics "$pipes" \
+        "$PY" tools/gpu_fused_probe.py "$W/pipes" "$c" "${NCU_POINTS:-4194304}"
+    done ;;
   probe)
     [ $# -gt 0 ] || set -- wgmma:5 128:2:8:1:raw xla
     for c in "$@"; do

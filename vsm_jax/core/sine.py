@@ -60,3 +60,26 @@ def sin(x, sine: str):
 
 def sincos(z, sine: str):
     return fast_sincos(z) if sine == "fast" else (jnp.sin(z), jnp.cos(z))
+
+
+# sin(2 pi r) = r P(r^2) on |r| <= 1/2, odd minimax of degree 7 (fitted by Lawson's iteration
+# in float64): |error| < 2.6e-4, an eighth of the bf16 rounding it is followed by in the GEMM
+# kernels. Highest power first.
+TURN_SIN_COEFFS = (-56.08685302734375, 77.93052673339844, -41.09375, 6.2786359786987305)
+_ROUND = 12582912.0  # 1.5 * 2**23: t + _ROUND - _ROUND is t rounded to an integer (|t| < 2**22)
+
+
+def turn_sin(t):
+    """sin(2 pi t) for t in turns, of float32 multiply/add alone (no special-function unit, no
+    rounding instruction): t - round(t) by the 1.5 * 2**23 trick, then the odd polynomial.
+    |error| < 2.6e-4 for |t| < 2**21. The Mosaic GPU kernel gives some of its sines to this so
+    that the FMA pipes take a share of the MUFU's work (`WgmmaConfig.poly`). For that kernel
+    and numpy only: XLA's simplifier folds (t + c) - c to t, so under jit it returns garbage;
+    the kernel's LLVM keeps IEEE order (contraction is its only fast-math flag)."""
+    r = t - ((t + _ROUND) - _ROUND)
+    s = r * r
+    c = TURN_SIN_COEFFS
+    p = c[0] * s + c[1]
+    p = p * s + c[2]
+    p = p * s + c[3]
+    return p * r

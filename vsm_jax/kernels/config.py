@@ -54,8 +54,19 @@ class WgmmaConfig:
     # registers a compute-warpgroup thread gets by setmaxnreg (the memory warpgroup gets
     # what is left of the launch's 168 x 384: 504 - 2 x regs, at least 24)
     regs: int = 232
+    # sine blocks whose sines run as a float32 polynomial on the FMA pipes
+    # (`core.sine.turn_sin`) instead of the MUFU: 0 .. kc-1 the coordinate layer's 128-column
+    # blocks, then kc + j the head's output blocks in `wgmma.blocks` order. A share of the
+    # sines on the FMA pipes runs beside the MUFU's (1 MUFU op against ~9 FMA-pipe ops a sine)
+    poly: tuple = ()
 
     def __post_init__(self):
+        if not isinstance(self.poly, tuple) or not all(
+            isinstance(b, int) and b >= 0 for b in self.poly
+        ):
+            raise ValueError(
+                f"WgmmaConfig.poly must be a tuple of sine-block indices >= 0, got {self.poly!r}"
+            )
         if self.slots is not None and (not isinstance(self.slots, int) or self.slots < 1):
             raise ValueError(
                 f"WgmmaConfig.slots must be a positive integer or None, got {self.slots!r}"

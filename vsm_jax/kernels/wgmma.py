@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from vsm_jax.core.fieldgrad import body_config
+from vsm_jax.core.sine import turn_sin
 from vsm_jax.kernels.config import WgmmaConfig
 
 _BM = 64  # points per compute warpgroup (the wgmma M)
@@ -55,6 +56,8 @@ def _plan(C: int, H: int, n_hidden: int):
         for k in range(K // _CH)
     ]
 
+
+_INV_2PI = 0.15915494309189535  # radians to turns, for the polynomial sine blocks
 
 _MAX_CHUNKS = 6  # ring + resident chunks: 6 x 32 KB of weights + ~25 KB of x, vectors, output
 _SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
@@ -145,6 +148,12 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     chunks must fit shared memory."""
     n_chunks = len(_plan(C, H, n_hidden))
     kc, kh = C // _CH, H // _CH
+    n_sine = kc + len(blocks(kc, kh, n_hidden))
+    if any(b >= n_sine for b in cfg.poly):
+        raise ValueError(
+            f"poly={cfg.poly}: this network has {n_sine} sine blocks (0..{n_sine - 1}: the "
+            f"coordinate layer's {kc}, then the head's)"
+        )
     slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden)
     if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
         fits = [
@@ -237,6 +246,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     bl = blocks(kc, kh, n_hidden)
     ops = schedule(kc, kh, n_hidden, cfg.pipeline)
     pingpong = cfg.pingpong
+    poly = frozenset(cfg.poly)
     mem_regs = 504 - 2 * cfg.regs  # the rest of the launch's 168 x 384 registers
 
     tile = _WGS * _BM
@@ -283,9 +293,19 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     plgpu.barrier_arrive(sched)
                     plgpu.barrier_wait(sched)
 
-            def col(slot, r):  # a row of `vec` as a column-indexed vector, broadcast
+            def col(slot, r, scale=None):  # a row of `vec` as a column vector, broadcast
                 v = plgpu.load(v_smem.at[slot, r], (), layout=col_l)
+                if scale is not None:  # scaled once a column, before the broadcast
+                    v = v * scale
                 return lax.broadcast_in_dim(v, (_BM, _CH), [1])
+
+            def head_sine(s2, j, acc, bias_row=None):
+                """Block j's sines of acc (+ the bias row, where acc does not hold it yet):
+                the MUFU's, or the FMA pipes' polynomial in turns."""
+                if kc + j in poly:
+                    b = 0.0 if bias_row is None else col(s2, bias_row, _INV_2PI)
+                    return turn_sin(acc * _INV_2PI + b)
+                return jnp.sin(acc if bias_row is None else acc + col(s2, bias_row))
 
             def coord_layer(s2):
                 plgpu.barrier_wait(x_full.at[s2])
@@ -298,10 +318,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 ]
                 h = []
                 for k in range(kc):  # 3 -> C on the FMA pipes, in f32
-                    z = col(s2, r_b[0] + k)
+                    sc = _INV_2PI if k in poly else None  # the polynomial's blocks in turns
+                    z = col(s2, r_b[0] + k, sc)
                     for d in range(3):
-                        z = z + xs[d] * col(s2, r_w0[d] + k)
-                    h.append(jnp.sin(z).astype(jnp.bfloat16))
+                        z = z + xs[d] * col(s2, r_w0[d] + k, sc)
+                    h.append((turn_sin(z) if k in poly else jnp.sin(z)).astype(jnp.bfloat16))
                 return h
 
             def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
@@ -323,7 +344,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         acc = pl.run_scoped(mma, plgpu.ACC((_BM, _CH), jnp.float32))
                         for k in range(nk):
                             free(first + k)
-                        a = jnp.sin(acc + col(s2, r_b[li + 1] + n))
+                        a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
                         if li < n_hidden:
                             new.append(a.astype(jnp.bfloat16))
                         else:
@@ -345,7 +366,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                                 acc[...] = col(s2, r_b[li + 1] + n)
                             plgpu.wgmma(acc, h[(li - 1, k)], weights(first + k))
                             continue
-                        a = jnp.sin(plgpu.wgmma_accumulator_load(acc, wait_n=k))
+                        a = head_sine(s2, j, plgpu.wgmma_accumulator_load(acc, wait_n=k))
                         for i in range(nk):
                             free(first + i)
                         if li < n_hidden:
