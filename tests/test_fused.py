@@ -189,6 +189,29 @@ def test_turn_sin_against_numpy_sine():
         assert np.abs(turn_sin(e) - np.sin(2 * np.pi * e.astype(np.float64))).max() < 2.6e-4
 
 
+def test_bf16_by_bits_rounds_like_the_conversion():
+    """The integer bf16 packing (`WgmmaConfig.int_pack`) against XLA's round-to-nearest-even
+    conversion: the same bf16 everywhere but at exact ties, where it is one ulp away from zero."""
+    from vsm_jax.kernels.wgmma import bf16_by_bits
+
+    rng = np.random.default_rng(3)
+    a = np.concatenate(
+        [rng.uniform(-1, 1, 200_000), rng.normal(0, 30, 100_000), [0.0, -0.0, 1.0, -1.0]]
+    ).astype(np.float32)
+    # exact ties: bf16 values plus half their ulp
+    ties = (rng.integers(-(2**15), 2**15, 1000).astype(np.int32) << 16) | 0x8000
+    ties = ties[np.isfinite(ties.view(np.float32))].view(np.float32)
+    x = np.concatenate([a, ties])
+    got = np.asarray(jax.jit(bf16_by_bits)(jnp.asarray(x))).astype(np.float32)
+    want = np.asarray(jnp.asarray(x).astype(jnp.bfloat16)).astype(np.float32)
+    tie = (x.view(np.int32) & 0xFFFF) == 0x8000
+    assert tie.sum() >= 900
+    np.testing.assert_array_equal(got[~tie], want[~tie])
+    # at ties: away from zero in magnitude, one bf16 ulp (2**16 in the f32 bits) at most
+    step = (np.abs(got[tie]).view(np.int32) - np.abs(want[tie]).view(np.int32)) >> 16
+    assert set(np.unique(step)) <= {0, 1}
+
+
 def test_wgmma_poly_blocks_keep_the_field(trained):
     """Sine blocks moved to the float32 polynomial (`WgmmaConfig.poly`) keep the kernel's
     field within the bf16 kernel's own error of the f32 model, in both schedules."""
@@ -244,9 +267,9 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(resident=2),
         WgmmaConfig(pipeline=True, resident=2, regs=240),
         WgmmaConfig(pipeline=True, poly=(2, 4, 6)),
-        WgmmaConfig(poly=(0, 3)),
+        WgmmaConfig(poly=(0, 3), int_pack=True),
     ],
-    ids=["pipeline", "resident2", "pipeline-resident2-regs240", "pipeline-poly", "poly"],
+    ids=["pipeline", "resident2", "pipeline-resident2-regs240", "pipeline-poly", "poly-intpack"],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     """Each schedule variant lowers for CUDA, and its compute warpgroups commit wgmma groups

@@ -7,7 +7,7 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
 wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
 slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident chunks, rN =
 N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial
-(e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6).
+ipack = bf16 by integer rounding (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6).
 """
 
 import json
@@ -52,6 +52,8 @@ def wgmma_config(what):
             kw["pipeline"] = True
         elif t.startswith("res") and t[3:].isdigit():
             kw["resident"] = int(t[3:])
+        elif t == "ipack":
+            kw["int_pack"] = True
         elif t.startswith("poly") and all(b.isdigit() for b in t[4:].split(",")):
             kw["poly"] = tuple(int(b) for b in t[4:].split(","))
         elif t.startswith("r") and t[1:].isdigit():

@@ -59,6 +59,9 @@ class WgmmaConfig:
     # blocks, then kc + j the head's output blocks in `wgmma.blocks` order. A share of the
     # sines on the FMA pipes runs beside the MUFU's (1 MUFU op against ~9 FMA-pipe ops a sine)
     poly: tuple = ()
+    # activations to bf16 by integer rounding (add half an ulp, keep the high 16 bits: ALU
+    # ops) instead of the F2FP conversion; rounds half away from zero rather than to even
+    int_pack: bool = False
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(

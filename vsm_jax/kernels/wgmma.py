@@ -178,6 +178,17 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     return slots
 
 
+def bf16_by_bits(a):
+    """float32 -> bfloat16 by integer ops alone (`WgmmaConfig.int_pack`): add half a bf16 ulp
+    to the bits and keep the high 16. Sign-magnitude bits make that |a| rounded half away from
+    zero, either sign: the F2FP conversion's round-to-nearest-even except at exact ties. For
+    finite a (the kernel's sines)."""
+    bits = lax.bitcast_convert_type(a, jnp.int32) + 0x8000
+    return lax.bitcast_convert_type(
+        lax.shift_right_logical(bits, 16).astype(jnp.int16), jnp.bfloat16
+    )
+
+
 def supports(params: dict) -> bool:
     """Whether the kernel covers this network: `fused.fold`'s (one coordinate layer, no
     attached part) with coordinate and head widths of 128 or 256 (wider layers hold more
@@ -299,6 +310,9 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     v = v * scale
                 return lax.broadcast_in_dim(v, (_BM, _CH), [1])
 
+            def to_bf16(a):  # the next GEMM's A operand
+                return bf16_by_bits(a) if cfg.int_pack else a.astype(jnp.bfloat16)
+
             def head_sine(s2, j, acc, bias_row=None):
                 """Block j's sines of acc (+ the bias row, where acc does not hold it yet):
                 the MUFU's, or the FMA pipes' polynomial in turns."""
@@ -322,7 +336,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     z = col(s2, r_b[0] + k, sc)
                     for d in range(3):
                         z = z + xs[d] * col(s2, r_w0[d] + k, sc)
-                    h.append((turn_sin(z) if k in poly else jnp.sin(z)).astype(jnp.bfloat16))
+                    h.append(to_bf16(turn_sin(z) if k in poly else jnp.sin(z)))
                 return h
 
             def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
@@ -346,7 +360,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                             free(first + k)
                         a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
                         if li < n_hidden:
-                            new.append(a.astype(jnp.bfloat16))
+                            new.append(to_bf16(a))
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
@@ -370,7 +384,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         for i in range(nk):
                             free(first + i)
                         if li < n_hidden:
-                            h[(li, n)] = a.astype(jnp.bfloat16)
+                            h[(li, n)] = to_bf16(a)
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
