@@ -268,8 +268,18 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(pipeline=True, resident=2, regs=240),
         WgmmaConfig(pipeline=True, poly=(2, 4, 6)),
         WgmmaConfig(poly=(0, 3), int_pack=True),
+        WgmmaConfig(cluster=2),
+        WgmmaConfig(cluster=2, pipeline=True, resident=2),
     ],
-    ids=["pipeline", "resident2", "pipeline-resident2-regs240", "pipeline-poly", "poly-intpack"],
+    ids=[
+        "pipeline",
+        "resident2",
+        "pipeline-resident2-regs240",
+        "pipeline-poly",
+        "poly-intpack",
+        "cluster2",
+        "cluster2-pipeline-resident2",
+    ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     """Each schedule variant lowers for CUDA, and its compute warpgroups commit wgmma groups
@@ -292,6 +302,11 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     # reaches the module unfolded (t + 1.5 * 2**23, then minus it)
     assert text.count("sin.approx.f32") == 64 * (7 - len(cfg.poly))
     assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
+    # in clusters of two every weight chunk is one multicast copy, and the pair's CTAs free
+    # slots and exit through barriers of both
+    n_chunks = 2 + 4 * 2
+    assert text.count("multicast") == (n_chunks if cfg.cluster == 2 else 0)
+    assert ("gpu.cluster_block_id" in text) == (cfg.cluster == 2)
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 

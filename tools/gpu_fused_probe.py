@@ -6,8 +6,9 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
 
 wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
 slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident chunks, rN =
-N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial
-ipack = bf16 by integer rounding (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6).
+N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
+ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), smsN = N
+persistent CTAs (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128).
 """
 
 import json
@@ -52,6 +53,10 @@ def wgmma_config(what):
             kw["pipeline"] = True
         elif t.startswith("res") and t[3:].isdigit():
             kw["resident"] = int(t[3:])
+        elif t.startswith("cl") and t[2:].isdigit():
+            kw["cluster"] = int(t[2:])
+        elif t.startswith("sms") and t[3:].isdigit():
+            continue  # the CTA count, read by wgmma_probe
         elif t == "ipack":
             kw["int_pack"] = True
         elif t.startswith("poly") and all(b.isdigit() for b in t[4:].split(",")):
@@ -120,6 +125,9 @@ def wgmma_probe(row, what, params, x, a):
     from vsm_jax.kernels import wgmma as W
 
     kw = dict(cfg=wgmma_config(what))
+    sms = [int(t[3:]) for t in what.split(":") if t.startswith("sms") and t[3:].isdigit()]
+    if sms:
+        kw["num_sms"] = sms[-1]
     row["config"] = repr(kw["cfg"])
     fo = F.fold(params, a)
     c = compile_and_check(

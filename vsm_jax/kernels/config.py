@@ -62,6 +62,9 @@ class WgmmaConfig:
     # activations to bf16 by integer rounding (add half an ulp, keep the high 16 bits: ALU
     # ops) instead of the F2FP conversion; rounds half away from zero rather than to even
     int_pack: bool = False
+    # CTAs a cluster: 2 runs the CTAs in pairs that take their weight chunks by one multicast
+    # copy (each loads half of a chunk into both), half the weight traffic from L2
+    cluster: int = 1
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(
@@ -70,6 +73,8 @@ class WgmmaConfig:
             raise ValueError(
                 f"WgmmaConfig.poly must be a tuple of sine-block indices >= 0, got {self.poly!r}"
             )
+        if self.cluster not in (1, 2):
+            raise ValueError(f"WgmmaConfig.cluster must be 1 or 2, got {self.cluster!r}")
         if self.slots is not None and (not isinstance(self.slots, int) or self.slots < 1):
             raise ValueError(
                 f"WgmmaConfig.slots must be a positive integer or None, got {self.slots!r}"

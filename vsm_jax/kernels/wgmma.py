@@ -267,7 +267,14 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     Np = N + n_pad
     T = Np // tile
     total = P * T
-    G = min(num_sms or _num_sms(), total)
+    cl = cfg.cluster
+    # CTAs: one per SM; in clusters of two, an even count whose pairs take equally many tiles
+    # (each weight chunk is one copy for both), the last ones recomputing a tile unstored
+    G = (
+        min(num_sms or _num_sms(), total)
+        if cl == 1
+        else max(2, min(num_sms or _num_sms(), total) // 2 * 2)
+    )
 
     layout = plgpu.Layout.WGMMA
     row_l, col_l = layout.reduce(1), layout.reduce(0)
@@ -278,11 +285,29 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         return (c - res) % slots
 
     def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, bars):
-        x_full, v_full, x_free, w_full, w_free, sched, *r_full = bars
+        x_full, v_full, x_free, w_full, w_free, sched, done, *r_full = bars
         r_full = r_full[0] if res else None
         wg = lax.axis_index("wg")
-        sm = lax.axis_index("sm")
-        n_tiles = (total - sm + G - 1) // G  # this CTA's tiles: sm, sm + G, ...
+        if cl == 1:
+            sm = lax.axis_index("sm")
+            n_tiles = (total - sm + G - 1) // G  # this CTA's tiles: sm, sm + G, ...
+        else:
+            sm = lax.axis_index("sm") * cl + lax.axis_index("cl")
+            n_tiles = (total + G - 1) // G  # the same count for both CTAs of a pair
+
+        def tile_of(i):  # tile i of this CTA: pose, tile within the pose, whether it is stored
+            g = sm + i * G
+            gc = jnp.minimum(g, total - 1)
+            return gc // T, gc % T, g < total
+
+        def load_weights(c, dst, bar):  # one copy a chunk; a pair's CTAs each load half
+            kw = dict(collective_axes="cl") if cl > 1 else {}
+            plgpu.copy_gmem_to_smem(w_ref.at[c], dst, bar, **kw)
+
+        def finish():  # a pair's CTAs exit together: neither signals a CTA that has left
+            if cl > 1:
+                plgpu.barrier_arrive(done)
+                plgpu.barrier_wait(done)
 
         def weights(c):  # chunk c's shared-memory ref, after waiting for it if streamed
             if c < res:
@@ -394,15 +419,20 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 return pl.run_scoped(run, acc_t, acc_t)
 
             def tile_body(i, carry):
-                g = sm + i * G
-                p, t = g // T, g % T
+                p, t, stored = tile_of(i)
                 s2 = lax.rem(i, 2)
                 out = pipelined_tile(s2) if cfg.pipeline else serial_tile(s2)
                 plgpu.barrier_arrive(x_free.at[s2])
                 plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # o_smem's last copy has read it
                 o_smem.at[wg][...] = out
                 plgpu.commit_smem()
-                plgpu.copy_smem_to_gmem(o_smem.at[wg], o_ref.at[p, pl.ds(t * tile + wg * _BM, _BM)])
+
+                @pl.when(stored)
+                def _():
+                    plgpu.copy_smem_to_gmem(
+                        o_smem.at[wg], o_ref.at[p, pl.ds(t * tile + wg * _BM, _BM)]
+                    )
+
                 return carry
 
             for c in range(res):  # the resident chunks, loaded once
@@ -413,16 +443,16 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             if pingpong:
                 pl.when(wg == 0)(rendezvous)
             plgpu.wait_smem_to_gmem(0)
+            finish()
 
         @pl.when(wg == _WGS)
         def _memory():
             plgpu.set_max_registers(mem_regs, action="decrease")
             for c in range(res):
-                plgpu.copy_gmem_to_smem(w_ref.at[c], r_smem.at[c], r_full.at[c])
+                load_weights(c, r_smem.at[c], r_full.at[c])
 
             def tile_body(i, carry):
-                g = sm + i * G
-                p, t = g // T, g % T
+                p, t, _ = tile_of(i)
                 s2 = lax.rem(i, 2)
 
                 @pl.when(i >= 2)
@@ -443,12 +473,23 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         def _(slot=slot):
                             plgpu.barrier_wait(w_free.at[slot])
 
-                    plgpu.copy_gmem_to_smem(w_ref.at[c], w_smem.at[slot], w_full.at[slot])
+                    load_weights(c, w_smem.at[slot], w_full.at[slot])
                 return carry
 
             lax.fori_loop(0, n_tiles, tile_body, 0)
+            finish()
 
     w_t = dict(transforms=(tiling, swizzle))
+    if cl == 1:
+        w_free_bar = plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots)
+        done_bar = plgpu.Barrier()  # unused
+        launch = dict(grid=(G,), grid_names=("sm",))
+    else:  # a slot is refilled (in both CTAs) once the compute warpgroups of both freed it
+        w_free_bar = plgpu.ClusterBarrier(
+            collective_axes=("cl",), num_arrivals=_WGS, num_barriers=slots
+        )
+        done_bar = plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=_WGS + 1)
+        launch = dict(grid=(G // cl,), grid_names=("sm",), cluster=(cl,), cluster_names=("cl",))
     out = plgpu.kernel(
         body,
         out_type=jax.ShapeDtypeStruct((P, Np), jnp.float32),
@@ -463,13 +504,13 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.Barrier(num_barriers=2),
                 plgpu.Barrier(num_arrivals=_WGS, num_barriers=2),
                 plgpu.Barrier(num_barriers=slots),
-                plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots),
+                w_free_bar,
                 plgpu.Barrier(num_arrivals=_WGS),
+                done_bar,
             )
             + ((plgpu.Barrier(num_barriers=res),) if res else ()),
         ],
-        grid=(G,),
-        grid_names=("sm",),
+        **launch,
         num_threads=_WGS + 1,
         thread_name="wg",
         compiler_params=plgpu.CompilerParams(approx_math=True),
