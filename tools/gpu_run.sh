@@ -347,7 +347,9 @@ case $JOB in
       tag=$(echo "$c" | tr ':,' '-_')
       mkdir -p "$W/dump-$tag"
       # launches: 1 the error check, 2 three poses, 3 the first timed one (profiled)
-      step "ncu-$tag.txt" env MOSAIC_GPU_DUMP_TO="$W/dump-$tag" MOSAIC_GPU_DUMP_PTX=1 \
+      # XLA's GEMM autotuning under ncu takes minutes (every trial launch is intercepted)
+      step "ncu-$tag.txt" env XLA_FLAGS=--xla_gpu_autotune_level=0 \
+        MOSAIC_GPU_DUMP_TO="$W/dump-$tag" MOSAIC_GPU_DUMP_PTX=1 \
         MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 "$NCU" --clock-control none \
         -k regex:mosaic_gpu --launch-skip 2 --launch-count 1 --section SpeedOfLight \
         --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
@@ -355,7 +357,8 @@ case $JOB in
         --section Occupancy --section LaunchStats --section SourceCounters \
         --print-details all "$PY" tools/gpu_fused_probe.py "$W" "$c" "${NCU_POINTS:-4194304}"
       mkdir -p "$W/pipes"
-      [ -z "$pipes" ] || step "pipes-$tag.txt" "$NCU" --clock-control none -k regex:mosaic_gpu \
+      [ -z "$pipes" ] || step "pipes-$tag.txt" env XLA_FLAGS=--xla_gpu_autotune_level=0 \
+        "$NCU" --clock-control none -k regex:mosaic_gpu \
         --launch-skip 2 --launch-count 1 --metrics "$pipes" \
         "$PY" tools/gpu_fused_probe.py "$W/pipes" "$c" "${NCU_POINTS:-4194304}"
     done ;;
