@@ -268,8 +268,8 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(pipeline=True, resident=2, regs=240),
         WgmmaConfig(pipeline=True, poly=(2, 4, 6)),
         WgmmaConfig(poly=(0, 3), int_pack=True),
-        WgmmaConfig(cluster=2),
-        WgmmaConfig(cluster=2, pipeline=True, resident=2),
+        WgmmaConfig(cluster=1),
+        WgmmaConfig(cluster=1, pipeline=True, resident=2),
     ],
     ids=[
         "pipeline",
@@ -277,8 +277,8 @@ def _kernel_mlir(cfg, folded):
         "pipeline-resident2-regs240",
         "pipeline-poly",
         "poly-intpack",
-        "cluster2",
-        "cluster2-pipeline-resident2",
+        "unpaired",
+        "unpaired-pipeline-resident2",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):

@@ -38,8 +38,9 @@ class KernelConfig:
 @dataclasses.dataclass(frozen=True)
 class WgmmaConfig:
     """The Mosaic GPU forward kernel's schedule (`kernels.wgmma.wgmma_forward`). The defaults
-    are the layout measured at 1.53e9 points/s on an H100 (docs/speed.md); the other fields
-    are opt-in variants, to be made defaults only by a measurement on the card."""
+    are the fastest layout measured on an H100, 1.65e9 points/s with the weights multicast to
+    CTA pairs (docs/speed.md); the other fields are opt-in variants, to be made defaults only
+    by a measurement on the card."""
 
     slots: int | None = None  # weight ring slots, 32 KB each (None: wgmma.default_slots)
     # FlashAttention-3's ping-pong: the two compute warpgroups alternate by a barrier
@@ -63,8 +64,9 @@ class WgmmaConfig:
     # ops) instead of the F2FP conversion; rounds half away from zero rather than to even
     int_pack: bool = False
     # CTAs a cluster: 2 runs the CTAs in pairs that take their weight chunks by one multicast
-    # copy (each loads half of a chunk into both), half the weight traffic from L2
-    cluster: int = 1
+    # copy (each loads half of a chunk into both), half the weight traffic from L2; measured
+    # 1.07x the unpaired CTAs in one run on an H100 (1 keeps them unpaired)
+    cluster: int = 2
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(

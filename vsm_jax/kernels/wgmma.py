@@ -12,10 +12,13 @@ registers the activations take leave room for one CTA per SM, so nothing overlap
   while one warpgroup waits on its tensor-core work the other takes its sines (MUFU).
 
 The CTAs are persistent (one per SM, looping over tiles of points), so the weight stream
-never drains between tiles. Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate
-layer in f32 on the FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
-(`tools/gpu_fused_probe.py OUT wgmma:5`, 16.8 M points of one pose, docs/speed.md): 1.53e9
-points/s on an H100 against 8.65e8 for the Triton kernel in the same call, the same error.
+never drains between tiles, and run in clusters of two whose memory warpgroups each load half
+of every weight chunk into both CTAs' shared memory (TMA multicast): half the weight traffic
+from L2. Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate layer in f32 on the
+FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
+(`tools/gpu_fused_probe.py OUT wgmma`, 16.8 M points of one pose, docs/speed.md): 1.65e9
+points/s on an H100, 1.54e9 with unpaired CTAs in the same run (8.65e8 for the Triton kernel
+in another), the same error.
 
 By an estimate of cycles per 128-point tile and SM (docs/speed.md) that speed is the GEMMs'
 ~10 k cycles plus the sines' ~7 k one after the other: both warpgroups wait on the same
@@ -23,7 +26,9 @@ weight chunk, issue their GEMMs together and take their sines together. `WgmmaCo
 the schedules that attack this, opt-in until measured on the card: `pipeline` (two
 accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`), `resident`
 (leading weight chunks kept in shared memory instead of re-streamed from L2 every tile),
-`regs` (the compute warpgroups' register share) and FlashAttention-3's `pingpong`.
+`regs` (the compute warpgroups' register share), FlashAttention-3's `pingpong`, `poly`
+(some sines as an FMA-pipe polynomial) and `int_pack` (bf16 by integer ops); `cluster` (the
+multicast pairs) is the one measured faster.
 """
 
 from __future__ import annotations
@@ -237,7 +242,8 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     register A operand nor the layouts this kernel uses, so the CPU tests check its operands,
     its schedule and its lowering instead.
     cfg: the schedule (`kernels.config.WgmmaConfig`; the default is the measured layout:
-    5 weight slots for the paper's network of 10 chunks, no ping-pong, one accumulator)."""
+    5 weight slots for the paper's network of 10 chunks, no ping-pong, one accumulator, CTA
+    pairs sharing each weight chunk by multicast)."""
     import jax.experimental.pallas as pl  # Mosaic GPU: imported only where the kernel is built
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
