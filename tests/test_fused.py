@@ -320,6 +320,8 @@ def test_wgmma_config_rejects_bad_schedules(trained):
         WgmmaConfig(regs=248)
     with pytest.raises(ValueError, match="two different schedules"):
         WgmmaConfig(pipeline=True, pingpong=True)
+    with pytest.raises(ValueError, match="cluster must be 1 or 2"):
+        WgmmaConfig(cluster=4)
     folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
     # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 resident chunks
     # leave 6 streamed, which a ring of 4 does not divide; 4 + 4 chunks overflow shared memory
