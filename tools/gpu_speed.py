@@ -31,6 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CMDBUF = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 VARIANTS = [
     ("fwd-wgmma", "forward", "wgmma", {}, 90),
+    ("fwd-unpaired", "forward", "wgmma:cl1", {}, 90),
     ("fwd-pipe", "forward", "wgmma:pipe", {}, 90),
     ("fwd-pipe-r240", "forward", "wgmma:pipe:r240", {}, 90),
     ("fwd-res2", "forward", "wgmma:res2:4", {}, 90),
