@@ -81,10 +81,10 @@
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
 #   ncu [CONFIG...]      the forward kernel under Nsight Compute, one process per configuration
-#                        (default: wgmma:5 wgmma:pipe), NCU_POINTS (4194304) points: the
-#                        third launch's speed of light, pipe and warp-stall sections, then the
+#                        (default: wgmma wgmma:pipe), NCU_POINTS (4194304) points: the
+#                        third launch's speed of light, pipe and warp-stall sections and the
 #                        per-pipe instruction rates; Mosaic GPU's PTX, ptxas report and SASS
-#                        -> ncu-CONFIG.txt, pipes-CONFIG.txt, dump-CONFIG/, fused_probe.jsonl
+#                        -> ncu-CONFIG.txt, dump-CONFIG/, fused_probe.jsonl
 #
 # Every step runs under `timeout` (T seconds, default 540), so a hung compile cannot take the
 # job's other outputs with it.
@@ -336,7 +336,7 @@ case $JOB in
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
   ncu)
-    [ $# -gt 0 ] || set -- wgmma:5 wgmma:pipe
+    [ $# -gt 0 ] || set -- wgmma wgmma:pipe
     NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
     [ -n "$NCU" ] || { echo "gpu_run.sh: error: ncu not found" | tee -a "$W/ncu.log"; pack; exit 1; }
     # the per-pipe counters this ncu knows, as percentages of their peaks
@@ -346,21 +346,21 @@ case $JOB in
     for c in "$@"; do
       tag=$(echo "$c" | tr ':,' '-_')
       mkdir -p "$W/dump-$tag"
-      # launches: 1 the error check, 2 three poses, 3 the first timed one (profiled)
-      # XLA's GEMM autotuning under ncu takes minutes (every trial launch is intercepted)
-      step "ncu-$tag.txt" env XLA_FLAGS=--xla_gpu_autotune_level=0 \
-        MOSAIC_GPU_DUMP_TO="$W/dump-$tag" MOSAIC_GPU_DUMP_PTX=1 \
-        MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1 "$NCU" --clock-control none \
-        -k regex:mosaic_gpu --launch-skip 2 --launch-count 1 --section SpeedOfLight \
-        --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
-        --section WarpStateStats --section InstructionStats --section SchedulerStats \
-        --section Occupancy --section LaunchStats --section SourceCounters \
-        --print-details all "$PY" tools/gpu_fused_probe.py "$W" "$c" "${NCU_POINTS:-4194304}"
-      mkdir -p "$W/pipes"
-      [ -z "$pipes" ] || step "pipes-$tag.txt" env XLA_FLAGS=--xla_gpu_autotune_level=0 \
-        "$NCU" --clock-control none -k regex:mosaic_gpu \
-        --launch-skip 2 --launch-count 1 --metrics "$pipes" \
-        "$PY" tools/gpu_fused_probe.py "$W/pipes" "$c" "${NCU_POINTS:-4194304}"
+      # launches: 1 the error check, 2 three poses, 3 the first timed one (profiled). XLA's
+      # GEMM autotuning under ncu takes minutes (every trial launch is intercepted): off.
+      prof=(env XLA_FLAGS=--xla_gpu_autotune_level=0 MOSAIC_GPU_DUMP_TO="$W/dump-$tag"
+        MOSAIC_GPU_DUMP_PTX=1 MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1
+        "$NCU" --clock-control none -k regex:mosaic_gpu --launch-skip 2 --launch-count 1
+        --section SpeedOfLight --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis
+        --section WarpStateStats --section InstructionStats --section SchedulerStats
+        --section Occupancy --section LaunchStats --section SourceCounters --print-details all)
+      run=("$PY" tools/gpu_fused_probe.py "$W" "$c" "${NCU_POINTS:-4194304}")
+      if [ -n "$pipes" ]; then  # the sections and the per-pipe rates in one pass
+        step "ncu-$tag.txt" "${prof[@]}" --metrics "$pipes" "${run[@]}"
+        grep -q "==ERROR==" "$W/ncu-$tag.txt" && step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
+      else
+        step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
+      fi
     done ;;
   probe)
     [ $# -gt 0 ] || set -- wgmma:5 128:2:8:1:raw xla
