@@ -212,6 +212,35 @@ def test_bf16_by_bits_rounds_like_the_conversion():
     assert set(np.unique(step)) <= {0, 1}
 
 
+def test_cta_schedule_stores_every_tile_once():
+    """The persistent CTAs' tiles (`wgmma.cta_count`, `cta_rounds`, `cta_tile`): every tile is
+    stored by exactly one CTA; in clusters of two the CTA count is even and every CTA takes
+    the same number of rounds (a pair's weight copies are shared), and where the tiles are
+    no more than the SMs one round covers them."""
+    from vsm_jax.kernels import wgmma as W
+
+    for total in (1, 2, 3, 64, 65, 131, 132, 133, 1000):
+        for sms in (2, 131, 132):
+            for cluster in (1, 2):
+                G = W.cta_count(total, sms, cluster)
+                rounds = [W.cta_rounds(c, G, total, cluster) for c in range(G)]
+                stored = []
+                for c in range(G):
+                    for i in range(rounds[c]):
+                        g, keep = W.cta_tile(c, i, G, total)
+                        assert 0 <= int(g) < total
+                        if bool(keep):
+                            stored.append(int(g))
+                assert sorted(stored) == list(range(total)), (total, sms, cluster)
+                assert G <= sms
+                if cluster == 2:
+                    assert G % 2 == 0 and len(set(rounds)) == 1
+                if total <= sms // 2 * 2:
+                    assert max(rounds) == 1, (total, sms, cluster, G)
+    with pytest.raises(ValueError, match="at least 2 SMs"):
+        W.cta_count(10, 1, 2)
+
+
 def test_wgmma_poly_blocks_keep_the_field(trained):
     """Sine blocks moved to the float32 polynomial (`WgmmaConfig.poly`) keep the kernel's
     field within the bf16 kernel's own error of the f32 model, in both schedules."""
@@ -225,10 +254,14 @@ def test_wgmma_poly_blocks_keep_the_field(trained):
     C, H = folded["w1"].shape
     nh = len(folded["hidden"])
     ref = np.asarray(_reference(trained, x, a))
+    mufu = _emulate_wgmma(chunks, vec, x, C, H, nh)
     for pipeline, poly in ((False, (0, 2, 4)), (True, tuple(range(7)))):
-        got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, poly) + float(folded["b_out"][0])
-        err = np.abs(got - ref)
+        got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, poly)
+        err = np.abs(got + float(folded["b_out"][0]) - ref)
         assert np.median(err) < 3e-4 and err.max() < 3e-3, (poly, np.median(err), err.max())
+        # the polynomial's own share: a tenth of a millimetre (a tenfold worse sine fails)
+        d = np.abs(got - mufu)
+        assert np.median(d) < 1e-4 and d.max() < 4e-4, (poly, np.median(d), d.max())
     with pytest.raises(ValueError, match="sine blocks"):
         W.check_config(C, H, nh, WgmmaConfig(poly=(7,)))
     with pytest.raises(ValueError, match="poly"):
@@ -302,11 +335,22 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     # reaches the module unfolded (t + 1.5 * 2**23, then minus it)
     assert text.count("sin.approx.f32") == 64 * (7 - len(cfg.poly))
     assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
+    # radians to turns: the coordinate block's bias and three weight columns; a head block's
+    # accumulator, and its bias where the accumulator does not start at it (serially)
+    coord = sum(b == 0 for b in cfg.poly)
+    head = len(cfg.poly) - coord
+    n_scale = text.count("arith.constant 0.159154937 : f32")
+    assert n_scale == 4 * coord + (1 if cfg.pipeline else 2) * head
+    # bf16 activations by the F2FP conversion, or by integer ops alone
+    assert ("arith.truncf" in text) != cfg.int_pack
     # in clusters of two every weight chunk is one multicast copy, and the pair's CTAs free
     # slots and exit through barriers of both
     n_chunks = 2 + 4 * 2
     assert text.count("multicast") == (n_chunks if cfg.cluster == 2 else 0)
     assert ("gpu.cluster_block_id" in text) == (cfg.cluster == 2)
+    if cfg.cluster == 2:  # a slot waits for 2 warpgroups x 2 CTAs; the exit for 3 x 2
+        inits = re.findall(r"nvvm\.mbarrier\.init %\d+, %c(\d+)_i32", text)
+        assert inits.count("4") == W.check_config(128, 256, 2, cfg) and inits.count("6") == 1
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 

@@ -337,7 +337,8 @@ case $JOB in
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
   ncu)
     [ $# -gt 0 ] || set -- wgmma wgmma:pipe
-    NCU=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
+    NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null \
+      | sort -V | tail -1)
     [ -n "$NCU" ] || { echo "gpu_run.sh: error: ncu not found" | tee -a "$W/ncu.log"; pack; exit 1; }
     # the per-pipe counters this ncu knows, as percentages of their peaks
     pipes=$("$NCU" --query-metrics 2>/dev/null | awk '{print $1}' \
@@ -348,7 +349,8 @@ case $JOB in
       mkdir -p "$W/dump-$tag"
       # launches: 1 the error check, 2 three poses, 3 the first timed one (profiled). XLA's
       # GEMM autotuning under ncu takes minutes (every trial launch is intercepted): off.
-      prof=(env XLA_FLAGS=--xla_gpu_autotune_level=0 MOSAIC_GPU_DUMP_TO="$W/dump-$tag"
+      prof=(env XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_autotune_level=0"
+        MOSAIC_GPU_DUMP_TO="$W/dump-$tag"
         MOSAIC_GPU_DUMP_PTX=1 MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1
         "$NCU" --clock-control none -k regex:mosaic_gpu --launch-skip 2 --launch-count 1
         --section SpeedOfLight --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis
@@ -356,8 +358,13 @@ case $JOB in
         --section Occupancy --section LaunchStats --section SourceCounters --print-details all)
       run=("$PY" tools/gpu_fused_probe.py "$W" "$c" "${NCU_POINTS:-4194304}")
       if [ -n "$pipes" ]; then  # the sections and the per-pipe rates in one pass
+        log=$W/ncu-$tag.txt
+        at=$(($( [ -e "$log" ] && wc -c <"$log" || echo 0) + 1))
         step "ncu-$tag.txt" "${prof[@]}" --metrics "$pipes" "${run[@]}"
-        grep -q "==ERROR==" "$W/ncu-$tag.txt" && step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
+        # again without the rates only where ncu refused one of them (this pass's output)
+        if tail -c +"$at" "$log" | grep -q "==ERROR==.*[Mm]etric"; then
+          step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
+        fi
       else
         step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
       fi

@@ -183,6 +183,30 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     return slots
 
 
+def cta_count(total: int, sms: int, cluster: int) -> int:
+    """The persistent CTAs for `total` tiles on `sms` SMs: one an SM, at most one a tile;
+    in clusters of two an even count (a pair takes each weight chunk as one copy, so both of
+    its CTAs take equally many tiles), rounded up where the tiles are fewer than the SMs so
+    that one round covers them."""
+    if cluster == 1:
+        return min(sms, total)
+    if sms < 2:
+        raise ValueError(f"CTA pairs (WgmmaConfig.cluster=2) need at least 2 SMs, got {sms}")
+    return max(2, min(sms // 2 * 2, total + total % 2))
+
+
+def cta_tile(cta, i, ctas: int, total: int):
+    """The tile a CTA takes in its round i (CTA c takes c, c + ctas, ...) and whether it stores
+    it: past the last tile (the pairs' equal rounds) it recomputes the last tile unstored."""
+    g = cta + i * ctas
+    return jnp.minimum(g, total - 1), g < total
+
+
+def cta_rounds(cta, ctas: int, total: int, cluster: int):
+    """A CTA's rounds: its share of the tiles, or in clusters the same count for every CTA."""
+    return (total - cta + ctas - 1) // ctas if cluster == 1 else (total + ctas - 1) // ctas
+
+
 def bf16_by_bits(a):
     """float32 -> bfloat16 by integer ops alone (`WgmmaConfig.int_pack`): add half a bf16 ulp
     to the bits and keep the high 16. Sign-magnitude bits make that |a| rounded half away from
@@ -274,13 +298,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     T = Np // tile
     total = P * T
     cl = cfg.cluster
-    # CTAs: one per SM; in clusters of two, an even count whose pairs take equally many tiles
-    # (each weight chunk is one copy for both), the last ones recomputing a tile unstored
-    G = (
-        min(num_sms or _num_sms(), total)
-        if cl == 1
-        else max(2, min(num_sms or _num_sms(), total) // 2 * 2)
-    )
+    G = cta_count(total, num_sms or _num_sms(), cl)
 
     layout = plgpu.Layout.WGMMA
     row_l, col_l = layout.reduce(1), layout.reduce(0)
@@ -294,17 +312,12 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         x_full, v_full, x_free, w_full, w_free, sched, done, *r_full = bars
         r_full = r_full[0] if res else None
         wg = lax.axis_index("wg")
-        if cl == 1:
-            sm = lax.axis_index("sm")
-            n_tiles = (total - sm + G - 1) // G  # this CTA's tiles: sm, sm + G, ...
-        else:
-            sm = lax.axis_index("sm") * cl + lax.axis_index("cl")
-            n_tiles = (total + G - 1) // G  # the same count for both CTAs of a pair
+        sm = lax.axis_index("sm") if cl == 1 else lax.axis_index("sm") * cl + lax.axis_index("cl")
+        n_tiles = cta_rounds(sm, G, total, cl)
 
         def tile_of(i):  # tile i of this CTA: pose, tile within the pose, whether it is stored
-            g = sm + i * G
-            gc = jnp.minimum(g, total - 1)
-            return gc // T, gc % T, g < total
+            g, stored = cta_tile(sm, i, G, total)
+            return g // T, g % T, stored
 
         def load_weights(c, dst, bar):  # one copy a chunk; a pair's CTAs each load half
             kw = dict(collective_axes="cl") if cl > 1 else {}
