@@ -121,16 +121,21 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=()):
     return np.stack(out)
 
 
-def test_wgmma_operands_reproduce_the_model(trained):
-    from vsm_jax.kernels import wgmma as fused_wgmma
+def _wgmma_operands(params, seed):
+    """Two poses x 300 points in the scene, their folded weights and the kernel's operands."""
+    from vsm_jax.kernels import wgmma as W
 
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 300, 3)).astype(np.float32)
     a = rng.uniform(-1.5, 1.5, (2, 4)).astype(np.float32)
-    folded = fused.fold(trained, jnp.asarray(a), "float32")
-    chunks, vec = fused_wgmma.pack(folded)
+    folded = fused.fold(params, jnp.asarray(a), "float32")
+    chunks, vec = W.pack(folded)
     C, H = folded["w1"].shape
-    n_hidden = len(folded["hidden"])
+    return x, a, folded, chunks, vec, C, H, len(folded["hidden"])
+
+
+def test_wgmma_operands_reproduce_the_model(trained):
+    x, a, folded, chunks, vec, C, H, n_hidden = _wgmma_operands(trained, 5)
     assert chunks.shape == (2 + 4 * n_hidden, 128, 128) and vec.shape[1] % 8 == 0
     got = _emulate_wgmma(chunks, vec, x, C, H, n_hidden) + float(folded["b_out"][0])
     # bf16 weight chunks (the kernel's operands) against the f32 model: sub-millimetre
@@ -246,13 +251,7 @@ def test_wgmma_poly_blocks_keep_the_field(trained):
     field within the bf16 kernel's own error of the f32 model, in both schedules."""
     from vsm_jax.kernels import wgmma as W
 
-    rng = np.random.default_rng(9)
-    x = rng.uniform([-0.45, -0.45, 0.0], [0.45, 0.45, 0.84], (2, 300, 3)).astype(np.float32)
-    a = rng.uniform(-1.5, 1.5, (2, 4)).astype(np.float32)
-    folded = fused.fold(trained, jnp.asarray(a), "float32")
-    chunks, vec = W.pack(folded)
-    C, H = folded["w1"].shape
-    nh = len(folded["hidden"])
+    x, a, folded, chunks, vec, C, H, nh = _wgmma_operands(trained, 9)
     ref = np.asarray(_reference(trained, x, a))
     mufu = _emulate_wgmma(chunks, vec, x, C, H, nh)
     for pipeline, poly in ((False, (0, 2, 4)), (True, tuple(range(7)))):
