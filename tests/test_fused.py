@@ -69,16 +69,17 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=()):
+def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
     order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads
     an input block before its sines, reuses an accumulator before its block is done or takes
     a block's sines before its GEMM groups have completed (wgmma.wait_group semantics: all
     but the n most recent groups). poly: the sine blocks taken by the float32 polynomial
-    (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes."""
+    (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes. ch:
+    the chunk and output-block width (`WgmmaConfig.chunk`)."""
     from vsm_jax.core.sine import turn_sin
-    from vsm_jax.kernels.wgmma import _CH, _INV_2PI, blocks, rows, schedule
+    from vsm_jax.kernels.wgmma import _INV_2PI, blocks, rows, schedule
 
     def sine(z, block):
         if block not in poly:
@@ -86,7 +87,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=()):
         return turn_sin((z * _INV_2PI).astype(np.float32)).astype(np.float64)
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
-    kc, kh = C // _CH, H // _CH
+    kc, kh = C // ch, H // ch
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     bl = blocks(kc, kh, n_hidden)
     out = []
@@ -95,7 +96,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=()):
         w0 = np.stack([np.concatenate([v[r_w0[d] + k] for k in range(kc)]) for d in range(3)])
         b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
         z0 = x[p] @ w0 + b0
-        h = {(-1, k): sine(z0[:, k * _CH : (k + 1) * _CH], k) for k in range(kc)}
+        h = {(-1, k): sine(z0[:, k * ch : (k + 1) * ch], k) for k in range(kc)}
         acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
         for op, j, k in schedule(kc, kh, n_hidden, pipeline):
             li, n, nk, first = bl[j]
@@ -174,6 +175,31 @@ def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
     # the paper's network: one block's 2 chunks at a time serially, 4 with two accumulators
     assert W.ring_need(1, 2, 2, False) == 2 and W.ring_need(1, 2, 2, True) == 4
     assert W.ring_need(1, 2, 2, True, resident=2) == 4
+
+
+def test_wgmma_64_wide_chunks_compute_the_same_field(trained):
+    """`WgmmaConfig.chunk=64`: the same layers cut into 64 x 64 weight chunks and 64-column
+    output blocks, read back from `pack` at `rows`' offsets, give the 128-wide kernel's field in
+    both schedules (the same sums in another order); the ring holds 4x the chunks of a
+    quarter the size, and each schedule still consumes them in the streamed order."""
+    from vsm_jax.kernels import wgmma as W
+
+    x, a, folded, chunks, vec, C, H, nh = _wgmma_operands(trained, 11)
+    c64, v64 = W.pack(folded, 64)
+    assert c64.shape == (4 * len(chunks), 64, 64) and v64.shape[2] == 64
+    # each 128 x 128 chunk is its four 64 x 64 ones
+    assert np.array_equal(np.asarray(c64[0]), np.asarray(chunks[0][:64, :64]))
+    wide = _emulate_wgmma(chunks, vec, x, C, H, nh)
+    for pipeline in (False, True):
+        got = _emulate_wgmma(c64, v64, x, C, H, nh, pipeline, ch=64)
+        np.testing.assert_allclose(got, wide, rtol=1e-10, atol=1e-10)
+        bl = W.blocks(C // 64, H // 64, nh)
+        ops = W.schedule(C // 64, H // 64, nh, pipeline)
+        assert [bl[j][3] + k for op, j, k in ops if op == "mma"] == list(range(len(c64)))
+    assert W.check_config(C, H, nh, WgmmaConfig(chunk=64)) == 20  # 20 x 8 KB = 5 x 32 KB
+    assert W.ring_need(2, 4, 2, True) == 8
+    with pytest.raises(ValueError, match="chunk must be 64 or 128"):
+        WgmmaConfig(chunk=32)
 
 
 def test_turn_sin_against_numpy_sine():
@@ -302,6 +328,9 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(poly=(0, 3), int_pack=True),
         WgmmaConfig(cluster=1),
         WgmmaConfig(cluster=1, pipeline=True, resident=2),
+        WgmmaConfig(chunk=64),
+        WgmmaConfig(chunk=64, pipeline=True, poly=(1, 5)),
+        WgmmaConfig(relay=True, pipeline=True),
     ],
     ids=[
         "pipeline",
@@ -311,6 +340,9 @@ def _kernel_mlir(cfg, folded):
         "poly-intpack",
         "unpaired",
         "unpaired-pipeline-resident2",
+        "chunk64",
+        "chunk64-pipeline-poly",
+        "relay-pipeline",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -327,16 +359,19 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
         "C" if m.group(1) == "commit" else f"W{m.group(2)}"
         for m in re.finditer(r"nvvm\.wgmma\.(commit|wait)\.group\.sync\.aligned(?: (\d+))?", text)
     ]
-    want = ["C" if op == "mma" else f"W{n}" for op, _, n in W.schedule(1, 2, 2, cfg.pipeline)]
+    ch = cfg.chunk
+    kc, kh = 128 // ch, 256 // ch
+    want = ["C" if op == "mma" else f"W{n}" for op, _, n in W.schedule(kc, kh, 2, cfg.pipeline)]
     assert got == want
-    # the MUFU takes the sines of the blocks not given to the polynomial: 64 values a thread
-    # a 64 x 128 block, per compute warpgroup's code path; the polynomial's range reduction
-    # reaches the module unfolded (t + 1.5 * 2**23, then minus it)
-    assert text.count("sin.approx.f32") == 64 * (7 - len(cfg.poly))
+    # the MUFU takes the sines of the blocks not given to the polynomial: ch / 2 values a
+    # thread a 64 x ch block, per compute warpgroup's code path; the polynomial's range
+    # reduction reaches the module unfolded (t + 1.5 * 2**23, then minus it)
+    n_sine = kc + 3 * kh
+    assert text.count("sin.approx.f32") == ch // 2 * (n_sine - len(cfg.poly))
     assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
     # radians to turns: the coordinate block's bias and three weight columns; a head block's
     # accumulator, and its bias where the accumulator does not start at it (serially)
-    coord = sum(b == 0 for b in cfg.poly)
+    coord = sum(b < kc for b in cfg.poly)
     head = len(cfg.poly) - coord
     n_scale = text.count("arith.constant 0.159154937 : f32")
     assert n_scale == 4 * coord + (1 if cfg.pipeline else 2) * head
@@ -344,12 +379,16 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     assert ("arith.truncf" in text) != cfg.int_pack
     # in clusters of two every weight chunk is one multicast copy, and the pair's CTAs free
     # slots and exit through barriers of both
-    n_chunks = 2 + 4 * 2
+    n_chunks = (2 + 4 * 2) * (128 // ch) ** 2
     assert text.count("multicast") == (n_chunks if cfg.cluster == 2 else 0)
     assert ("gpu.cluster_block_id" in text) == (cfg.cluster == 2)
     if cfg.cluster == 2:  # a slot waits for 2 warpgroups x 2 CTAs; the exit for 3 x 2
         inits = re.findall(r"nvvm\.mbarrier\.init %\d+, %c(\d+)_i32", text)
-        assert inits.count("4") == W.check_config(128, 256, 2, cfg) and inits.count("6") == 1
+        slots = W.check_config(128, 256, 2, cfg)
+        if cfg.relay:  # slots freed in the CTA (2 warpgroups), relayed: 1 memory wg x 2 CTAs
+            assert inits.count("2") == slots and "4" not in inits and inits.count("6") == 1
+        else:
+            assert inits.count("4") == slots and inits.count("6") == 1
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 
@@ -365,6 +404,8 @@ def test_wgmma_config_rejects_bad_schedules(trained):
         WgmmaConfig(pipeline=True, pingpong=True)
     with pytest.raises(ValueError, match="cluster must be 1 or 2"):
         WgmmaConfig(cluster=4)
+    with pytest.raises(ValueError, match="relay"):
+        WgmmaConfig(relay=True, cluster=1)
     folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
     # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 resident chunks
     # leave 6 streamed, which a ring of 4 does not divide; 4 + 4 chunks overflow shared memory

@@ -7,8 +7,10 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
 wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
 slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident chunks, rN =
 N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
-ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), smsN = N
-persistent CTAs (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128).
+ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
+weight chunks and output blocks, relay = slot releases relayed between a pair's memory
+warpgroups, smsN = N persistent CTAs (e.g. wgmma:pipe:r240,
+wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128, wgmma:ch64:pipe).
 """
 
 import json
@@ -55,8 +57,12 @@ def wgmma_config(what):
             kw["resident"] = int(t[3:])
         elif t.startswith("cl") and t[2:].isdigit():
             kw["cluster"] = int(t[2:])
+        elif t.startswith("ch") and t[2:].isdigit():
+            kw["chunk"] = int(t[2:])
         elif t.startswith("sms") and t[3:].isdigit():
             continue  # the CTA count, read by wgmma_probe
+        elif t == "relay":
+            kw["relay"] = True
         elif t == "ipack":
             kw["int_pack"] = True
         elif t.startswith("poly") and all(b.isdigit() for b in t[4:].split(",")):

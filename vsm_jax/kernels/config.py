@@ -67,6 +67,17 @@ class WgmmaConfig:
     # copy (each loads half of a chunk into both), half the weight traffic from L2; measured
     # 1.07x the unpaired CTAs in one run on an H100 (1 keeps them unpaired)
     cluster: int = 2
+    # the width of the weight chunks and of the output blocks, 128 or 64: with 64 an
+    # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
+    # fits the compute warpgroups' registers (at 128, ptxas serialises its wgmma groups for
+    # want of registers: C7512 in its report); a tile streams 4x as many chunks of a quarter
+    # the size through a ring of 4x the slots
+    chunk: int = 128
+    # pairs only: the compute warpgroups free a slot in their own CTA alone, and the memory
+    # warpgroups relay that to the pair (one cluster-barrier arrival each) before refilling
+    # it, so the compute path holds no peer addresses (at cluster=2, ptxas spills ~116 bytes
+    # a thread there, reloaded beside every wgmma)
+    relay: bool = False
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(
@@ -75,6 +86,10 @@ class WgmmaConfig:
             raise ValueError(
                 f"WgmmaConfig.poly must be a tuple of sine-block indices >= 0, got {self.poly!r}"
             )
+        if self.relay and self.cluster != 2:
+            raise ValueError("WgmmaConfig.relay passes slot releases between CTA pairs: cluster=2")
+        if self.chunk not in (64, 128):
+            raise ValueError(f"WgmmaConfig.chunk must be 64 or 128, got {self.chunk!r}")
         if self.cluster not in (1, 2):
             raise ValueError(f"WgmmaConfig.cluster must be 1 or 2, got {self.cluster!r}")
         if self.slots is not None and (not isinstance(self.slots, int) or self.slots < 1):

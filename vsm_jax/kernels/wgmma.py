@@ -48,23 +48,29 @@ _CH = 128  # chunk width: weights stream as _CH x _CH tiles, outputs form in _CH
 _WGS = 2  # compute warpgroups per CTA
 
 
-def _plan(C: int, H: int, n_hidden: int):
-    """The weight chunks in the order the kernel consumes them: per layer, per output
-    column block n, per input row block k."""
-    if C % _CH or H % _CH:
-        raise ValueError(f"the Mosaic GPU kernel needs widths that are multiples of {_CH}")
+def _plan(C: int, H: int, n_hidden: int, ch: int = _CH):
+    """The weight chunks (ch x ch) in the order the kernel consumes them: per layer, per
+    output column block n, per input row block k."""
+    if C % ch or H % ch:
+        raise ValueError(f"the Mosaic GPU kernel needs widths that are multiples of {ch}")
     layers = [(C, H)] + [(H, H)] * n_hidden
     return [
         (li, k, n)
         for li, (K, N) in enumerate(layers)
-        for n in range(N // _CH)
-        for k in range(K // _CH)
+        for n in range(N // ch)
+        for k in range(K // ch)
     ]
 
 
 _INV_2PI = 0.15915494309189535  # radians to turns, for the polynomial sine blocks
 
 _MAX_CHUNKS = 6  # ring + resident chunks: 6 x 32 KB of weights + ~25 KB of x, vectors, output
+_RING = 5  # the default ring's most 32 KB slots
+
+
+def _per_32k(ch: int) -> int:
+    """ch x ch bf16 chunks in the shared memory of one 128 x 128 chunk (32 KB)."""
+    return (_CH // ch) ** 2
 _SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
 
 
@@ -137,12 +143,12 @@ def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0
     return need
 
 
-def default_slots(C: int, H: int, n_hidden: int) -> int | None:
-    """The largest ring that divides a tile's chunks (so slots repeat from tile to tile) and
-    holds an output block's K chunks at once (each block waits on all of them before it frees
-    any); None where no ring fits."""
-    n, need = len(_plan(C, H, n_hidden)), max(C, H) // _CH
-    fits = [s for s in range(need, min(5, _MAX_CHUNKS) + 1) if n % s == 0]
+def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
+    """The largest ring (at most 5 x 32 KB) that divides a tile's chunks (so slots repeat
+    from tile to tile) and holds an output block's K chunks at once (each block waits on all
+    of them before it frees any); None where no ring fits."""
+    n, need = len(_plan(C, H, n_hidden, ch)), max(C, H) // ch
+    fits = [s for s in range(need, min(_RING, _MAX_CHUNKS) * _per_32k(ch) + 1) if n % s == 0]
     return max(fits) if fits else None
 
 
@@ -151,20 +157,20 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     the streamed chunks must divide into the ring (slots repeat from tile to tile), the ring
     must hold what the schedule keeps in flight (`ring_need`), and the ring and the resident
     chunks must fit shared memory."""
-    n_chunks = len(_plan(C, H, n_hidden))
-    kc, kh = C // _CH, H // _CH
+    ch = cfg.chunk
+    n_chunks = len(_plan(C, H, n_hidden, ch))
+    kc, kh = C // ch, H // ch
     n_sine = kc + len(blocks(kc, kh, n_hidden))
     if any(b >= n_sine for b in cfg.poly):
         raise ValueError(
             f"poly={cfg.poly}: this network has {n_sine} sine blocks (0..{n_sine - 1}: the "
             f"coordinate layer's {kc}, then the head's)"
         )
-    slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden)
+    most = _MAX_CHUNKS * _per_32k(ch)  # ring + resident chunks that fit shared memory
+    slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden, ch)
     if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
         fits = [
-            s
-            for s in range(1, _MAX_CHUNKS - cfg.resident + 1)
-            if (n_chunks - cfg.resident) % s == 0
+            s for s in range(1, most - cfg.resident + 1) if (n_chunks - cfg.resident) % s == 0
         ]
         slots = max(fits) if fits else None
     streamed = n_chunks - cfg.resident
@@ -175,11 +181,13 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
             f"{streamed} streamed chunks of a tile and hold the {need} that the schedule keeps "
             f"in flight"
         )
-    if slots + cfg.resident > _MAX_CHUNKS:
+    if slots + cfg.resident > most:
         raise ValueError(
             f"slots={slots}, resident={cfg.resident}: the weight ring and the resident chunks "
-            f"hold at most {_MAX_CHUNKS} chunks of 32 KB in shared memory"
+            f"hold at most {most} chunks of {ch * ch * 2 // 1024} KB in shared memory"
         )
+    if slots > 32:  # a barrier array's phases are the bits of one 32-bit word
+        raise ValueError(f"slots={slots}: the weight ring has at most 32 slots")
     return slots
 
 
@@ -233,20 +241,21 @@ def supports(params: dict) -> bool:
     return default_slots(C, H, cfg.head_layers - 1) is not None
 
 
-def pack(folded: dict):
-    """The kernel's operands from `fused.fold`'s weights: the bf16 chunks stacked in their
-    order of use, and per pose the small f32 vectors as rows of _CH (one TMA box a pose)."""
+def pack(folded: dict, ch: int = _CH):
+    """The kernel's operands from `fused.fold`'s weights: the bf16 ch x ch chunks stacked in
+    their order of use, and per pose the small f32 vectors as rows of ch (one TMA box a
+    pose)."""
     C, H = folded["w1"].shape
     hidden = folded["hidden"]
     ws = [folded["w1"]] + [w for w, _ in hidden]
     chunks = jnp.stack(
         [
-            ws[li][k * _CH : (k + 1) * _CH, n * _CH : (n + 1) * _CH]
-            for li, k, n in _plan(C, H, len(hidden))
+            ws[li][k * ch : (k + 1) * ch, n * ch : (n + 1) * ch]
+            for li, k, n in _plan(C, H, len(hidden), ch)
         ]
     ).astype(jnp.bfloat16)
     P = folded["b1"].shape[0]
-    rows = lambda v: jnp.broadcast_to(v, (P, v.shape[-1])).reshape(P, -1, _CH)  # noqa: E731
+    rows = lambda v: jnp.broadcast_to(v, (P, v.shape[-1])).reshape(P, -1, ch)  # noqa: E731
     vec = jnp.concatenate(
         [rows(folded["w0"][i]) for i in range(3)]
         + [rows(folded["b0"]), rows(folded["b1"])]
@@ -276,18 +285,20 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         return jnp.zeros((P, N), jnp.float32)
     C, H = folded["w1"].shape
     n_hidden = len(folded["hidden"])
-    plan = _plan(C, H, n_hidden)
+    ch = cfg.chunk
+    plan = _plan(C, H, n_hidden, ch)
     n_chunks = len(plan)
     slots = check_config(C, H, n_hidden, cfg)
     res = cfg.resident
-    chunks, vec = pack(folded)
+    chunks, vec = pack(folded, ch)
     R = vec.shape[1]
-    kc, kh = C // _CH, H // _CH
+    kc, kh = C // ch, H // ch
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     bl = blocks(kc, kh, n_hidden)
     ops = schedule(kc, kh, n_hidden, cfg.pipeline)
     pingpong = cfg.pingpong
     poly = frozenset(cfg.poly)
+    relay = cfg.relay
     mem_regs = 504 - 2 * cfg.regs  # the rest of the launch's 168 x 384 registers
 
     tile = _WGS * _BM
@@ -309,8 +320,9 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         return (c - res) % slots
 
     def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, bars):
-        x_full, v_full, x_free, w_full, w_free, sched, done, *r_full = bars
-        r_full = r_full[0] if res else None
+        x_full, v_full, x_free, w_full, w_free, sched, done, *extra = bars
+        r_full = extra.pop(0) if res else None
+        pair_free = extra.pop(0) if relay else None
         wg = lax.axis_index("wg")
         sm = lax.axis_index("sm") if cl == 1 else lax.axis_index("sm") * cl + lax.axis_index("cl")
         n_tiles = cta_rounds(sm, G, total, cl)
@@ -352,7 +364,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 v = plgpu.load(v_smem.at[slot, r], (), layout=col_l)
                 if scale is not None:  # scaled once a column, before the broadcast
                     v = v * scale
-                return lax.broadcast_in_dim(v, (_BM, _CH), [1])
+                return lax.broadcast_in_dim(v, (_BM, ch), [1])
 
             def to_bf16(a):  # the next GEMM's A operand
                 return bf16_by_bits(a) if cfg.int_pack else a.astype(jnp.bfloat16)
@@ -370,7 +382,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.barrier_wait(v_full.at[s2])
                 xs = [
                     lax.broadcast_in_dim(
-                        plgpu.load(x_smem.at[s2, d, rows_], (), layout=row_l), (_BM, _CH), [0]
+                        plgpu.load(x_smem.at[s2, d, rows_], (), layout=row_l), (_BM, ch), [0]
                     )
                     for d in range(3)
                 ]
@@ -399,7 +411,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                             rendezvous()  # ... and now takes its sines while this GEMM runs
                             return acc_ref[...]
 
-                        acc = pl.run_scoped(mma, plgpu.ACC((_BM, _CH), jnp.float32))
+                        acc = pl.run_scoped(mma, plgpu.ACC((_BM, ch), jnp.float32))
                         for k in range(nk):
                             free(first + k)
                         a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
@@ -434,7 +446,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                             out = part if out is None else out + part
                     return out
 
-                acc_t = plgpu.ACC((_BM, _CH), jnp.float32)
+                acc_t = plgpu.ACC((_BM, ch), jnp.float32)
                 return pl.run_scoped(run, acc_t, acc_t)
 
             def tile_body(i, carry):
@@ -482,15 +494,18 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     x_ref.at[p, :, pl.ds(t * tile, tile)], x_smem.at[s2], x_full.at[s2]
                 )
                 plgpu.copy_gmem_to_smem(vec_ref.at[p], v_smem.at[s2], v_full.at[s2])
+                def wait_free(slot):  # this CTA's compute warpgroups (relay: and the peer's)
+                    plgpu.barrier_wait(w_free.at[slot])
+                    if relay:
+                        plgpu.barrier_arrive(pair_free.at[slot])
+                        plgpu.barrier_wait(pair_free.at[slot])
+
                 for c in range(res, n_chunks):
                     slot = slot_of(c)
                     if c - res >= slots:
-                        plgpu.barrier_wait(w_free.at[slot])
+                        wait_free(slot)
                     else:
-
-                        @pl.when(i >= 1)
-                        def _(slot=slot):
-                            plgpu.barrier_wait(w_free.at[slot])
+                        pl.when(i >= 1)(functools.partial(wait_free, slot))
 
                     load_weights(c, w_smem.at[slot], w_full.at[slot])
                 return carry
@@ -499,14 +514,21 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             finish()
 
     w_t = dict(transforms=(tiling, swizzle))
+    pair_bar = ()
     if cl == 1:
         w_free_bar = plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots)
         done_bar = plgpu.Barrier()  # unused
         launch = dict(grid=(G,), grid_names=("sm",))
     else:  # a slot is refilled (in both CTAs) once the compute warpgroups of both freed it
-        w_free_bar = plgpu.ClusterBarrier(
-            collective_axes=("cl",), num_arrivals=_WGS, num_barriers=slots
-        )
+        if relay:  # ... told to the pair by the memory warpgroups, one arrival each
+            w_free_bar = plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots)
+            pair_bar = (
+                plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=1, num_barriers=slots),
+            )
+        else:
+            w_free_bar = plgpu.ClusterBarrier(
+                collective_axes=("cl",), num_arrivals=_WGS, num_barriers=slots
+            )
         done_bar = plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=_WGS + 1)
         launch = dict(grid=(G // cl,), grid_names=("sm",), cluster=(cl,), cluster_names=("cl",))
     out = plgpu.kernel(
@@ -514,9 +536,9 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         out_type=jax.ShapeDtypeStruct((P, Np), jnp.float32),
         scratch_types=[
             plgpu.SMEM((2, 8, tile), jnp.float32),
-            plgpu.SMEM((2, R, _CH), jnp.float32),
-            plgpu.SMEM((slots, _CH, _CH), jnp.bfloat16, **w_t),
-            plgpu.SMEM((res, _CH, _CH), jnp.bfloat16, **w_t) if res else None,
+            plgpu.SMEM((2, R, ch), jnp.float32),
+            plgpu.SMEM((slots, ch, ch), jnp.bfloat16, **w_t),
+            plgpu.SMEM((res, ch, ch), jnp.bfloat16, **w_t) if res else None,
             plgpu.SMEM((_WGS, _BM), jnp.float32),
             (
                 plgpu.Barrier(num_barriers=2),
@@ -527,7 +549,8 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.Barrier(num_arrivals=_WGS),
                 done_bar,
             )
-            + ((plgpu.Barrier(num_barriers=res),) if res else ()),
+            + ((plgpu.Barrier(num_barriers=res),) if res else ())
+            + pair_bar,
         ],
         **launch,
         num_threads=_WGS + 1,
