@@ -69,7 +69,9 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128):
+def _emulate_wgmma(
+    chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128, smem_act=False
+):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
     order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads
@@ -77,7 +79,11 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
     a block's sines before its GEMM groups have completed (wgmma.wait_group semantics: all
     but the n most recent groups). poly: the sine blocks taken by the float32 polynomial
     (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes. ch:
-    the chunk and output-block width (`WgmmaConfig.chunk`)."""
+    the chunk and output-block width (`WgmmaConfig.chunk`). smem_act: the activations in the
+    kernel's two shared-memory buffers (layer li reads buffer li % 2 and writes (li + 1) % 2;
+    the coordinate layer writes 0), read from them; it fails where a GEMM reads a block that
+    the layer before did not write, or a block is overwritten while a GEMM reading it is in
+    flight."""
     from vsm_jax.core.sine import turn_sin
     from vsm_jax.kernels.wgmma import _INV_2PI, blocks, rows, schedule
 
@@ -97,6 +103,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
         b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
         z0 = x[p] @ w0 + b0
         h = {(-1, k): sine(z0[:, k * ch : (k + 1) * ch], k) for k in range(kc)}
+        bufs = {(0, k): (-1, t) for (_, k), t in h.items()}  # (buffer, block): (layer, value)
         acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
         for op, j, k in schedule(kc, kh, n_hidden, pipeline):
             li, n, nk, first = bl[j]
@@ -107,15 +114,23 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
                     assert owner[s] is None, f"accumulator {s} reused before block {owner[s]}"
                     owner[s], acc[s] = j, (bias if pipeline else 0.0)
                 assert owner[s] == j
-                acc[s] = acc[s] + h[(li - 1, k)] @ chunks[first + k]  # KeyError: no input yet
-                in_flight.append(j)
+                if smem_act:
+                    wrote, a_in = bufs[(li % 2, k)]
+                    assert wrote == li - 1, f"block {j} reads layer {wrote}'s output"
+                else:
+                    a_in = h[(li - 1, k)]  # KeyError: no input yet
+                acc[s] = acc[s] + a_in @ chunks[first + k]
+                in_flight.append((j, (li % 2, k)))
                 continue
             in_flight = in_flight[len(in_flight) - k :] if k else []
-            assert j not in in_flight, f"block {j}'s sines before its GEMMs completed"
+            assert j not in [g for g, _ in in_flight], f"block {j}'s sines before its GEMMs"
             a = sine(acc[s] + (0.0 if pipeline else bias), kc + j)
             owner[s] = None
             if li < n_hidden:
                 h[(li, n)] = a
+                dst = ((li + 1) % 2, n)
+                assert dst not in [r for _, r in in_flight], f"{dst} overwritten under a GEMM"
+                bufs[dst] = (li, a)
             else:
                 f = f + a @ v[r_out + n]
         out.append(f)
@@ -191,13 +206,31 @@ def test_wgmma_64_wide_chunks_compute_the_same_field(trained):
     assert np.array_equal(np.asarray(c64[0]), np.asarray(chunks[0][:64, :64]))
     wide = _emulate_wgmma(chunks, vec, x, C, H, nh)
     for pipeline in (False, True):
-        got = _emulate_wgmma(c64, v64, x, C, H, nh, pipeline, ch=64)
-        np.testing.assert_allclose(got, wide, rtol=1e-10, atol=1e-10)
+        for smem_act in (False, True):
+            got = _emulate_wgmma(c64, v64, x, C, H, nh, pipeline, ch=64, smem_act=smem_act)
+            np.testing.assert_allclose(got, wide, rtol=1e-10, atol=1e-10)
+        if not pipeline:  # the 128-wide blocks through the shared-memory buffers
+            got = _emulate_wgmma(chunks, vec, x, C, H, nh, smem_act=True)
+            np.testing.assert_allclose(got, wide, rtol=1e-10, atol=1e-10)
         bl = W.blocks(C // 64, H // 64, nh)
         ops = W.schedule(C // 64, H // 64, nh, pipeline)
         assert [bl[j][3] + k for op, j, k in ops if op == "mma"] == list(range(len(c64)))
     assert W.check_config(C, H, nh, WgmmaConfig(chunk=64)) == 20  # 20 x 8 KB = 5 x 32 KB
     assert W.ring_need(2, 4, 2, True) == 8
+    # beside the activation buffers (128 KB): 8 slots of 8 KB, or 2 of 32 KB serially; the
+    # two-accumulator schedule at 128 columns needs 4 of 32 KB, which do not fit
+    for cfg, slots in (
+        (WgmmaConfig(chunk=64, pipeline=True, smem_act=True), 8),
+        (WgmmaConfig(smem_act=True), 2),
+    ):
+        assert W.check_config(C, H, nh, cfg) == slots
+        assert W.smem_bytes(C, H, nh, cfg, slots) <= 227 * 1024
+    for cfg in (
+        WgmmaConfig(pipeline=True, smem_act=True),
+        WgmmaConfig(chunk=64, smem_act=True, slots=10),
+    ):
+        with pytest.raises(ValueError, match="shared memory|weight ring"):
+            W.check_config(C, H, nh, cfg)
     with pytest.raises(ValueError, match="chunk must be 64 or 128"):
         WgmmaConfig(chunk=32)
 
@@ -331,6 +364,7 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(chunk=64),
         WgmmaConfig(chunk=64, pipeline=True, poly=(1, 5)),
         WgmmaConfig(relay=True, pipeline=True),
+        WgmmaConfig(chunk=64, pipeline=True, smem_act=True),
     ],
     ids=[
         "pipeline",
@@ -343,6 +377,7 @@ def _kernel_mlir(cfg, folded):
         "chunk64",
         "chunk64-pipeline-poly",
         "relay-pipeline",
+        "chunk64-pipeline-smem-activations",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -389,6 +424,11 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
             assert inits.count("2") == slots and "4" not in inits and inits.count("6") == 1
         else:
             assert inits.count("4") == slots and inits.count("6") == 1
+    # the A operand: registers ({...} after the accumulator's), or a shared-memory descriptor
+    mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
+    assert len(mmas) == n_chunks * ch // 16  # one instruction a K step of 16
+    assert {n for n, _ in mmas} == {str(ch)}
+    assert {a for _, a in mmas} == ({""} if cfg.smem_act else {"{"})
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 

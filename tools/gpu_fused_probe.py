@@ -9,7 +9,7 @@ slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident c
 N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
 weight chunks and output blocks, relay = slot releases relayed between a pair's memory
-warpgroups, smsN = N persistent CTAs (e.g. wgmma:pipe:r240,
+warpgroups, sa = activations in shared memory (the wgmma A operand), smsN = N persistent CTAs (e.g. wgmma:pipe:r240,
 wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128, wgmma:ch64:pipe).
 """
 
@@ -61,6 +61,8 @@ def wgmma_config(what):
             kw["chunk"] = int(t[2:])
         elif t.startswith("sms") and t[3:].isdigit():
             continue  # the CTA count, read by wgmma_probe
+        elif t == "sa":
+            kw["smem_act"] = True
         elif t == "relay":
             kw["relay"] = True
         elif t == "ipack":

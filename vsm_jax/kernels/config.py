@@ -78,6 +78,11 @@ class WgmmaConfig:
     # it, so the compute path holds no peer addresses (at cluster=2, ptxas spills ~116 bytes
     # a thread there, reloaded beside every wgmma)
     relay: bool = False
+    # the activations in shared memory, the wgmma's A operand there instead of in registers
+    # (two buffers a compute warpgroup: a layer's input and its output): frees the registers
+    # that the input blocks and the next layer's output blocks hold (64 + 64 a thread), for
+    # the two-accumulator `pipeline`; with chunk=64 it fits beside a ring of 8 slots
+    smem_act: bool = False
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(

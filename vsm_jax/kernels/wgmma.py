@@ -168,6 +168,13 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
         )
     most = _MAX_CHUNKS * _per_32k(ch)  # ring + resident chunks that fit shared memory
     slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden, ch)
+    if cfg.smem_act and cfg.slots is None:  # the largest ring beside the activations
+        fits = [
+            s
+            for s in range(1, most + 1)
+            if n_chunks % s == 0 and smem_bytes(C, H, n_hidden, cfg, s) <= _SMEM
+        ]
+        slots = max(fits) if fits else None
     if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
         fits = [
             s for s in range(1, most - cfg.resident + 1) if (n_chunks - cfg.resident) % s == 0
@@ -188,7 +195,27 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
         )
     if slots > 32:  # a barrier array's phases are the bits of one 32-bit word
         raise ValueError(f"slots={slots}: the weight ring has at most 32 slots")
+    used = smem_bytes(C, H, n_hidden, cfg, slots)
+    if used > _SMEM:
+        raise ValueError(
+            f"slots={slots}, resident={cfg.resident}, smem_act={cfg.smem_act}: the weight ring "
+            f"and the buffers take {used // 1024} KB of shared memory, more than the "
+            f"{_SMEM // 1024} KB a CTA has"
+        )
     return slots
+
+
+def smem_bytes(C: int, H: int, n_hidden: int, cfg: WgmmaConfig, slots: int) -> int:
+    """The kernel's shared memory under cfg with a ring of `slots`: two buffers each of x
+    and of the per-pose vectors, the ring and resident chunks, the output rows and, with
+    `smem_act`, two activation buffers a compute warpgroup (a layer's input and output)."""
+    ch = cfg.chunk
+    kc, kh = C // ch, H // ch
+    r = rows(kc, kh, n_hidden)[2] + kh
+    r += -r % 8
+    act = _WGS * 2 * max(kc, kh) * _BM * ch * 2 if cfg.smem_act else 0
+    tile = _WGS * _BM
+    return 2 * 8 * tile * 4 + 2 * r * ch * 4 + (slots + cfg.resident) * ch * ch * 2 + tile * 4 + act
 
 
 def cta_count(total: int, sms: int, cluster: int) -> int:
@@ -299,6 +326,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     pingpong = cfg.pingpong
     poly = frozenset(cfg.poly)
     relay = cfg.relay
+    smem_act = cfg.smem_act
     mem_regs = 504 - 2 * cfg.regs  # the rest of the launch's 168 x 384 registers
 
     tile = _WGS * _BM
@@ -319,7 +347,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     def slot_of(c):  # streamed chunk c's ring slot (the pattern repeats every tile)
         return (c - res) % slots
 
-    def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, bars):
+    def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, a_smem, bars):
         x_full, v_full, x_free, w_full, w_free, sched, done, *extra = bars
         r_full = extra.pop(0) if res else None
         pair_free = extra.pop(0) if relay else None
@@ -393,7 +421,18 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     for d in range(3):
                         z = z + xs[d] * col(s2, r_w0[d] + k, sc)
                     h.append(to_bf16(turn_sin(z) if k in poly else jnp.sin(z)))
-                return h
+                if not smem_act:
+                    return h
+                for k, t in enumerate(h):
+                    put(-1, k, t)
+                plgpu.commit_smem()  # the warpgroup's stores, visible to its wgmma
+                return [operand(0, k) for k in range(kc)]
+
+            def put(li, n, t):  # layer li's output block n into the activation buffers
+                a_smem.at[wg, (li + 1) % 2, n][...] = t
+
+            def operand(li, k):  # layer li's input block k as the wgmma A operand in smem
+                return a_smem.at[wg, li % 2, k]
 
             def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
                 h = coord_layer(s2)
@@ -417,6 +456,10 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
                         if li < n_hidden:
                             new.append(to_bf16(a))
+                            if smem_act:
+                                put(li, n, new[-1])
+                                plgpu.commit_smem()
+                                new[-1] = operand(li + 1, n)
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
@@ -439,7 +482,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         a = head_sine(s2, j, plgpu.wgmma_accumulator_load(acc, wait_n=k))
                         for i in range(nk):
                             free(first + i)
-                        if li < n_hidden:
+                        if li < n_hidden and smem_act:
+                            put(li, n, to_bf16(a))
+                            plgpu.commit_smem()
+                            h[(li, n)] = operand(li + 1, n)
+                        elif li < n_hidden:
                             h[(li, n)] = to_bf16(a)
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
@@ -540,6 +587,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             plgpu.SMEM((slots, ch, ch), jnp.bfloat16, **w_t),
             plgpu.SMEM((res, ch, ch), jnp.bfloat16, **w_t) if res else None,
             plgpu.SMEM((_WGS, _BM), jnp.float32),
+            plgpu.SMEM((_WGS, 2, max(kc, kh), _BM, ch), jnp.bfloat16, **w_t) if smem_act else None,
             (
                 plgpu.Barrier(num_barriers=2),
                 plgpu.Barrier(num_barriers=2),
