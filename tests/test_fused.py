@@ -305,6 +305,28 @@ def test_cta_schedule_stores_every_tile_once():
         W.cta_count(10, 1, 2)
 
 
+def test_wgmma_ring_slots_fill_and_free_in_turn():
+    """`ring_slot`: over a CTA's tiles every slot is filled and freed in turn, so the k-th
+    wait on a slot's barrier is the k-th fill, whether or not the ring divides a tile's
+    chunks; the memory warpgroup's first `slots` fills find the slots empty."""
+    from vsm_jax.kernels import wgmma as W
+
+    for n_chunks, res, slots in ((10, 0, 5), (10, 0, 6), (10, 0, 3), (10, 2, 4), (40, 0, 8)):
+        streamed = n_chunks - res
+        seq = [
+            int(W.ring_slot(c, i, res, streamed, slots))
+            for i in range(7)
+            for c in range(res, n_chunks)
+        ]
+        # the streamed chunks, in order, take the slots round robin: no slot is refilled
+        # before the slots-1 others, so a fill never overwrites a chunk still in use by a
+        # ring of at least `ring_need` slots
+        assert seq == [g % slots for g in range(len(seq))], (n_chunks, res, slots)
+        assert all(0 <= s < slots for s in seq)
+    # a constant where the pattern repeats every tile
+    assert isinstance(W.ring_slot(3, jnp.int32(5), 0, 10, 5), int)
+
+
 def test_wgmma_poly_blocks_keep_the_field(trained):
     """Sine blocks moved to the float32 polynomial (`WgmmaConfig.poly`) keep the kernel's
     field within the bf16 kernel's own error of the f32 model, in both schedules."""
@@ -474,9 +496,14 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
         folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
     )
     assert "mosaic_gpu" in exp.mlir_module()
-    # rings that would not repeat per tile (3), deadlock (1: an output block waits on 2
-    # chunks before it frees any) or overflow shared memory (10)
-    for slots in (3, 1, 10):
+    # a ring that does not divide the tile's 10 chunks takes its slots in turn (3, 6);
+    # rings that deadlock (1: an output block waits on 2 chunks before it frees any) or
+    # overflow shared memory (10) are refused
+    base = _kernel_mlir(WgmmaConfig(), folded).count("arith.remsi")
+    for slots in (3, 6):  # a slot computed for each chunk's wait, free and fill
+        text = _kernel_mlir(WgmmaConfig(slots=slots), folded)
+        assert text.count("arith.remsi") == base + 3 * 10
+    for slots in (1, 10):
         with pytest.raises(ValueError, match="weight ring"):
             export.export(
                 jax.jit(

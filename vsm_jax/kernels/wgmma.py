@@ -144,8 +144,8 @@ def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0
 
 
 def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
-    """The largest ring (at most 5 x 32 KB) that divides a tile's chunks (so slots repeat
-    from tile to tile) and holds an output block's K chunks at once (each block waits on all
+    """The largest ring (at most 5 x 32 KB) that divides a tile's chunks (so the slots are
+    constants, repeating from tile to tile) and holds an output block's K chunks at once (each block waits on all
     of them before it frees any); None where no ring fits."""
     n, need = len(_plan(C, H, n_hidden, ch)), max(C, H) // ch
     fits = [s for s in range(need, min(_RING, _MAX_CHUNKS) * _per_32k(ch) + 1) if n % s == 0]
@@ -154,9 +154,9 @@ def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
 
 def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     """The ring's slots for this network under cfg, or a ValueError naming what does not fit:
-    the streamed chunks must divide into the ring (slots repeat from tile to tile), the ring
-    must hold what the schedule keeps in flight (`ring_need`), and the ring and the resident
-    chunks must fit shared memory."""
+    the ring must hold what the schedule keeps in flight (`ring_need`), and the ring and the
+    resident chunks must fit shared memory. A ring that does not divide a tile's chunks
+    takes its slots in turn across tiles (`ring_slot`)."""
     ch = cfg.chunk
     n_chunks = len(_plan(C, H, n_hidden, ch))
     kc, kh = C // ch, H // ch
@@ -182,11 +182,10 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
         slots = max(fits) if fits else None
     streamed = n_chunks - cfg.resident
     need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident) if streamed > 0 else 0
-    if cfg.resident >= n_chunks or slots is None or streamed % slots or slots < need:
+    if cfg.resident >= n_chunks or slots is None or slots < need:
         raise ValueError(
-            f"slots={slots}, resident={cfg.resident}: the weight ring must divide the "
-            f"{streamed} streamed chunks of a tile and hold the {need} that the schedule keeps "
-            f"in flight"
+            f"slots={slots}, resident={cfg.resident}: the weight ring must hold the {need} "
+            f"streamed chunks that the schedule keeps in flight"
         )
     if slots + cfg.resident > most:
         raise ValueError(
@@ -216,6 +215,15 @@ def smem_bytes(C: int, H: int, n_hidden: int, cfg: WgmmaConfig, slots: int) -> i
     act = _WGS * 2 * max(kc, kh) * _BM * ch * 2 if cfg.smem_act else 0
     tile = _WGS * _BM
     return 2 * 8 * tile * 4 + 2 * r * ch * 4 + (slots + cfg.resident) * ch * ch * 2 + tile * 4 + act
+
+
+def ring_slot(c: int, i, resident: int, streamed: int, slots: int):
+    """The ring slot of chunk c (in `_plan`'s order, past the resident ones) in a CTA's tile
+    i: the streamed chunks fill the slots in turn across tiles. A constant where the ring
+    divides a tile's chunks (the pattern repeats every tile), else computed from i."""
+    if streamed % slots == 0:
+        return (c - resident) % slots
+    return lax.rem(i * streamed + (c - resident), slots)
 
 
 def cta_count(total: int, sms: int, cluster: int) -> int:
@@ -344,8 +352,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     tiling = plgpu.TilingTransform((8, 64))
     swizzle = plgpu.SwizzleTransform(128)
 
-    def slot_of(c):  # streamed chunk c's ring slot (the pattern repeats every tile)
-        return (c - res) % slots
+    streamed = n_chunks - res
+    static_slots = streamed % slots == 0
+
+    def slot_of(c, i):  # streamed chunk c's ring slot in tile i
+        return ring_slot(c, i, res, streamed, slots)
 
     def body(x_ref, vec_ref, w_ref, o_ref, x_smem, v_smem, w_smem, r_smem, o_smem, a_smem, bars):
         x_full, v_full, x_free, w_full, w_free, sched, done, *extra = bars
@@ -368,15 +379,18 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.barrier_arrive(done)
                 plgpu.barrier_wait(done)
 
+        tile_i = [None]  # the compute warpgroups' tile index, while its tile is traced
+
         def weights(c):  # chunk c's shared-memory ref, after waiting for it if streamed
             if c < res:
                 return r_smem.at[c]
-            plgpu.barrier_wait(w_full.at[slot_of(c)])
-            return w_smem.at[slot_of(c)]
+            slot = slot_of(c, tile_i[0])
+            plgpu.barrier_wait(w_full.at[slot])
+            return w_smem.at[slot]
 
         def free(c):
             if c >= res:
-                plgpu.barrier_arrive(w_free.at[slot_of(c)])
+                plgpu.barrier_arrive(w_free.at[slot_of(c, tile_i[0])])
 
         @pl.when(wg < _WGS)
         def _compute():
@@ -499,6 +513,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             def tile_body(i, carry):
                 p, t, stored = tile_of(i)
                 s2 = lax.rem(i, 2)
+                tile_i[0] = i  # for the ring slots of a ring that does not divide the tile
                 out = pipelined_tile(s2) if cfg.pipeline else serial_tile(s2)
                 plgpu.barrier_arrive(x_free.at[s2])
                 plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # o_smem's last copy has read it
@@ -548,8 +563,12 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         plgpu.barrier_wait(pair_free.at[slot])
 
                 for c in range(res, n_chunks):
-                    slot = slot_of(c)
-                    if c - res >= slots:
+                    slot = slot_of(c, i)
+                    if not static_slots:  # every fill past the ring's first waits
+                        pl.when(i * streamed + (c - res) >= slots)(
+                            functools.partial(wait_free, slot)
+                        )
+                    elif c - res >= slots:
                         wait_free(slot)
                     else:
                         pl.when(i >= 1)(functools.partial(wait_free, slot))
