@@ -83,8 +83,9 @@
 #   ncu [CONFIG...]      the forward kernel under Nsight Compute, one process per configuration
 #                        (default: wgmma wgmma:pipe), NCU_POINTS (4194304) points: the
 #                        third launch's speed of light, pipe and warp-stall sections and the
-#                        per-pipe instruction rates; Mosaic GPU's PTX, ptxas report and SASS
-#                        -> ncu-CONFIG.txt, dump-CONFIG/, fused_probe.jsonl
+#                        per-pipe instruction rates; Mosaic GPU's PTX, ptxas report and SASS;
+#                        the warp-stall samples per SASS instruction (tools/ncu_sass_summary.py)
+#                        -> ncu-CONFIG.txt, sass-CONFIG.csv.xz, dump-CONFIG/, fused_probe.jsonl
 #
 # Every step runs under `timeout` (T seconds, default 540), so a hung compile cannot take the
 # job's other outputs with it.
@@ -353,6 +354,7 @@ case $JOB in
         MOSAIC_GPU_DUMP_TO="$W/dump-$tag"
         MOSAIC_GPU_DUMP_PTX=1 MOSAIC_GPU_DUMP_PTXAS=1 MOSAIC_GPU_DUMP_SASS=1
         "$NCU" --clock-control none -k regex:mosaic_gpu --launch-skip 2 --launch-count 1
+        -f -o "$W/report-$tag"
         --section SpeedOfLight --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis
         --section WarpStateStats --section InstructionStats --section SchedulerStats
         --section Occupancy --section LaunchStats --section SourceCounters --print-details all)
@@ -367,6 +369,16 @@ case $JOB in
         fi
       else
         step "ncu-$tag.txt" "${prof[@]}" "${run[@]}"
+      fi
+      if [ -e "$W/report-$tag.ncu-rep" ]; then
+        # an exported report is not printed: its sections and metrics, then the warp-stall
+        # samples per SASS instruction; the report itself is large
+        "$NCU" --import "$W/report-$tag.ncu-rep" --page details --print-details all \
+          >> "$W/ncu-$tag.txt" 2>&1
+        "$NCU" --import "$W/report-$tag.ncu-rep" --page source --csv --print-source sass \
+          | xz -9 > "$W/sass-$tag.csv.xz"
+        rm -f "$W/report-$tag.ncu-rep"
+        pack
       fi
     done ;;
   probe)
