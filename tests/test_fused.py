@@ -69,9 +69,7 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(
-    chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128, smem_act=False
-):
+def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128, smem_act=False):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
     order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads

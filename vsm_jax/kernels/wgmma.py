@@ -71,6 +71,8 @@ _RING = 5  # the default ring's most 32 KB slots
 def _per_32k(ch: int) -> int:
     """ch x ch bf16 chunks in the shared memory of one 128 x 128 chunk (32 KB)."""
     return (_CH // ch) ** 2
+
+
 _SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
 
 
@@ -176,9 +178,7 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
         ]
         slots = max(fits) if fits else None
     if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
-        fits = [
-            s for s in range(1, most - cfg.resident + 1) if (n_chunks - cfg.resident) % s == 0
-        ]
+        fits = [s for s in range(1, most - cfg.resident + 1) if (n_chunks - cfg.resident) % s == 0]
         slots = max(fits) if fits else None
     streamed = n_chunks - cfg.resident
     need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident) if streamed > 0 else 0
@@ -556,6 +556,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     x_ref.at[p, :, pl.ds(t * tile, tile)], x_smem.at[s2], x_full.at[s2]
                 )
                 plgpu.copy_gmem_to_smem(vec_ref.at[p], v_smem.at[s2], v_full.at[s2])
+
                 def wait_free(slot):  # this CTA's compute warpgroups (relay: and the peer's)
                     plgpu.barrier_wait(w_free.at[slot])
                     if relay:
