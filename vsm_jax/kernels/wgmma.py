@@ -66,6 +66,7 @@ _INV_2PI = 0.15915494309189535  # radians to turns, for the polynomial sine bloc
 
 _MAX_CHUNKS = 6  # ring + resident chunks: 6 x 32 KB of weights + ~25 KB of x, vectors, output
 _RING = 5  # the default ring's most 32 KB slots
+_SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
 
 
 def _per_32k(ch: int) -> int:
@@ -73,12 +74,10 @@ def _per_32k(ch: int) -> int:
     return (_CH // ch) ** 2
 
 
-_SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
-
-
 def rows(kc: int, kh: int, n_hidden: int):
-    """Row offsets in `pack`'s per-pose vectors (rows of _CH): the coordinate weights w0 (3 x
-    kc rows), the biases b0 (kc), b1 (kh), the hidden layers' (kh each), w_out (kh)."""
+    """Row offsets in `pack`'s per-pose vectors (rows of the chunk width): the coordinate
+    weights w0 (3 x kc rows), the biases b0 (kc), b1 (kh), the hidden layers' (kh each),
+    w_out (kh)."""
     r_w0 = [i * kc for i in range(3)]
     r_b = [3 * kc] + [4 * kc + i * kh for i in range(n_hidden + 1)]
     return r_w0, r_b, 4 * kc + (n_hidden + 1) * kh
