@@ -9,8 +9,9 @@ slots, pp = ping-pong, pipe = two accumulators (`pipeline`), resN = N resident c
 N registers a compute thread, polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
 weight chunks and output blocks, relay = slot releases relayed between a pair's memory
-warpgroups, sa = activations in shared memory (the wgmma A operand), smsN = N persistent CTAs (e.g. wgmma:pipe:r240,
-wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128, wgmma:ch64:pipe).
+warpgroups, sa = activations in shared memory (the wgmma A operand), smsN = N persistent
+CTAs (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128,
+wgmma:ch64:pipe:sa, wgmma:pp:6).
 """
 
 import json

@@ -146,8 +146,8 @@ def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0
 
 def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
     """The largest ring (at most 5 x 32 KB) that divides a tile's chunks (so the slots are
-    constants, repeating from tile to tile) and holds an output block's K chunks at once (each block waits on all
-    of them before it frees any); None where no ring fits."""
+    constants, repeating from tile to tile) and holds an output block's K chunks at once
+    (each block waits on all of them before it frees any); None where no ring fits."""
     n, need = len(_plan(C, H, n_hidden, ch)), max(C, H) // ch
     fits = [s for s in range(need, min(_RING, _MAX_CHUNKS) * _per_32k(ch) + 1) if n % s == 0]
     return max(fits) if fits else None
