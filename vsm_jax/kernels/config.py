@@ -71,17 +71,22 @@ class WgmmaConfig:
     # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
     # fits the compute warpgroups' registers (at 128, ptxas serialises its wgmma groups for
     # want of registers: C7512 in its report); a tile streams 4x as many chunks of a quarter
-    # the size through a ring of 4x the slots
+    # the size through a ring of 4x the slots. Measured slower on an H100 (7.5-8.9e8 against
+    # 1.66e9 in one run): ptxas spills 0.5-1.5 KB a thread of the longer ring's state
     chunk: int = 128
     # pairs only: the compute warpgroups free a slot in their own CTA alone, and the memory
     # warpgroups relay that to the pair (one cluster-barrier arrival each) before refilling
     # it, so the compute path holds no peer addresses (at cluster=2, ptxas spills ~116 bytes
-    # a thread there, reloaded beside every wgmma)
+    # a thread there, reloaded beside every wgmma). Measured slower on an H100 (1.44e9
+    # against 1.64e9 in one run): ptxas spills more and serialises the wgmma groups
     relay: bool = False
     # the activations in shared memory, the wgmma's A operand there instead of in registers
     # (two buffers a compute warpgroup: a layer's input and its output): frees the registers
     # that the input blocks and the next layer's output blocks hold (64 + 64 a thread), for
-    # the two-accumulator `pipeline`; with chunk=64 it fits beside a ring of 8 slots
+    # the two-accumulator `pipeline`; with chunk=64 it fits beside a ring of 8 slots. On an
+    # H100 ptxas no longer serialises that schedule, but it ran at 1.13e9 against 1.67e9 (A
+    # and B from shared memory take its whole bandwidth at 64 wide; at 128 wide, 1.48e9, only
+    # a ring of 2 fits)
     smem_act: bool = False
 
     def __post_init__(self):
