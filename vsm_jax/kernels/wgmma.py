@@ -20,15 +20,17 @@ FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
 points/s on an H100, 1.54e9 with unpaired CTAs in the same run (8.65e8 for the Triton kernel
 in another), the same error.
 
-By an estimate of cycles per 128-point tile and SM (docs/speed.md) that speed is the GEMMs'
-~10 k cycles plus the sines' ~7 k one after the other: both warpgroups wait on the same
-weight chunk, issue their GEMMs together and take their sines together. `WgmmaConfig` holds
+That speed is the GEMMs and the sines one after the other: under Nsight Compute the tensor
+pipe is active 59.8 % of the time and the MUFU 41.9 % (docs/speed.md). `WgmmaConfig` holds
 the schedules that attack this, opt-in until measured on the card: `pipeline` (two
 accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`), `resident`
 (leading weight chunks kept in shared memory instead of re-streamed from L2 every tile),
 `regs` (the compute warpgroups' register share), FlashAttention-3's `pingpong`, `poly`
-(some sines as an FMA-pipe polynomial) and `int_pack` (bf16 by integer ops); `cluster` (the
-multicast pairs) is the one measured faster.
+(some sines as an FMA-pipe polynomial), `int_pack` (bf16 by integer ops), `chunk` (64-wide
+chunks and accumulators), `relay` (pair releases through the memory warpgroups) and
+`smem_act` (the activations as a shared-memory A operand); `cluster` (the multicast pairs)
+is the one measured faster. ptxas' register allocation sets the rest: the others either
+serialise their wgmma groups (its C7512) or spill, or run out of shared-memory bandwidth.
 """
 
 from __future__ import annotations
