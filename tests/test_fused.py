@@ -453,6 +453,28 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
 
 
+def test_wgmma_pingpong_rendezvous_order(trained):
+    """The ping-pong's second rendezvous (an arrive and a wait on the schedule barrier) comes
+    between a block's last wgmma commit and its wait on the GEMM (`pingpong`), or after that
+    wait (`pingpong_wait`), in each of the tile's 6 output blocks."""
+    import re
+
+    folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
+    pat = (
+        r"nvvm\.wgmma\.commit|nvvm\.wgmma\.wait\.group|nvvm\.mbarrier\.try_wait\.parity"
+        r"|mbarrier\.arrive\.release"
+    )
+    code = {"nvvm.wgmma.commit": "C", "nvvm.wgmma.wait.group": "W"}
+    code.update({"nvvm.mbarrier.try_wait.parity": "T", "mbarrier.arrive.release": "A"})
+    for wait in (False, True):
+        text = _kernel_mlir(WgmmaConfig(pingpong=True, pingpong_wait=wait), folded)
+        seq = "".join(code[m.group(0)] for m in re.finditer(pat, text))
+        assert seq.count("CATW") == (0 if wait else 6), seq
+        assert seq.count("CWAT") == (6 if wait else 0), seq
+    with pytest.raises(ValueError, match="pingpong_wait"):
+        WgmmaConfig(pingpong_wait=True)
+
+
 def test_wgmma_config_rejects_bad_schedules(trained):
     from jax import export
 

@@ -45,6 +45,12 @@ class WgmmaConfig:
     slots: int | None = None  # weight ring slots, 32 KB each (None: wgmma.default_slots)
     # FlashAttention-3's ping-pong: the two compute warpgroups alternate by a barrier
     pingpong: bool = False
+    # with pingpong: the second rendezvous after the GEMM's wait instead of after its issue,
+    # so the other warpgroup issues its GEMM only once this one's is done (strict
+    # alternation on the tensor cores, whatever order they take the two warpgroups'
+    # instructions in; the issue-ordered ping-pong measured 0.97x the default, its warps
+    # waiting at the rendezvous while the pipes stayed serialised). Not measured
+    pingpong_wait: bool = False
     # two accumulators a warpgroup: the next output block's GEMMs (and the next layer's, as
     # soon as their input block exists) are issued before this block's sines, so the tensor
     # cores work while the same warpgroup takes its sines
@@ -112,5 +118,7 @@ class WgmmaConfig:
             raise ValueError(
                 f"WgmmaConfig.regs must be a multiple of 8 in 168..240, got {self.regs!r}"
             )
+        if self.pingpong_wait and not self.pingpong:
+            raise ValueError("WgmmaConfig.pingpong_wait places the ping-pong's rendezvous")
         if self.pingpong and self.pipeline:
             raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")

@@ -459,11 +459,15 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         first = bl[li * kh + n][3]
 
                         def mma(acc_ref, first=first, h=h, nk=nk):
-                            rendezvous()  # the other warpgroup has issued its GEMM
+                            rendezvous()  # the other warpgroup has issued (or finished) its GEMM
                             for k in range(nk):
                                 plgpu.wgmma(acc_ref, h[k], weights(first + k))
-                            rendezvous()  # ... and now takes its sines while this GEMM runs
-                            return acc_ref[...]
+                            if not cfg.pingpong_wait:
+                                rendezvous()  # ... and takes its sines while this GEMM runs
+                            acc = acc_ref[...]  # waits for this GEMM
+                            if cfg.pingpong_wait:
+                                rendezvous()  # the other's GEMM starts once this one is done
+                            return acc
 
                         acc = pl.run_scoped(mma, plgpu.ACC((_BM, ch), jnp.float32))
                         for k in range(nk):
