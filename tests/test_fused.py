@@ -1,6 +1,8 @@
 """The fused Pallas forward kernel (vsm_jax.fused), run through Pallas' interpreter on CPU:
 the same field as the XLA model (`query_sdf`), for one pose or many, any point count."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,12 +80,11 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
     but the n most recent groups). poly: the sine blocks taken by the float32 polynomial
     (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes. ch:
     the chunk and output-block width (`WgmmaConfig.chunk`). smem_act: the activations in the
-    kernel's two shared-memory buffers (layer li reads buffer li % 2 and writes (li + 1) % 2;
-    the coordinate layer writes 0), read from them; it fails where a GEMM reads a block that
-    the layer before did not write, or a block is overwritten while a GEMM reading it is in
-    flight."""
+    kernel's two shared-memory buffers (`wgmma.act_buffer`), read from them; it fails where a
+    GEMM reads a block that the layer before did not write, or a block is overwritten while
+    a GEMM reading it is in flight."""
     from vsm_jax.core.sine import turn_sin
-    from vsm_jax.kernels.wgmma import _INV_2PI, blocks, rows, schedule
+    from vsm_jax.kernels.wgmma import _INV_2PI, act_buffer, blocks, rows, schedule
 
     def sine(z, block):
         if block not in poly:
@@ -101,7 +102,8 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
         b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
         z0 = x[p] @ w0 + b0
         h = {(-1, k): sine(z0[:, k * ch : (k + 1) * ch], k) for k in range(kc)}
-        bufs = {(0, k): (-1, t) for (_, k), t in h.items()}  # (buffer, block): (layer, value)
+        # (buffer, block): (layer, value) of the shared-memory activations
+        bufs = {(act_buffer(-1), k): (-1, t) for (_, k), t in h.items()}
         acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
         for op, j, k in schedule(kc, kh, n_hidden, pipeline):
             li, n, nk, first = bl[j]
@@ -112,13 +114,14 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
                     assert owner[s] is None, f"accumulator {s} reused before block {owner[s]}"
                     owner[s], acc[s] = j, (bias if pipeline else 0.0)
                 assert owner[s] == j
+                src = (act_buffer(li - 1), k)
                 if smem_act:
-                    wrote, a_in = bufs[(li % 2, k)]
+                    wrote, a_in = bufs[src]
                     assert wrote == li - 1, f"block {j} reads layer {wrote}'s output"
                 else:
                     a_in = h[(li - 1, k)]  # KeyError: no input yet
                 acc[s] = acc[s] + a_in @ chunks[first + k]
-                in_flight.append((j, (li % 2, k)))
+                in_flight.append((j, src))
                 continue
             in_flight = in_flight[len(in_flight) - k :] if k else []
             assert j not in [g for g, _ in in_flight], f"block {j}'s sines before its GEMMs"
@@ -126,7 +129,7 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
             owner[s] = None
             if li < n_hidden:
                 h[(li, n)] = a
-                dst = ((li + 1) % 2, n)
+                dst = (act_buffer(li), n)
                 assert dst not in [r for _, r in in_flight], f"{dst} overwritten under a GEMM"
                 bufs[dst] = (li, a)
             else:
@@ -179,6 +182,9 @@ def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
         serial = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline=False)
         piped = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline=True)
         np.testing.assert_allclose(piped, serial, rtol=1e-12, atol=1e-12)
+        for pipeline in (False, True):  # through the shared-memory buffers, odd depths too
+            got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, smem_act=True)
+            np.testing.assert_allclose(got, serial, rtol=1e-12, atol=1e-12)
         # both consume the chunks in the order the memory warpgroup streams them
         bl = W.blocks(C // 128, H // 128, nh)
         for pipeline in (False, True):
@@ -222,7 +228,6 @@ def test_wgmma_64_wide_chunks_compute_the_same_field(trained):
         (WgmmaConfig(smem_act=True), 2),
     ):
         assert W.check_config(C, H, nh, cfg) == slots
-        assert W.smem_bytes(C, H, nh, cfg, slots) <= 227 * 1024
     for cfg in (
         WgmmaConfig(pipeline=True, smem_act=True),
         WgmmaConfig(chunk=64, smem_act=True, slots=10),
@@ -309,7 +314,8 @@ def test_wgmma_ring_slots_fill_and_free_in_turn():
     chunks; the memory warpgroup's first `slots` fills find the slots empty."""
     from vsm_jax.kernels import wgmma as W
 
-    for n_chunks, res, slots in ((10, 0, 5), (10, 0, 6), (10, 0, 3), (10, 2, 4), (40, 0, 8)):
+    cases = ((10, 0, 5), (10, 0, 6), (10, 0, 3), (10, 2, 4), (40, 0, 8), (10, 8, 4), (10, 7, 5))
+    for n_chunks, res, slots in cases:  # the last two: a ring longer than a tile's stream
         streamed = n_chunks - res
         seq = [
             int(W.ring_slot(c, i, res, streamed, slots))
@@ -320,7 +326,13 @@ def test_wgmma_ring_slots_fill_and_free_in_turn():
         # before the slots-1 others, so a fill never overwrites a chunk still in use by a
         # ring of at least `ring_need` slots
         assert seq == [g % slots for g in range(len(seq))], (n_chunks, res, slots)
-        assert all(0 <= s < slots for s in seq)
+        # the fills that wait for a release are those of a slot filled before (a simulation
+        # of the ring, against the kernel's condition)
+        filled = set()
+        for g, (i, c) in enumerate((i, c) for i in range(7) for c in range(res, n_chunks)):
+            waits = W.ring_fill_waits(c, i, res, streamed, slots)
+            assert bool(waits) == (seq[g] in filled), (n_chunks, res, slots, i, c)
+            filled.add(seq[g])
     # a constant where the pattern repeats every tile
     assert isinstance(W.ring_slot(3, jnp.int32(5), 0, 10, 5), int)
 
@@ -385,6 +397,7 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(chunk=64, pipeline=True, poly=(1, 5)),
         WgmmaConfig(relay=True, pipeline=True),
         WgmmaConfig(chunk=64, pipeline=True, smem_act=True),
+        WgmmaConfig(smem_act=True),
     ],
     ids=[
         "pipeline",
@@ -398,6 +411,7 @@ def _kernel_mlir(cfg, folded):
         "chunk64-pipeline-poly",
         "relay-pipeline",
         "chunk64-pipeline-smem-activations",
+        "smem-activations",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -449,8 +463,43 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     assert len(mmas) == n_chunks * ch // 16  # one instruction a K step of 16
     assert {n for n, _ in mmas} == {str(ch)}
     assert {a for _, a in mmas} == ({""} if cfg.smem_act else {"{"})
+    # smem_act: each stored activation block is committed (a proxy fence) before a GEMM
+    # reads it: the coordinate layer's, then each hidden layer's output blocks; the tile's
+    # output rows take one fence in every layout
+    fences = 1 + (1 + 2 * kh if cfg.smem_act else 0)
+    assert text.count("nvvm.fence.proxy") == fences
+    # relay: the memory warpgroup also waits for the pair's release before each fill
+    if cfg.relay:
+        plain = _kernel_mlir(dataclasses.replace(cfg, relay=False), folded)
+        waits = "nvvm.mbarrier.try_wait"
+        assert text.count(waits) == plain.count(waits) + n_chunks
     regs = re.findall(r"nvvm\.setmaxregister (increase|decrease) (\d+)", text)
     assert regs == [("increase", str(cfg.regs)), ("decrease", str(504 - 2 * cfg.regs))]
+
+
+def test_wgmma_shared_memory_bound_and_default_rings(trained):
+    """`smem_bytes`, which `check_config` holds to the 227 KB a CTA has, bounds what the
+    lowering allocates (its `dynamic_shared_memory_size`) from above, within 1 KB; the
+    default ring is the largest that fits, a divisor of the streamed chunks where one fits."""
+    import re
+
+    from vsm_jax.kernels import wgmma as W
+
+    folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
+    for cfg in (
+        WgmmaConfig(),
+        WgmmaConfig(smem_act=True),
+        WgmmaConfig(chunk=64, pipeline=True, smem_act=True),
+        WgmmaConfig(relay=True, resident=2),
+        WgmmaConfig(chunk=64, slots=25),
+    ):
+        text = _kernel_mlir(cfg, folded)
+        got = int(re.search(r"dynamic_shared_memory_size %c(\d+)_i32", text).group(1))
+        bound = W.smem_bytes(128, 256, 2, cfg, W.check_config(128, 256, 2, cfg))
+        assert got <= bound <= got + 1024, (cfg, got, bound)
+    # 9 streamed chunks: no ring of 4-5 divides them, so the largest that fits, 5
+    assert W.check_config(128, 256, 2, WgmmaConfig(pipeline=True, resident=1)) == 5
+    assert W.check_config(128, 256, 2, WgmmaConfig(resident=2)) == 4  # 8 streamed: 4 divides
 
 
 def test_wgmma_pingpong_rendezvous_order(trained):
@@ -489,18 +538,19 @@ def test_wgmma_config_rejects_bad_schedules(trained):
     with pytest.raises(ValueError, match="relay"):
         WgmmaConfig(relay=True, cluster=1)
     folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
-    # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 resident chunks
-    # leave 6 streamed, which a ring of 4 does not divide; 4 + 4 chunks overflow shared memory
+    # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 + 4 chunks
+    # overflow shared memory
     for cfg in (
         WgmmaConfig(pipeline=True, slots=2),
         WgmmaConfig(resident=4, slots=4),
-        WgmmaConfig(resident=5, slots=5),
     ):
         with pytest.raises(ValueError, match="weight ring"):
             export.export(
                 jax.jit(lambda fo, x, c=cfg: W.wgmma_forward(fo, x, cfg=c, num_sms=132)),
                 platforms=["cuda"],
             )(folded, jax.ShapeDtypeStruct((1, 256, 3), jnp.float32))
+    with pytest.raises(ValueError, match="at most 9 can stay resident"):
+        W.check_config(128, 256, 2, WgmmaConfig(resident=10))
 
 
 def test_wgmma_kernel_lowers_for_cuda(trained):

@@ -77,7 +77,7 @@ class WgmmaConfig:
     # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
     # fits the compute warpgroups' registers (at 128, ptxas serialises its wgmma groups for
     # want of registers: C7512 in its report); a tile streams 4x as many chunks of a quarter
-    # the size through a ring of 4x the slots. Measured slower on an H100 (7.5-8.9e8 against
+    # the size through a ring of 4x the slots. Measured slower on an H100 (7.2-8.9e8 against
     # 1.66e9 in one run): ptxas spills 0.5-1.5 KB a thread of the longer ring's state
     chunk: int = 128
     # pairs only: the compute warpgroups free a slot in their own CTA alone, and the memory
@@ -90,9 +90,9 @@ class WgmmaConfig:
     # (two buffers a compute warpgroup: a layer's input and its output): frees the registers
     # that the input blocks and the next layer's output blocks hold (64 + 64 a thread), for
     # the two-accumulator `pipeline`; with chunk=64 it fits beside a ring of 8 slots. On an
-    # H100 ptxas no longer serialises that schedule, but it ran at 1.13e9 against 1.67e9 (A
-    # and B from shared memory take its whole bandwidth at 64 wide; at 128 wide, 1.48e9, only
-    # a ring of 2 fits)
+    # H100 ptxas no longer reports C7512 for that schedule, but it ran at 1.13e9 against
+    # 1.67e9 (by estimate, A and B from shared memory take all its bandwidth at 64 wide; at
+    # 128 wide only a ring of 2 fits: 1.48e9)
     smem_act: bool = False
 
     def __post_init__(self):
@@ -103,7 +103,7 @@ class WgmmaConfig:
                 f"WgmmaConfig.poly must be a tuple of sine-block indices >= 0, got {self.poly!r}"
             )
         if self.relay and self.cluster != 2:
-            raise ValueError("WgmmaConfig.relay passes slot releases between CTA pairs: cluster=2")
+            raise ValueError("WgmmaConfig.relay needs cluster=2 (it relays between CTA pairs)")
         if self.chunk not in (64, 128):
             raise ValueError(f"WgmmaConfig.chunk must be 64 or 128, got {self.chunk!r}")
         if self.cluster not in (1, 2):
@@ -119,6 +119,6 @@ class WgmmaConfig:
                 f"WgmmaConfig.regs must be a multiple of 8 in 168..240, got {self.regs!r}"
             )
         if self.pingpong_wait and not self.pingpong:
-            raise ValueError("WgmmaConfig.pingpong_wait places the ping-pong's rendezvous")
+            raise ValueError("WgmmaConfig.pingpong_wait needs pingpong=True")
         if self.pingpong and self.pipeline:
             raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")

@@ -66,7 +66,6 @@ def _plan(C: int, H: int, n_hidden: int, ch: int = _CH):
 
 _INV_2PI = 0.15915494309189535  # radians to turns, for the polynomial sine blocks
 
-_MAX_CHUNKS = 6  # ring + resident chunks: 6 x 32 KB of weights + ~25 KB of x, vectors, output
 _RING = 5  # the default ring's most 32 KB slots
 _SMEM = 227 * 1024  # shared memory a CTA may use on Hopper
 
@@ -147,19 +146,20 @@ def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0
 
 
 def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
-    """The largest ring (at most 5 x 32 KB) that divides a tile's chunks (so the slots are
-    constants, repeating from tile to tile) and holds an output block's K chunks at once
-    (each block waits on all of them before it frees any); None where no ring fits."""
-    n, need = len(_plan(C, H, n_hidden, ch)), max(C, H) // ch
-    fits = [s for s in range(need, min(_RING, _MAX_CHUNKS) * _per_32k(ch) + 1) if n % s == 0]
-    return max(fits) if fits else None
+    """The default config's ring for this network (`check_config`), or None where none fits."""
+    try:
+        return check_config(C, H, n_hidden, WgmmaConfig(chunk=ch))
+    except ValueError:
+        return None
 
 
 def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
     """The ring's slots for this network under cfg, or a ValueError naming what does not fit:
-    the ring must hold what the schedule keeps in flight (`ring_need`), and the ring and the
-    resident chunks must fit shared memory. A ring that does not divide a tile's chunks
-    takes its slots in turn across tiles (`ring_slot`)."""
+    the ring must hold what the schedule keeps in flight (`ring_need`; fewer deadlock), and
+    the ring, the resident chunks and the buffers must fit shared memory (`smem_bytes`).
+    Without cfg.slots: the largest ring of at most 5 x 32 KB that fits, preferring one that
+    divides a tile's streamed chunks (its slots are then constants); another takes its slots
+    in turn across tiles (`ring_slot`)."""
     ch = cfg.chunk
     n_chunks = len(_plan(C, H, n_hidden, ch))
     kc, kh = C // ch, H // ch
@@ -169,53 +169,61 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
             f"poly={cfg.poly}: this network has {n_sine} sine blocks (0..{n_sine - 1}: the "
             f"coordinate layer's {kc}, then the head's)"
         )
-    most = _MAX_CHUNKS * _per_32k(ch)  # ring + resident chunks that fit shared memory
-    slots = cfg.slots if cfg.slots is not None else default_slots(C, H, n_hidden, ch)
-    if cfg.smem_act and cfg.slots is None:  # the largest ring beside the activations
-        fits = [
-            s
-            for s in range(1, most + 1)
-            if n_chunks % s == 0 and smem_bytes(C, H, n_hidden, cfg, s) <= _SMEM
-        ]
-        slots = max(fits) if fits else None
-    if cfg.resident and cfg.slots is None:  # the largest ring beside the resident chunks
-        fits = [s for s in range(1, most - cfg.resident + 1) if (n_chunks - cfg.resident) % s == 0]
-        slots = max(fits) if fits else None
+    if cfg.resident >= n_chunks:
+        raise ValueError(
+            f"resident={cfg.resident}: a tile uses {n_chunks} weight chunks, so at most "
+            f"{n_chunks - 1} can stay resident"
+        )
     streamed = n_chunks - cfg.resident
-    need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident) if streamed > 0 else 0
-    if cfg.resident >= n_chunks or slots is None or slots < need:
+    need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident)
+    what = f"resident={cfg.resident}, smem_act={cfg.smem_act}, chunk={ch}"
+    if cfg.slots is None:
+        fit = [
+            s
+            for s in range(need, _RING * _per_32k(ch) + 1)
+            if smem_bytes(C, H, n_hidden, cfg, s) <= _SMEM
+        ]
+        if not fit:
+            raise ValueError(
+                f"{what}: no weight ring of the {need} slots the schedule keeps in flight fits "
+                f"the {_SMEM // 1024} KB of shared memory a CTA has beside the other buffers"
+            )
+        even = [s for s in fit if streamed % s == 0]
+        return max(even or fit)
+    slots = cfg.slots
+    if slots < need:
         raise ValueError(
-            f"slots={slots}, resident={cfg.resident}: the weight ring must hold the {need} "
-            f"streamed chunks that the schedule keeps in flight"
+            f"slots={slots}: the weight ring must hold the {need} streamed chunks that the "
+            f"schedule keeps in flight"
         )
-    if slots + cfg.resident > most:
-        raise ValueError(
-            f"slots={slots}, resident={cfg.resident}: the weight ring and the resident chunks "
-            f"hold at most {most} chunks of {ch * ch * 2 // 1024} KB in shared memory"
-        )
-    if slots > 32:  # a barrier array's phases are the bits of one 32-bit word
-        raise ValueError(f"slots={slots}: the weight ring has at most 32 slots")
     used = smem_bytes(C, H, n_hidden, cfg, slots)
     if used > _SMEM:
         raise ValueError(
-            f"slots={slots}, resident={cfg.resident}, smem_act={cfg.smem_act}: the weight ring "
-            f"and the buffers take {used // 1024} KB of shared memory, more than the "
-            f"{_SMEM // 1024} KB a CTA has"
+            f"slots={slots}, {what}: the weight ring and the buffers take {used // 1024} KB "
+            f"of shared memory, more than the {_SMEM // 1024} KB a CTA has"
         )
     return slots
 
 
+_REDUCTION_SCRATCH = 128 * 4 * 4  # Pallas' reserve for cross-warp reductions (CompilerParams)
+_ALIGN_SLACK = 1024  # the swizzled buffers' alignment, at most
+
+
 def smem_bytes(C: int, H: int, n_hidden: int, cfg: WgmmaConfig, slots: int) -> int:
-    """The kernel's shared memory under cfg with a ring of `slots`: two buffers each of x
-    and of the per-pose vectors, the ring and resident chunks, the output rows and, with
-    `smem_act`, two activation buffers a compute warpgroup (a layer's input and output)."""
+    """The kernel's shared memory under cfg with a ring of `slots`, an upper bound within
+    1 KB of what the lowering allocates: two buffers each of x and of the per-pose vectors,
+    the ring and resident chunks, the output rows, with `smem_act` two activation buffers a
+    compute warpgroup (a layer's input and output), the barriers (8 bytes each) and Pallas'
+    reduction scratch."""
     ch = cfg.chunk
     kc, kh = C // ch, H // ch
     r = rows(kc, kh, n_hidden)[2] + kh
     r += -r % 8
     act = _WGS * 2 * max(kc, kh) * _BM * ch * 2 if cfg.smem_act else 0
     tile = _WGS * _BM
-    return 2 * 8 * tile * 4 + 2 * r * ch * 4 + (slots + cfg.resident) * ch * ch * 2 + tile * 4 + act
+    barriers = 8 + 2 * slots + cfg.resident + (slots if cfg.relay else 0)
+    data = 2 * 8 * tile * 4 + 2 * r * ch * 4 + (slots + cfg.resident) * ch * ch * 2 + tile * 4
+    return data + act + 8 * barriers + _REDUCTION_SCRATCH + _ALIGN_SLACK
 
 
 def ring_slot(c: int, i, resident: int, streamed: int, slots: int):
@@ -225,6 +233,21 @@ def ring_slot(c: int, i, resident: int, streamed: int, slots: int):
     if streamed % slots == 0:
         return (c - resident) % slots
     return lax.rem(i * streamed + (c - resident), slots)
+
+
+def ring_fill_waits(c: int, i, resident: int, streamed: int, slots: int):
+    """Whether the memory warpgroup's fill of chunk c in tile i must first wait for its slot
+    to be freed: every fill past the ring's first `slots` (the slots start empty). True
+    where that holds in every tile, else the condition on i."""
+    g0 = c - resident
+    return True if g0 >= slots else i * streamed + g0 >= slots
+
+
+def act_buffer(li: int) -> int:
+    """The shared-memory activation buffer (`WgmmaConfig.smem_act`) that holds layer li's
+    output (li = -1: the coordinate layer): the two alternate, so a layer reads one and
+    writes the other."""
+    return (li + 1) % 2
 
 
 def cta_count(total: int, sms: int, cluster: int) -> int:
@@ -354,7 +377,6 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     swizzle = plgpu.SwizzleTransform(128)
 
     streamed = n_chunks - res
-    static_slots = streamed % slots == 0
 
     def slot_of(c, i):  # streamed chunk c's ring slot in tile i
         return ring_slot(c, i, res, streamed, slots)
@@ -444,10 +466,10 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 return [operand(0, k) for k in range(kc)]
 
             def put(li, n, t):  # layer li's output block n into the activation buffers
-                a_smem.at[wg, (li + 1) % 2, n][...] = t
+                a_smem.at[wg, act_buffer(li), n][...] = t
 
             def operand(li, k):  # layer li's input block k as the wgmma A operand in smem
-                return a_smem.at[wg, li % 2, k]
+                return a_smem.at[wg, act_buffer(li - 1), k]
 
             def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
                 h = coord_layer(s2)
@@ -570,14 +592,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
 
                 for c in range(res, n_chunks):
                     slot = slot_of(c, i)
-                    if not static_slots:  # every fill past the ring's first waits
-                        pl.when(i * streamed + (c - res) >= slots)(
-                            functools.partial(wait_free, slot)
-                        )
-                    elif c - res >= slots:
+                    waits = ring_fill_waits(c, i, res, streamed, slots)
+                    if waits is True:
                         wait_free(slot)
                     else:
-                        pl.when(i >= 1)(functools.partial(wait_free, slot))
+                        pl.when(waits)(functools.partial(wait_free, slot))
 
                     load_weights(c, w_smem.at[slot], w_full.at[slot])
                 return carry
