@@ -373,10 +373,13 @@ case $JOB in
       if [ -e "$W/report-$tag.ncu-rep" ]; then
         # an exported report is not printed: its sections and metrics, then the warp-stall
         # samples per SASS instruction; the report itself is large
-        "$NCU" --import "$W/report-$tag.ncu-rep" --page details --print-details all \
-          >> "$W/ncu-$tag.txt" 2>&1
-        "$NCU" --import "$W/report-$tag.ncu-rep" --page source --csv --print-source sass \
-          | xz -9 > "$W/sass-$tag.csv.xz"
+        timeout "$T" "$NCU" --import "$W/report-$tag.ncu-rep" --page details \
+          --print-details all >> "$W/ncu-$tag.txt" 2>&1 \
+          || echo "gpu_run.sh: the report's sections were not printed" | tee -a "$W/ncu-$tag.txt"
+        timeout "$T" "$NCU" --import "$W/report-$tag.ncu-rep" --page source --csv \
+          --print-source sass | xz -9 > "$W/sass-$tag.csv.xz" \
+          || { echo "gpu_run.sh: no SASS samples for $c" | tee -a "$W/ncu-$tag.txt";
+               rm -f "$W/sass-$tag.csv.xz"; }
         rm -f "$W/report-$tag.ncu-rep"
         pack
       fi

@@ -20,8 +20,9 @@ FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
 points/s on an H100, 1.54e9 with unpaired CTAs in the same run (8.65e8 for the Triton kernel
 in another), the same error.
 
-That speed is the GEMMs and the sines one after the other: under Nsight Compute the tensor
-pipe is active 59.8 % of the time and the MUFU 41.9 % (docs/speed.md). `WgmmaConfig` holds
+That speed is, by inference, the GEMMs and the sines one after the other: under Nsight
+Compute the tensor pipe is active 59.8 % of the cycles and the XU (MUFU) pipe issues at
+41.9 % of its peak (docs/speed.md). `WgmmaConfig` holds
 the schedules that attack this, opt-in until measured on the card: `pipeline` (two
 accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`), `resident`
 (leading weight chunks kept in shared memory instead of re-streamed from L2 every tile),
@@ -29,8 +30,8 @@ accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`)
 (some sines as an FMA-pipe polynomial), `int_pack` (bf16 by integer ops), `chunk` (64-wide
 chunks and accumulators), `relay` (pair releases through the memory warpgroups) and
 `smem_act` (the activations as a shared-memory A operand); `cluster` (the multicast pairs)
-is the one measured faster. ptxas' register allocation sets the rest: the others either
-serialise their wgmma groups (its C7512) or spill, or run out of shared-memory bandwidth.
+is the one measured faster. The others measured slower; ptxas serialises their wgmma
+groups (its C7512) or spills for most of them.
 """
 
 from __future__ import annotations
