@@ -472,6 +472,14 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             def operand(li, k):  # layer li's input block k as the wgmma A operand in smem
                 return a_smem.at[wg, act_buffer(li - 1), k]
 
+            def keep(li, n, a):  # layer li's output block n as the next layer's A operand
+                t = to_bf16(a)
+                if not smem_act:
+                    return t
+                put(li, n, t)
+                plgpu.commit_smem()  # visible to the next layer's wgmma
+                return operand(li + 1, n)
+
             def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
                 h = coord_layer(s2)
                 out = None
@@ -497,11 +505,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                             free(first + k)
                         a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
                         if li < n_hidden:
-                            new.append(to_bf16(a))
-                            if smem_act:
-                                put(li, n, new[-1])
-                                plgpu.commit_smem()
-                                new[-1] = operand(li + 1, n)
+                            new.append(keep(li, n, a))
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
@@ -524,12 +528,8 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         a = head_sine(s2, j, plgpu.wgmma_accumulator_load(acc, wait_n=k))
                         for i in range(nk):
                             free(first + i)
-                        if li < n_hidden and smem_act:
-                            put(li, n, to_bf16(a))
-                            plgpu.commit_smem()
-                            h[(li, n)] = operand(li + 1, n)
-                        elif li < n_hidden:
-                            h[(li, n)] = to_bf16(a)
+                        if li < n_hidden:
+                            h[(li, n)] = keep(li, n, a)
                         else:
                             part = jnp.sum(a * col(s2, r_out + n), axis=1)
                             out = part if out is None else out + part
@@ -606,21 +606,23 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             finish()
 
     w_t = dict(transforms=(tiling, swizzle))
+    # in pairs a slot is refilled (in both CTAs) once the compute warpgroups of both freed it:
+    # on a cluster barrier, or (relay) told to the pair by the memory warpgroups
     pair_bar = ()
-    if cl == 1:
+    if cl > 1 and not relay:
+        w_free_bar = plgpu.ClusterBarrier(
+            collective_axes=("cl",), num_arrivals=_WGS, num_barriers=slots
+        )
+    else:
         w_free_bar = plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots)
+    if relay:  # one arrival from each CTA's memory warpgroup
+        pair_bar = (
+            plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=1, num_barriers=slots),
+        )
+    if cl == 1:
         done_bar = plgpu.Barrier()  # unused
         launch = dict(grid=(G,), grid_names=("sm",))
-    else:  # a slot is refilled (in both CTAs) once the compute warpgroups of both freed it
-        if relay:  # ... told to the pair by the memory warpgroups, one arrival each
-            w_free_bar = plgpu.Barrier(num_arrivals=_WGS, num_barriers=slots)
-            pair_bar = (
-                plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=1, num_barriers=slots),
-            )
-        else:
-            w_free_bar = plgpu.ClusterBarrier(
-                collective_axes=("cl",), num_arrivals=_WGS, num_barriers=slots
-            )
+    else:
         done_bar = plgpu.ClusterBarrier(collective_axes=("cl",), num_arrivals=_WGS + 1)
         launch = dict(grid=(G // cl,), grid_names=("sm",), cluster=(cl,), cluster_names=("cl",))
     out = plgpu.kernel(
