@@ -5,7 +5,8 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
     python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:OPTS]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
 
 wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
-slots, pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, pipe = two
+slots, pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, ppe = the
+same handing over before the GEMM's last K chunk is done, pipe = two
 accumulators (`pipeline`), resN = N resident chunks, rN = N registers a compute thread,
 polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
@@ -55,6 +56,8 @@ def wgmma_config(what):
             kw["pingpong"] = True
         elif t == "ppw":
             kw["pingpong"] = kw["pingpong_wait"] = True
+        elif t == "ppe":
+            kw["pingpong"] = kw["pingpong_wait"] = kw["pingpong_early"] = True
         elif t == "pipe":
             kw["pipeline"] = True
         elif t.startswith("res") and t[3:].isdigit():

@@ -51,6 +51,10 @@ class WgmmaConfig:
     # instructions in; the issue-ordered ping-pong measured 0.97x the default, its warps
     # waiting at the rendezvous while the pipes stayed serialised). Not measured
     pingpong_wait: bool = False
+    # with pingpong_wait: the hand-over once all but the GEMM's last K-chunk group are done
+    # (wgmma.wait_group 1), so the other warpgroup's GEMM is queued behind that last chunk
+    # instead of after a round trip through the barrier on an idle tensor pipe. Not measured
+    pingpong_early: bool = False
     # two accumulators a warpgroup: the next output block's GEMMs (and the next layer's, as
     # soon as their input block exists) are issued before this block's sines, so the tensor
     # cores work while the same warpgroup takes its sines
@@ -120,5 +124,7 @@ class WgmmaConfig:
             )
         if self.pingpong_wait and not self.pingpong:
             raise ValueError("WgmmaConfig.pingpong_wait needs pingpong=True")
+        if self.pingpong_early and not self.pingpong_wait:
+            raise ValueError("WgmmaConfig.pingpong_early needs pingpong_wait=True")
         if self.pingpong and self.pipeline:
             raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")

@@ -495,8 +495,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                                 plgpu.wgmma(acc_ref, h[k], weights(first + k))
                             if not cfg.pingpong_wait:
                                 rendezvous()  # ... and takes its sines while this GEMM runs
+                            elif cfg.pingpong_early and nk > 1:
+                                plgpu.wgmma_wait(1)  # all but the last chunk's group done:
+                                rendezvous()  # the other's GEMM queues behind that chunk
                             acc = acc_ref[...]  # waits for this GEMM
-                            if cfg.pingpong_wait:
+                            if cfg.pingpong_wait and not (cfg.pingpong_early and nk > 1):
                                 rendezvous()  # the other's GEMM starts once this one is done
                             return acc
 
