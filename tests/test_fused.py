@@ -523,13 +523,10 @@ def test_wgmma_pingpong_rendezvous_order(trained):
     # pingpong_early: in the 4 blocks of two K chunks the hand-over follows a wait for all
     # but the last chunk's group (wait_group 1), and the wait for the whole GEMM follows it;
     # the 2 one-chunk blocks hand over after their whole GEMM as before
-    text = _kernel_mlir(
-        WgmmaConfig(pingpong=True, pingpong_wait=True, pingpong_early=True), folded
-    )
+    text = _kernel_mlir(WgmmaConfig(pingpong=True, pingpong_wait=True, pingpong_early=True), folded)
     pat_n = pat.replace(r"wait\.group", r"wait\.group\.sync\.aligned (\d+)")
     seq = "".join(
-        code[m.group(0).split(".sync")[0]] + (m.group(1) or "")
-        for m in re.finditer(pat_n, text)
+        code[m.group(0).split(".sync")[0]] + (m.group(1) or "") for m in re.finditer(pat_n, text)
     )
     assert seq.count("CTCW1ATW0") == 4, seq  # T between the C's: the second chunk's wait
     assert seq.count("CW0AT") == 2, seq
