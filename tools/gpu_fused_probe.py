@@ -5,13 +5,15 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
     python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:OPTS]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
 
 wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
-slots, pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, ppe = the
+slots, serial = one accumulator and the activations in registers (with
+wgmma:serial:cl2:r232 the layout before the two-accumulator default), pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, ppe = the
 same handing over before the GEMM's last K chunk is done, pipe = two
 accumulators (`pipeline`), resN = N resident chunks, rN = N registers a compute thread,
 polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
 weight chunks and output blocks, relay = slot releases relayed between a pair's memory
-warpgroups, sa = activations in shared memory (the wgmma A operand), smsN = N persistent
+warpgroups, sa = activations in shared memory (the wgmma A operand), split = a
+layer's last block alone there, xt = the two-accumulator schedule across tiles, smsN = N persistent
 CTAs (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128,
 wgmma:ch64:pipe:sa, wgmma:pp:6).
 """
@@ -52,6 +54,8 @@ def wgmma_config(what):
     for t in what.split(":")[1:]:
         if t.isdigit():
             kw["slots"] = int(t)
+        elif t == "serial":  # one accumulator, the activations in registers
+            kw["pipeline"] = kw["act_split"] = False
         elif t == "pp":
             kw["pingpong"] = True
         elif t == "ppw":
@@ -70,6 +74,10 @@ def wgmma_config(what):
             continue  # the CTA count, read by wgmma_probe
         elif t == "sa":
             kw["smem_act"] = True
+        elif t == "split":
+            kw["act_split"] = True
+        elif t == "xt":
+            kw["cross_tile"] = True
         elif t == "relay":
             kw["relay"] = True
         elif t == "ipack":

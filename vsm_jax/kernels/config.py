@@ -58,13 +58,13 @@ class WgmmaConfig:
     # two accumulators a warpgroup: the next output block's GEMMs (and the next layer's, as
     # soon as their input block exists) are issued before this block's sines, so the tensor
     # cores work while the same warpgroup takes its sines
-    pipeline: bool = False
+    pipeline: bool = True
     # leading weight chunks (in order of use) loaded once per CTA and kept in shared memory
     # for all its tiles instead of streamed through the ring every tile (fewer L2 reads)
     resident: int = 0
     # registers a compute-warpgroup thread gets by setmaxnreg (the memory warpgroup gets
     # what is left of the launch's 168 x 384: 504 - 2 x regs, at least 24)
-    regs: int = 232
+    regs: int = 240
     # sine blocks whose sines run as a float32 polynomial on the FMA pipes
     # (`core.sine.turn_sin`) instead of the MUFU: 0 .. kc-1 the coordinate layer's 128-column
     # blocks, then kc + j the head's output blocks in `wgmma.blocks` order. A share of the
@@ -76,7 +76,7 @@ class WgmmaConfig:
     # CTAs a cluster: 2 runs the CTAs in pairs that take their weight chunks by one multicast
     # copy (each loads half of a chunk into both), half the weight traffic from L2; measured
     # 1.07x the unpaired CTAs in one run on an H100 (1 keeps them unpaired)
-    cluster: int = 2
+    cluster: int = 1
     # the width of the weight chunks and of the output blocks, 128 or 64: with 64 an
     # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
     # fits the compute warpgroups' registers (at 128, ptxas serialises its wgmma groups for
@@ -98,6 +98,18 @@ class WgmmaConfig:
     # 1.67e9 (by estimate, A and B from shared memory take all its bandwidth at 64 wide; at
     # 128 wide only a ring of 2 fits: 1.48e9)
     smem_act: bool = False
+    # a hidden layer's last output block kept in one shared-memory buffer a compute warpgroup
+    # (the next layer's last K chunk as a shared-memory A operand), its other blocks in
+    # registers: with the two-accumulator `pipeline` the registers' peak falls from 224 a
+    # thread (two accumulators, the input blocks and the next layer's first block) to 192,
+    # beside the ring of 5 (the buffer is 16 KB a warpgroup). The buffer is rewritten only
+    # once the GEMMs that read it are done (the layer's last block's wait). Not measured
+    act_split: bool = True
+    # with pipeline: one schedule across a CTA's tiles (`wgmma.tile_stream`): the next
+    # tile's coordinate layer and its first GEMMs are issued before this tile's last block's
+    # sines, so the tensor cores are not idle through those sines and the coordinate
+    # layer's at every tile's start. Not measured
+    cross_tile: bool = False
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(
@@ -126,5 +138,15 @@ class WgmmaConfig:
             raise ValueError("WgmmaConfig.pingpong_wait needs pingpong=True")
         if self.pingpong_early and not self.pingpong_wait:
             raise ValueError("WgmmaConfig.pingpong_early needs pingpong_wait=True")
+        if self.cross_tile and (not self.pipeline or self.smem_act):
+            raise ValueError(
+                "WgmmaConfig.cross_tile needs pipeline=True and the activations in registers "
+                "(smem_act=False: the next tile's coordinate layer would overwrite a buffer "
+                "under this tile's last GEMMs)"
+            )
+        if self.act_split and self.smem_act:
+            raise ValueError(
+                "WgmmaConfig: act_split and smem_act are two layouts of the activations"
+            )
         if self.pingpong and self.pipeline:
             raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")

@@ -29,7 +29,8 @@ accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`)
 `regs` (the compute warpgroups' register share), FlashAttention-3's `pingpong`, `poly`
 (some sines as an FMA-pipe polynomial), `int_pack` (bf16 by integer ops), `chunk` (64-wide
 chunks and accumulators), `relay` (pair releases through the memory warpgroups) and
-`smem_act` (the activations as a shared-memory A operand); `cluster` (the multicast pairs)
+`smem_act` (the activations as a shared-memory A operand), `act_split` (a layer's last
+block alone there); `cluster` (the multicast pairs)
 is the one measured faster. The others measured slower; ptxas serialises their wgmma
 groups (its C7512) or spills for most of them.
 """
@@ -132,18 +133,61 @@ def schedule(kc: int, kh: int, n_hidden: int, pipeline: bool):
     return ops
 
 
-def ring_need(kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0) -> int:
+def ring_need(
+    kc: int, kh: int, n_hidden: int, pipeline: bool, resident: int = 0, cross: bool = False
+) -> int:
     """The most streamed chunks a schedule holds at once (issued, not yet freed): a ring of
-    fewer slots deadlocks."""
+    fewer slots deadlocks. cross: the schedule run across tiles (`tile_stream`)."""
     bl = blocks(kc, kh, n_hidden)
+    if cross:
+        steps = stream_ops(kc, kh, n_hidden, 3)
+    else:
+        steps = [(*o, 0) for o in schedule(kc, kh, n_hidden, pipeline)]
     held = need = 0
-    for op, j, k in schedule(kc, kh, n_hidden, pipeline):
+    for op, j, k, _ in steps:
         if op == "mma":
             held += bl[j][3] + k >= resident
             need = max(need, held)
-        else:
+        elif op == "done":
             held -= sum(bl[j][3] + i >= resident for i in range(bl[j][2]))
     return need
+
+
+def tile_stream(kc: int, kh: int, n_hidden: int):
+    """The two-accumulator schedule run across a CTA's tiles (`WgmmaConfig.cross_tile`), as
+    (first, steady, last) lists of (op, j, k, d) steps, d the tile they belong to (0 this
+    one, 1 the next): `first` starts tile 0 (its coordinate layer, ("coord", 0, 0, 0), and
+    the GEMMs of its block 0), `steady` is the rest of a tile with the next tile's start
+    moved before its last block's sines, which then wait with the next tile's block-0
+    groups left in flight, so the tensor cores have that work while the coordinate layer's
+    and the last block's sines run; `last` is the rest of the CTA's last tile. None where the
+    last block shares block 0's accumulator (an odd count of blocks)."""
+    ops = schedule(kc, kh, n_hidden, True)
+    nb = len(blocks(kc, kh, n_hidden))
+    n0 = 0
+    while ops[n0][:2] == ("mma", 0):
+        n0 += 1
+    head, rest = ops[:n0], ops[n0:]
+    if nb % 2 or rest[-1][:2] != ("done", nb - 1):
+        return None
+    first = [("coord", 0, 0, 0)] + [(*o, 0) for o in head]
+    _, j, n = rest[-1]
+    steady = (
+        [(*o, 0) for o in rest[:-1]]
+        + [("coord", 0, 0, 1)]
+        + [(*o, 1) for o in head]
+        + [("done", j, n + n0, 0)]
+    )
+    return first, steady, [(*o, 0) for o in rest]
+
+
+def stream_ops(kc: int, kh: int, n_hidden: int, n_tiles: int):
+    """`tile_stream`'s steps for n_tiles tiles in a row, as (op, j, k, tile)."""
+    first, steady, last = tile_stream(kc, kh, n_hidden)
+    out = [(op, j, k, d) for op, j, k, d in first]
+    for t in range(n_tiles):
+        out += [(op, j, k, t + d) for op, j, k, d in (steady if t + 1 < n_tiles else last)]
+    return out
 
 
 def default_slots(C: int, H: int, n_hidden: int, ch: int = _CH) -> int | None:
@@ -176,7 +220,12 @@ def check_config(C: int, H: int, n_hidden: int, cfg: WgmmaConfig) -> int:
             f"{n_chunks - 1} can stay resident"
         )
     streamed = n_chunks - cfg.resident
-    need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident)
+    if cfg.cross_tile and tile_stream(kc, kh, n_hidden) is None:
+        raise ValueError(
+            "cross_tile: this network's last output block shares the first's accumulator "
+            f"({len(blocks(kc, kh, n_hidden))} blocks a tile, an odd count)"
+        )
+    need = ring_need(kc, kh, n_hidden, cfg.pipeline, cfg.resident, cfg.cross_tile)
     what = f"resident={cfg.resident}, smem_act={cfg.smem_act}, chunk={ch}"
     if cfg.slots is None:
         fit = [
@@ -214,13 +263,15 @@ def smem_bytes(C: int, H: int, n_hidden: int, cfg: WgmmaConfig, slots: int) -> i
     """The kernel's shared memory under cfg with a ring of `slots`, an upper bound within
     1 KB of what the lowering allocates: two buffers each of x and of the per-pose vectors,
     the ring and resident chunks, the output rows, with `smem_act` two activation buffers a
-    compute warpgroup (a layer's input and output), the barriers (8 bytes each) and Pallas'
+    compute warpgroup (a layer's input and output), with `act_split` one block's buffer a
+    compute warpgroup, the barriers (8 bytes each) and Pallas'
     reduction scratch."""
     ch = cfg.chunk
     kc, kh = C // ch, H // ch
     r = rows(kc, kh, n_hidden)[2] + kh
     r += -r % 8
     act = _WGS * 2 * max(kc, kh) * _BM * ch * 2 if cfg.smem_act else 0
+    act += _WGS * _BM * ch * 2 if cfg.act_split else 0
     tile = _WGS * _BM
     barriers = 8 + 2 * slots + cfg.resident + (slots if cfg.relay else 0)
     data = 2 * 8 * tile * 4 + 2 * r * ch * 4 + (slots + cfg.resident) * ch * ch * 2 + tile * 4
@@ -249,6 +300,12 @@ def act_buffer(li: int) -> int:
     output (li = -1: the coordinate layer): the two alternate, so a layer reads one and
     writes the other."""
     return (li + 1) % 2
+
+
+def split_block(li: int, n: int, kh: int) -> bool:
+    """Whether layer li's output block n (li = -1: the coordinate layer) goes to the
+    shared-memory buffer under `WgmmaConfig.act_split`: a hidden layer's last block."""
+    return li >= 0 and n == kh - 1
 
 
 def cta_count(total: int, sms: int, cluster: int) -> int:
@@ -356,6 +413,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     bl = blocks(kc, kh, n_hidden)
     ops = schedule(kc, kh, n_hidden, cfg.pipeline)
+    stream = tile_stream(kc, kh, n_hidden) if cfg.cross_tile else None
     pingpong = cfg.pingpong
     poly = frozenset(cfg.poly)
     relay = cfg.relay
@@ -405,16 +463,16 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
 
         tile_i = [None]  # the compute warpgroups' tile index, while its tile is traced
 
-        def weights(c):  # chunk c's shared-memory ref, after waiting for it if streamed
+        def weights(c, i=None):  # chunk c's smem ref (of tile i), after waiting if streamed
             if c < res:
                 return r_smem.at[c]
-            slot = slot_of(c, tile_i[0])
+            slot = slot_of(c, tile_i[0] if i is None else i)
             plgpu.barrier_wait(w_full.at[slot])
             return w_smem.at[slot]
 
-        def free(c):
+        def free(c, i=None):
             if c >= res:
-                plgpu.barrier_arrive(w_free.at[slot_of(c, tile_i[0])])
+                plgpu.barrier_arrive(w_free.at[slot_of(c, tile_i[0] if i is None else i)])
 
         @pl.when(wg < _WGS)
         def _compute():
@@ -474,6 +532,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
 
             def keep(li, n, a):  # layer li's output block n as the next layer's A operand
                 t = to_bf16(a)
+                if cfg.act_split and split_block(li, n, kh):
+                    # every GEMM reading the buffer (this layer's) is done by this block's wait
+                    a_smem.at[wg][...] = t
+                    plgpu.commit_smem()  # visible to the next layer's wgmma
+                    return a_smem.at[wg]
                 if not smem_act:
                     return t
                 put(li, n, t)
@@ -515,38 +578,44 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     h = new
                 return out
 
-            def pipelined_tile(s2):  # two accumulators, `schedule`'s order
-                h = {(-1, k): t for k, t in enumerate(coord_layer(s2))}
+            def run_steps(steps, accs, tiles, h):
+                """The two-accumulator schedule's steps (op, j, k, d) on tile d's slot and
+                index tiles[d] (d = 1: the next tile, `tile_stream`), A operands in
+                h[(d, layer, block)]; returns the output rows of tile 0."""
+                out = None
+                for op, j, k, d in steps:
+                    s2, i = tiles[d]
+                    if op == "coord":
+                        for kk, t in enumerate(coord_layer(s2)):
+                            h[(d, -1, kk)] = t
+                        continue
+                    li, n, nk, first = bl[j]
+                    acc = accs[j % 2]
+                    if op == "mma":
+                        if k == 0:  # the accumulator starts at the block's bias
+                            acc[...] = col(s2, r_b[li + 1] + n)
+                        plgpu.wgmma(acc, h[(d, li - 1, k)], weights(first + k, i))
+                        continue
+                    a = head_sine(s2, j, plgpu.wgmma_accumulator_load(acc, wait_n=k))
+                    for q in range(nk):
+                        free(first + q, i)
+                    if li < n_hidden:
+                        h[(d, li, n)] = keep(li, n, a)
+                    else:
+                        part = jnp.sum(a * col(s2, r_out + n), axis=1)
+                        out = part if out is None else out + part
+                return out
 
-                def run(acc0, acc1):
-                    accs, out = (acc0, acc1), None
-                    for op, j, k in ops:
-                        li, n, nk, first = bl[j]
-                        acc = accs[j % 2]
-                        if op == "mma":
-                            if k == 0:  # the accumulator starts at the block's bias
-                                acc[...] = col(s2, r_b[li + 1] + n)
-                            plgpu.wgmma(acc, h[(li - 1, k)], weights(first + k))
-                            continue
-                        a = head_sine(s2, j, plgpu.wgmma_accumulator_load(acc, wait_n=k))
-                        for i in range(nk):
-                            free(first + i)
-                        if li < n_hidden:
-                            h[(li, n)] = keep(li, n, a)
-                        else:
-                            part = jnp.sum(a * col(s2, r_out + n), axis=1)
-                            out = part if out is None else out + part
-                    return out
-
+            def pipelined_tile(s2, i):  # two accumulators, `schedule`'s order
+                steps = [("coord", 0, 0, 0)] + [(*o, 0) for o in ops]
                 acc_t = plgpu.ACC((_BM, ch), jnp.float32)
-                return pl.run_scoped(run, acc_t, acc_t)
+                return pl.run_scoped(
+                    lambda a0, a1: run_steps(steps, (a0, a1), {0: (s2, i)}, {}), acc_t, acc_t
+                )
 
-            def tile_body(i, carry):
+            def store_tile(i, out):  # tile i's output rows to HBM; its x and vectors freed
                 p, t, stored = tile_of(i)
-                s2 = lax.rem(i, 2)
-                tile_i[0] = i  # for the ring slots of a ring that does not divide the tile
-                out = pipelined_tile(s2) if cfg.pipeline else serial_tile(s2)
-                plgpu.barrier_arrive(x_free.at[s2])
+                plgpu.barrier_arrive(x_free.at[lax.rem(i, 2)])
                 plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # o_smem's last copy has read it
                 o_smem.at[wg][...] = out
                 plgpu.commit_smem()
@@ -557,13 +626,39 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         o_smem.at[wg], o_ref.at[p, pl.ds(t * tile + wg * _BM, _BM)]
                     )
 
+            def tile_body(i, carry):
+                s2 = lax.rem(i, 2)
+                tile_i[0] = i  # for the ring slots of a ring that does not divide the tile
+                out = pipelined_tile(s2, i) if cfg.pipeline else serial_tile(s2)
+                store_tile(i, out)
                 return carry
+
+            def cross_tiles(acc0, acc1):  # `tile_stream`: one schedule across the tiles
+                first, steady, last = stream
+                accs, h = (acc0, acc1), {}
+                run_steps(first, accs, {0: (0, 0)}, h)
+                coord0 = tuple(h[(0, -1, k)] for k in range(kc))
+
+                def body(i, coord):  # tile i, and the start of tile i + 1
+                    h = {(0, -1, k): t for k, t in enumerate(coord)}
+                    tiles = {0: (lax.rem(i, 2), i), 1: (lax.rem(i + 1, 2), i + 1)}
+                    store_tile(i, run_steps(steady, accs, tiles, h))
+                    return tuple(h[(1, -1, k)] for k in range(kc))
+
+                coord = lax.fori_loop(0, n_tiles - 1, body, coord0)
+                i = n_tiles - 1  # the last tile starts nothing after it
+                h = {(0, -1, k): t for k, t in enumerate(coord)}
+                store_tile(i, run_steps(last, accs, {0: (lax.rem(i, 2), i)}, h))
 
             for c in range(res):  # the resident chunks, loaded once
                 plgpu.barrier_wait(r_full.at[c])
             if pingpong:  # warpgroup 1 runs one rendezvous behind; both pass as many
                 pl.when(wg == 1)(rendezvous)
-            lax.fori_loop(0, n_tiles, tile_body, 0)
+            if cfg.cross_tile:
+                acc_t = plgpu.ACC((_BM, ch), jnp.float32)
+                pl.run_scoped(cross_tiles, acc_t, acc_t)
+            else:
+                lax.fori_loop(0, n_tiles, tile_body, 0)
             if pingpong:
                 pl.when(wg == 0)(rendezvous)
             plgpu.wait_smem_to_gmem(0)
@@ -637,7 +732,11 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
             plgpu.SMEM((slots, ch, ch), jnp.bfloat16, **w_t),
             plgpu.SMEM((res, ch, ch), jnp.bfloat16, **w_t) if res else None,
             plgpu.SMEM((_WGS, _BM), jnp.float32),
-            plgpu.SMEM((_WGS, 2, max(kc, kh), _BM, ch), jnp.bfloat16, **w_t) if smem_act else None,
+            plgpu.SMEM((_WGS, 2, max(kc, kh), _BM, ch), jnp.bfloat16, **w_t)
+            if smem_act
+            else plgpu.SMEM((_WGS, _BM, ch), jnp.bfloat16, **w_t)
+            if cfg.act_split
+            else None,
             (
                 plgpu.Barrier(num_barriers=2),
                 plgpu.Barrier(num_barriers=2),
