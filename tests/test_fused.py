@@ -2,6 +2,7 @@
 the same field as the XLA model (`query_sdf`), for one pose or many, any point count."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +12,10 @@ import pytest
 from vsm_jax.core.model import ModelConfig, init_params, query_sdf
 from vsm_jax.kernels import fused as fused
 from vsm_jax.kernels.config import WgmmaConfig
+
+# the forward kernel's layout before the two-accumulator default (one accumulator, the
+# activations in registers, CTA pairs, 232 registers): most variants below are its variants
+_serial = functools.partial(WgmmaConfig, pipeline=False, act_split=False, regs=232, cluster=2)
 
 
 def _reference(params, x, a):
@@ -71,20 +76,44 @@ def test_fused_bad_shapes(trained):
 # in the kernel's documented order) against the model, and that it lowers for CUDA.
 
 
-def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=128, smem_act=False):
+def _emulate_wgmma(
+    chunks,
+    vec,
+    x,
+    C,
+    H,
+    n_hidden,
+    pipeline=False,
+    poly=(),
+    ch=128,
+    smem_act=False,
+    act_split=False,
+    cross=False,
+):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
-    order: x f32[P, N, 3] -> field before the output bias. It fails where the schedule reads
-    an input block before its sines, reuses an accumulator before its block is done or takes
-    a block's sines before its GEMM groups have completed (wgmma.wait_group semantics: all
-    but the n most recent groups). poly: the sine blocks taken by the float32 polynomial
-    (`WgmmaConfig.poly`), evaluated here in float32 numpy like the kernel's FMA pipes. ch:
-    the chunk and output-block width (`WgmmaConfig.chunk`). smem_act: the activations in the
-    kernel's two shared-memory buffers (`wgmma.act_buffer`), read from them; it fails where a
-    GEMM reads a block that the layer before did not write, or a block is overwritten while
-    a GEMM reading it is in flight."""
+    order, the poses one after another like a CTA's tiles: x f32[P, N, 3] -> field before
+    the output bias. It fails where the schedule reads an input block before its sines,
+    reuses an accumulator before its block is done or takes a block's sines before its GEMM
+    groups have completed (wgmma.wait_group semantics: all but the n most recent groups).
+    poly: the sine blocks taken by the float32 polynomial (`WgmmaConfig.poly`), evaluated
+    here in float32 numpy like the kernel's FMA pipes. ch: the chunk and output-block width
+    (`WgmmaConfig.chunk`). smem_act: the activations in the kernel's two shared-memory
+    buffers (`wgmma.act_buffer`); act_split: each hidden layer's last block in the one buffer
+    (`wgmma.split_block`); either way read from there, and it fails where a GEMM reads a
+    block that the layer before (of the same tile) did not write, or a block is overwritten
+    while a GEMM reading it is in flight. cross: the two-accumulator schedule run across the
+    tiles (`wgmma.stream_ops`), accumulators and GEMM groups carried from tile to tile."""
     from vsm_jax.core.sine import turn_sin
-    from vsm_jax.kernels.wgmma import _INV_2PI, act_buffer, blocks, rows, schedule
+    from vsm_jax.kernels.wgmma import (
+        _INV_2PI,
+        act_buffer,
+        blocks,
+        rows,
+        schedule,
+        split_block,
+        stream_ops,
+    )
 
     def sine(z, block):
         if block not in poly:
@@ -95,47 +124,63 @@ def _emulate_wgmma(chunks, vec, x, C, H, n_hidden, pipeline=False, poly=(), ch=1
     kc, kh = C // ch, H // ch
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     bl = blocks(kc, kh, n_hidden)
-    out = []
-    for p in range(x.shape[0]):
-        v = vec[p]
-        w0 = np.stack([np.concatenate([v[r_w0[d] + k] for k in range(kc)]) for d in range(3)])
-        b0 = np.concatenate([v[r_b[0] + k] for k in range(kc)])
-        z0 = x[p] @ w0 + b0
-        h = {(-1, k): sine(z0[:, k * ch : (k + 1) * ch], k) for k in range(kc)}
-        # (buffer, block): (layer, value) of the shared-memory activations
-        bufs = {(act_buffer(-1), k): (-1, t) for (_, k), t in h.items()}
-        acc, owner, in_flight, f = [None, None], [None, None], [], 0.0
-        for op, j, k in schedule(kc, kh, n_hidden, pipeline):
-            li, n, nk, first = bl[j]
-            s = j % 2 if pipeline else 0
-            bias = v[r_b[li + 1] + n]
-            if op == "mma":
-                if k == 0:
-                    assert owner[s] is None, f"accumulator {s} reused before block {owner[s]}"
-                    owner[s], acc[s] = j, (bias if pipeline else 0.0)
-                assert owner[s] == j
-                src = (act_buffer(li - 1), k)
+    P = x.shape[0]
+    if cross:
+        steps = stream_ops(kc, kh, n_hidden, P)
+    else:
+        tile = [("coord", 0, 0)] + schedule(kc, kh, n_hidden, pipeline)
+        steps = [(*o, p) for p in range(P) for o in tile]
+    acc, owner, in_flight, h, bufs = [None, None], [None, None], [], {}, {}
+    f = [0.0] * P
+
+    def write(dst, t, li, a):  # (tile, layer, value) into a shared-memory buffer
+        assert dst not in [r for _, r in in_flight], f"{dst} overwritten under a GEMM"
+        bufs[dst] = (t, li, a)
+
+    for op, j, k, t in steps:
+        v = vec[t]
+        if op == "coord":
+            w0 = np.stack([np.concatenate([v[r_w0[d] + i] for i in range(kc)]) for d in range(3)])
+            z0 = x[t] @ w0 + np.concatenate([v[r_b[0] + i] for i in range(kc)])
+            for i in range(kc):
+                h[(t, -1, i)] = a = sine(z0[:, i * ch : (i + 1) * ch], i)
                 if smem_act:
-                    wrote, a_in = bufs[src]
-                    assert wrote == li - 1, f"block {j} reads layer {wrote}'s output"
-                else:
-                    a_in = h[(li - 1, k)]  # KeyError: no input yet
-                acc[s] = acc[s] + a_in @ chunks[first + k]
-                in_flight.append((j, src))
-                continue
-            in_flight = in_flight[len(in_flight) - k :] if k else []
-            assert j not in [g for g, _ in in_flight], f"block {j}'s sines before its GEMMs"
-            a = sine(acc[s] + (0.0 if pipeline else bias), kc + j)
-            owner[s] = None
-            if li < n_hidden:
-                h[(li, n)] = a
-                dst = (act_buffer(li), n)
-                assert dst not in [r for _, r in in_flight], f"{dst} overwritten under a GEMM"
-                bufs[dst] = (li, a)
+                    write((act_buffer(-1), i), t, -1, a)
+            continue
+        li, n, nk, first = bl[j]
+        s = j % 2 if pipeline or cross else 0
+        bias = v[r_b[li + 1] + n]
+        if op == "mma":
+            if k == 0:
+                assert owner[s] is None, f"accumulator {s} reused before block {owner[s]}"
+                owner[s], acc[s] = (t, j), (bias if pipeline or cross else 0.0)
+            assert owner[s] == (t, j)
+            src = None
+            if smem_act:
+                src = (act_buffer(li - 1), k)
+            elif act_split and split_block(li - 1, k, kh):
+                src = "S"
+            if src is None:
+                a_in = h[(t, li - 1, k)]  # KeyError: no input yet
             else:
-                f = f + a @ v[r_out + n]
-        out.append(f)
-    return np.stack(out)
+                wt, wl, a_in = bufs[src]
+                assert (wt, wl) == (t, li - 1), f"block {j} of tile {t} reads {wl} of {wt}"
+            acc[s] = acc[s] + a_in @ chunks[first + k]
+            in_flight.append(((t, j), src))
+            continue
+        in_flight = in_flight[len(in_flight) - k :] if k else []
+        assert (t, j) not in [g for g, _ in in_flight], f"block {j}'s sines before its GEMMs"
+        a = sine(acc[s] + (0.0 if pipeline or cross else bias), kc + j)
+        owner[s] = None
+        if li < n_hidden:
+            h[(t, li, n)] = a
+            if smem_act:
+                write((act_buffer(li), n), t, li, a)
+            elif act_split and split_block(li, n, kh):
+                write("S", t, li, a)
+        else:
+            f[t] = f[t] + a @ v[r_out + n]
+    return np.stack(f)
 
 
 def _wgmma_operands(params, seed):
@@ -183,17 +228,50 @@ def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
         piped = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline=True)
         np.testing.assert_allclose(piped, serial, rtol=1e-12, atol=1e-12)
         for pipeline in (False, True):  # through the shared-memory buffers, odd depths too
-            got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, smem_act=True)
-            np.testing.assert_allclose(got, serial, rtol=1e-12, atol=1e-12)
+            for layout in ({"smem_act": True}, {"act_split": True}):
+                got = _emulate_wgmma(chunks, vec, x, C, H, nh, pipeline, **layout)
+                np.testing.assert_allclose(got, serial, rtol=1e-12, atol=1e-12)
+        # the two-accumulator schedule across the tiles (`cross_tile`), where it exists: the
+        # next tile's start under this one's last block, in registers or split
+        if W.tile_stream(C // 128, H // 128, nh) is not None:
+            for split in (False, True):
+                got = _emulate_wgmma(chunks, vec, x, C, H, nh, True, act_split=split, cross=True)
+                np.testing.assert_allclose(got, serial, rtol=1e-12, atol=1e-12)
         # both consume the chunks in the order the memory warpgroup streams them
         bl = W.blocks(C // 128, H // 128, nh)
         for pipeline in (False, True):
             ops = W.schedule(C // 128, H // 128, nh, pipeline)
             order = [bl[j][3] + k for op, j, k in ops if op == "mma"]
             assert order == list(range(len(chunks)))
-    # the paper's network: one block's 2 chunks at a time serially, 4 with two accumulators
+    # the paper's network: one block's 2 chunks at a time serially, 4 with two accumulators,
+    # across tiles too (the last block's 2 and the next tile's first: 3)
     assert W.ring_need(1, 2, 2, False) == 2 and W.ring_need(1, 2, 2, True) == 4
     assert W.ring_need(1, 2, 2, True, resident=2) == 4
+    assert W.ring_need(1, 2, 2, True, cross=True) == 4
+    # an odd count of blocks a tile: the last shares block 0's accumulator, no cross-tile
+    # schedule (a network of 128 columns and 3 layers: 3 blocks)
+    assert W.tile_stream(1, 1, 2) is None
+    with pytest.raises(ValueError, match="odd count"):
+        W.check_config(128, 128, 2, WgmmaConfig(cross_tile=True))
+
+
+def test_wgmma_emulation_catches_broken_schedules(trained, monkeypatch):
+    """The emulation's checks fail on schedules that break the kernel's invariants: the next
+    tile's start moved before the accumulator it takes is free, or the split layout's buffer
+    rewritten under the GEMMs still reading it (a hidden layer's first block split off)."""
+    from vsm_jax.kernels import wgmma as W
+
+    x, a, folded, chunks, vec, C, H, nh = _wgmma_operands(trained, 3)
+    first, steady, last = W.tile_stream(1, 2, nh)
+    i = steady.index(("coord", 0, 0, 1))
+    early = steady[: i - 1] + steady[i : i + 2] + [steady[i - 1]] + steady[i + 2 :]
+    monkeypatch.setattr(W, "tile_stream", lambda *_: (first, early, last))
+    with pytest.raises(AssertionError, match="accumulator 0 reused"):
+        _emulate_wgmma(chunks, vec, x, C, H, nh, True, cross=True)
+    monkeypatch.undo()
+    monkeypatch.setattr(W, "split_block", lambda li, n, kh: li >= 0 and n == 0)
+    with pytest.raises(AssertionError, match="overwritten under a GEMM"):
+        _emulate_wgmma(chunks, vec, x, C, H, nh, True, act_split=True)
 
 
 def test_wgmma_64_wide_chunks_compute_the_same_field(trained):
@@ -219,23 +297,23 @@ def test_wgmma_64_wide_chunks_compute_the_same_field(trained):
         bl = W.blocks(C // 64, H // 64, nh)
         ops = W.schedule(C // 64, H // 64, nh, pipeline)
         assert [bl[j][3] + k for op, j, k in ops if op == "mma"] == list(range(len(c64)))
-    assert W.check_config(C, H, nh, WgmmaConfig(chunk=64)) == 20  # 20 x 8 KB = 5 x 32 KB
+    assert W.check_config(C, H, nh, _serial(chunk=64)) == 20  # 20 x 8 KB = 5 x 32 KB
     assert W.ring_need(2, 4, 2, True) == 8
     # beside the activation buffers (128 KB): 8 slots of 8 KB, or 2 of 32 KB serially; the
     # two-accumulator schedule at 128 columns needs 4 of 32 KB, which do not fit
     for cfg, slots in (
-        (WgmmaConfig(chunk=64, pipeline=True, smem_act=True), 8),
-        (WgmmaConfig(smem_act=True), 2),
+        (_serial(chunk=64, pipeline=True, smem_act=True), 8),
+        (_serial(smem_act=True), 2),
     ):
         assert W.check_config(C, H, nh, cfg) == slots
     for cfg in (
-        WgmmaConfig(pipeline=True, smem_act=True),
-        WgmmaConfig(chunk=64, smem_act=True, slots=10),
+        _serial(pipeline=True, smem_act=True),
+        _serial(chunk=64, smem_act=True, slots=10),
     ):
         with pytest.raises(ValueError, match="shared memory|weight ring"):
             W.check_config(C, H, nh, cfg)
     with pytest.raises(ValueError, match="chunk must be 64 or 128"):
-        WgmmaConfig(chunk=32)
+        _serial(chunk=32)
 
 
 def test_turn_sin_against_numpy_sine():
@@ -353,9 +431,9 @@ def test_wgmma_poly_blocks_keep_the_field(trained):
         d = np.abs(got - mufu)
         assert np.median(d) < 1e-4 and d.max() < 4e-4, (poly, np.median(d), d.max())
     with pytest.raises(ValueError, match="sine blocks"):
-        W.check_config(C, H, nh, WgmmaConfig(poly=(7,)))
+        W.check_config(C, H, nh, _serial(poly=(7,)))
     with pytest.raises(ValueError, match="poly"):
-        WgmmaConfig(poly=[1])
+        _serial(poly=[1])
 
 
 def _kernel_mlir(cfg, folded):
@@ -386,18 +464,23 @@ def _kernel_mlir(cfg, folded):
 @pytest.mark.parametrize(
     "cfg",
     [
-        WgmmaConfig(pipeline=True),
-        WgmmaConfig(resident=2),
-        WgmmaConfig(pipeline=True, resident=2, regs=240),
-        WgmmaConfig(pipeline=True, poly=(2, 4, 6)),
-        WgmmaConfig(poly=(0, 3), int_pack=True),
-        WgmmaConfig(cluster=1),
-        WgmmaConfig(cluster=1, pipeline=True, resident=2),
-        WgmmaConfig(chunk=64),
-        WgmmaConfig(chunk=64, pipeline=True, poly=(1, 5)),
-        WgmmaConfig(relay=True, pipeline=True),
-        WgmmaConfig(chunk=64, pipeline=True, smem_act=True),
-        WgmmaConfig(smem_act=True),
+        _serial(pipeline=True),
+        _serial(resident=2),
+        _serial(pipeline=True, resident=2, regs=240),
+        _serial(pipeline=True, poly=(2, 4, 6)),
+        _serial(poly=(0, 3), int_pack=True),
+        _serial(cluster=1),
+        _serial(cluster=1, pipeline=True, resident=2),
+        _serial(chunk=64),
+        _serial(chunk=64, pipeline=True, poly=(1, 5)),
+        _serial(relay=True, pipeline=True),
+        _serial(chunk=64, pipeline=True, smem_act=True),
+        _serial(smem_act=True),
+        WgmmaConfig(),
+        WgmmaConfig(cluster=2),
+        _serial(act_split=True),
+        WgmmaConfig(cross_tile=True),
+        WgmmaConfig(cross_tile=True, act_split=False, cluster=2),
     ],
     ids=[
         "pipeline",
@@ -412,6 +495,11 @@ def _kernel_mlir(cfg, folded):
         "relay-pipeline",
         "chunk64-pipeline-smem-activations",
         "smem-activations",
+        "default",
+        "default-pairs",
+        "serial-split",
+        "cross-tile",
+        "cross-tile-registers-pairs",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -430,13 +518,18 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     ]
     ch = cfg.chunk
     kc, kh = 128 // ch, 256 // ch
-    want = ["C" if op == "mma" else f"W{n}" for op, _, n in W.schedule(kc, kh, 2, cfg.pipeline)]
+    if cfg.cross_tile:  # tile 0's start, the loop's tile, the last tile: each traced once
+        steps = [o[:3] for part in W.tile_stream(kc, kh, 2) for o in part if o[0] != "coord"]
+    else:
+        steps = W.schedule(kc, kh, 2, cfg.pipeline)
+    want = ["C" if op == "mma" else f"W{n}" for op, _, n in steps]
     assert got == want
+    copies = 2 if cfg.cross_tile else 1  # the tile's code, traced in the loop and after it
     # the MUFU takes the sines of the blocks not given to the polynomial: ch / 2 values a
     # thread a 64 x ch block, per compute warpgroup's code path; the polynomial's range
     # reduction reaches the module unfolded (t + 1.5 * 2**23, then minus it)
     n_sine = kc + 3 * kh
-    assert text.count("sin.approx.f32") == ch // 2 * (n_sine - len(cfg.poly))
+    assert text.count("sin.approx.f32") == copies * ch // 2 * (n_sine - len(cfg.poly))
     assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
     # radians to turns: the coordinate block's bias and three weight columns; a head block's
     # accumulator, and its bias where the accumulator does not start at it (serially)
@@ -460,14 +553,20 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
             assert inits.count("4") == slots and inits.count("6") == 1
     # the A operand: registers ({...} after the accumulator's), or a shared-memory descriptor
     mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
-    assert len(mmas) == n_chunks * ch // 16  # one instruction a K step of 16
+    assert len(mmas) == copies * n_chunks * ch // 16  # one instruction a K step of 16
     assert {n for n, _ in mmas} == {str(ch)}
-    assert {a for _, a in mmas} == ({""} if cfg.smem_act else {"{"})
+    # in shared memory: every A operand (smem_act), or the hidden layers' last K chunk of
+    # each output block (act_split: 2 layers x kh blocks x one chunk of ch / 16 steps)
+    from_smem = sum(a == "" for _, a in mmas)
+    if cfg.smem_act:
+        assert from_smem == len(mmas)
+    else:
+        assert from_smem == (copies * 2 * kh * ch // 16 if cfg.act_split else 0)
     # smem_act: each stored activation block is committed (a proxy fence) before a GEMM
-    # reads it: the coordinate layer's, then each hidden layer's output blocks; the tile's
-    # output rows take one fence in every layout
-    fences = 1 + (1 + 2 * kh if cfg.smem_act else 0)
-    assert text.count("nvvm.fence.proxy") == fences
+    # reads it: the coordinate layer's, then each hidden layer's output blocks; act_split:
+    # each hidden layer's last block; the tile's output rows take one fence in every layout
+    fences = 1 + (1 + 2 * kh if cfg.smem_act else 0) + (2 if cfg.act_split else 0)
+    assert text.count("nvvm.fence.proxy") == copies * fences
     # relay: the memory warpgroup also waits for the pair's release before each fill
     if cfg.relay:
         plain = _kernel_mlir(dataclasses.replace(cfg, relay=False), folded)
@@ -488,18 +587,19 @@ def test_wgmma_shared_memory_bound_and_default_rings(trained):
     folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
     for cfg in (
         WgmmaConfig(),
-        WgmmaConfig(smem_act=True),
-        WgmmaConfig(chunk=64, pipeline=True, smem_act=True),
-        WgmmaConfig(relay=True, resident=2),
-        WgmmaConfig(chunk=64, slots=25),
+        _serial(),
+        _serial(smem_act=True),
+        _serial(chunk=64, pipeline=True, smem_act=True),
+        _serial(relay=True, resident=2),
+        _serial(chunk=64, slots=25),
     ):
         text = _kernel_mlir(cfg, folded)
         got = int(re.search(r"dynamic_shared_memory_size %c(\d+)_i32", text).group(1))
         bound = W.smem_bytes(128, 256, 2, cfg, W.check_config(128, 256, 2, cfg))
         assert got <= bound <= got + 1024, (cfg, got, bound)
     # 9 streamed chunks: no ring of 4-5 divides them, so the largest that fits, 5
-    assert W.check_config(128, 256, 2, WgmmaConfig(pipeline=True, resident=1)) == 5
-    assert W.check_config(128, 256, 2, WgmmaConfig(resident=2)) == 4  # 8 streamed: 4 divides
+    assert W.check_config(128, 256, 2, _serial(pipeline=True, resident=1)) == 5
+    assert W.check_config(128, 256, 2, _serial(resident=2)) == 4  # 8 streamed: 4 divides
 
 
 def test_wgmma_pingpong_rendezvous_order(trained):
@@ -516,14 +616,14 @@ def test_wgmma_pingpong_rendezvous_order(trained):
     code = {"nvvm.wgmma.commit": "C", "nvvm.wgmma.wait.group": "W"}
     code.update({"nvvm.mbarrier.try_wait.parity": "T", "mbarrier.arrive.release": "A"})
     for wait in (False, True):
-        text = _kernel_mlir(WgmmaConfig(pingpong=True, pingpong_wait=wait), folded)
+        text = _kernel_mlir(_serial(pingpong=True, pingpong_wait=wait), folded)
         seq = "".join(code[m.group(0)] for m in re.finditer(pat, text))
         assert seq.count("CATW") == (0 if wait else 6), seq
         assert seq.count("CWAT") == (6 if wait else 0), seq
     # pingpong_early: in the 4 blocks of two K chunks the hand-over follows a wait for all
     # but the last chunk's group (wait_group 1), and the wait for the whole GEMM follows it;
     # the 2 one-chunk blocks hand over after their whole GEMM as before
-    text = _kernel_mlir(WgmmaConfig(pingpong=True, pingpong_wait=True, pingpong_early=True), folded)
+    text = _kernel_mlir(_serial(pingpong=True, pingpong_wait=True, pingpong_early=True), folded)
     pat_n = pat.replace(r"wait\.group", r"wait\.group\.sync\.aligned (\d+)")
     seq = "".join(
         code[m.group(0).split(".sync")[0]] + (m.group(1) or "") for m in re.finditer(pat_n, text)
@@ -531,9 +631,9 @@ def test_wgmma_pingpong_rendezvous_order(trained):
     assert seq.count("CTCW1ATW0") == 4, seq  # T between the C's: the second chunk's wait
     assert seq.count("CW0AT") == 2, seq
     with pytest.raises(ValueError, match="pingpong_wait"):
-        WgmmaConfig(pingpong_wait=True)
+        _serial(pingpong_wait=True)
     with pytest.raises(ValueError, match="pingpong_early"):
-        WgmmaConfig(pingpong=True, pingpong_early=True)
+        _serial(pingpong=True, pingpong_early=True)
 
 
 def test_wgmma_config_rejects_bad_schedules(trained):
@@ -542,19 +642,19 @@ def test_wgmma_config_rejects_bad_schedules(trained):
     from vsm_jax.kernels import wgmma as W
 
     with pytest.raises(ValueError, match="regs"):
-        WgmmaConfig(regs=248)
+        _serial(regs=248)
     with pytest.raises(ValueError, match="two different schedules"):
-        WgmmaConfig(pipeline=True, pingpong=True)
+        _serial(pipeline=True, pingpong=True)
     with pytest.raises(ValueError, match="cluster must be 1 or 2"):
-        WgmmaConfig(cluster=4)
+        _serial(cluster=4)
     with pytest.raises(ValueError, match="relay"):
-        WgmmaConfig(relay=True, cluster=1)
+        _serial(relay=True, cluster=1)
     folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
     # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 + 4 chunks
     # overflow shared memory
     for cfg in (
-        WgmmaConfig(pipeline=True, slots=2),
-        WgmmaConfig(resident=4, slots=4),
+        _serial(pipeline=True, slots=2),
+        _serial(resident=4, slots=4),
     ):
         with pytest.raises(ValueError, match="weight ring"):
             export.export(
@@ -562,7 +662,7 @@ def test_wgmma_config_rejects_bad_schedules(trained):
                 platforms=["cuda"],
             )(folded, jax.ShapeDtypeStruct((1, 256, 3), jnp.float32))
     with pytest.raises(ValueError, match="at most 9 can stay resident"):
-        W.check_config(128, 256, 2, WgmmaConfig(resident=10))
+        W.check_config(128, 256, 2, _serial(resident=10))
 
 
 def test_wgmma_kernel_lowers_for_cuda(trained):
@@ -581,16 +681,16 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
     # a ring that does not divide the tile's 10 chunks takes its slots in turn (3, 6);
     # rings that deadlock (1: an output block waits on 2 chunks before it frees any) or
     # overflow shared memory (10) are refused
-    base = _kernel_mlir(WgmmaConfig(), folded).count("arith.remsi")
+    base = _kernel_mlir(_serial(), folded).count("arith.remsi")
     for slots in (3, 6):  # a slot computed for each chunk's wait, free and fill
-        text = _kernel_mlir(WgmmaConfig(slots=slots), folded)
+        text = _kernel_mlir(_serial(slots=slots), folded)
         assert text.count("arith.remsi") == base + 3 * 10
     for slots in (1, 10):
         with pytest.raises(ValueError, match="weight ring"):
             export.export(
                 jax.jit(
                     lambda fo, x, s=slots: fused_wgmma.wgmma_forward(
-                        fo, x, cfg=WgmmaConfig(slots=s), num_sms=132
+                        fo, x, cfg=_serial(slots=s), num_sms=132
                     )
                 ),
                 platforms=["cuda"],
@@ -626,7 +726,9 @@ def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
         assert calls == [(128, 256)]
         six = init_params(jax.random.PRNGKey(0), ModelConfig(head_layers=2))  # 6 chunks
         fused.fused_sdf(six, x, a)
-        assert len(calls) == 2 and fused_wgmma.default_slots(128, 256, 1) == 3
+        # 6 chunks, 4 held at once by the two-accumulator default: no ring of 4-5 divides
+        # them, so the largest, 5, its slots taken in turn across tiles
+        assert len(calls) == 2 and fused_wgmma.default_slots(128, 256, 1) == 5
         wide = init_params(jax.random.PRNGKey(0), ModelConfig(head_width=512))
         assert not fused_wgmma.supports(wide)
     # auto on a machine without a Hopper GPU: the Triton kernel (interpreted here)
