@@ -735,3 +735,52 @@ def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
     got = fused.fused_sdf(trained, x[:4] + 0.1, a, block=16)
     ref = _reference(trained, (x[:4] + 0.1)[None], a[None])[0]
     assert np.abs(np.asarray(got) - np.asarray(ref)).max() < 2e-3
+
+
+def test_gpu_tools_configs_parse_and_lower(trained):
+    """The GPU jobs' forward-kernel variants (`tools/gpu_speed.py`) parse into configs that fit
+    the paper's network, `serial:cl2:r232` is the earlier layout, and the tensor-core rate
+    probe (`tools/wgmma_rate.py`) lowers for CUDA with the GEMMs and sines it says it times."""
+    import re
+    import sys
+    from pathlib import Path
+
+    from jax import export
+    from jax.experimental.mosaic.gpu import core as MC
+
+    from vsm_jax.kernels import wgmma as W
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    try:
+        import gpu_fused_probe
+        import gpu_speed
+        import wgmma_rate
+    finally:
+        sys.path.pop(0)
+    fwd = [arg for _, kind, arg, _, _ in gpu_speed.VARIANTS if kind == "forward"]
+    for arg in (a for a in fwd if a.startswith("wgmma")):
+        W.check_config(128, 256, 2, gpu_fused_probe.wgmma_config(arg))
+    assert gpu_fused_probe.wgmma_config("wgmma:serial:cl2:r232") == _serial()
+    assert gpu_fused_probe.wgmma_config("wgmma") == WgmmaConfig()
+    texts, orig = [], MC._run_serde_pass
+
+    def grab(module, **kw):
+        texts.append(module.operation.get_asm(enable_debug_info=False))
+        return orig(module, **kw)
+
+    MC._run_serde_pass = grab
+    try:
+        for kind, wgs, chains, n, smem_a in [("mma", 2, 2, 128, False), ("mix", 2, 1, 128, True)]:
+            f = wgmma_rate.rate_kernel(kind, wgs, chains, n, smem_a, 10, 132)
+            export.export(f, platforms=["cuda"])(
+                jax.ShapeDtypeStruct((256, n), jnp.bfloat16),
+                jax.ShapeDtypeStruct((2, 64, 128), jnp.bfloat16),
+            )
+            text = texts[-1]
+            # a loop step: chains x 2 K chunks of 128 / 16 instructions; 64 sines a thread
+            mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
+            assert len(mmas) == chains * 2 * 8 and {m for m, _ in mmas} == {str(n)}
+            assert {a for _, a in mmas} == ({""} if smem_a else {"{"})  # the A operand's source
+            assert text.count("sin.approx.f32") == (64 if kind == "mix" else 0)
+    finally:
+        MC._run_serde_pass = orig

@@ -31,11 +31,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CMDBUF = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 VARIANTS = [
     ("fwd-wgmma", "forward", "wgmma", {}, 90),
-    ("fwd-unpaired", "forward", "wgmma:cl1", {}, 90),
-    ("fwd-pipe", "forward", "wgmma:pipe", {}, 90),
-    ("fwd-pipe-r240", "forward", "wgmma:pipe:r240", {}, 90),
-    ("fwd-res2", "forward", "wgmma:res2:4", {}, 90),
-    ("fwd-pipe-res2-r240", "forward", "wgmma:pipe:res2:4:r240", {}, 90),
+    ("fwd-pairs", "forward", "wgmma:cl2", {}, 90),
+    ("fwd-serial-pairs", "forward", "wgmma:serial:cl2:r232", {}, 90),
+    ("fwd-cross-tile", "forward", "wgmma:xt", {}, 90),
+    ("fwd-serial-res2", "forward", "wgmma:serial:res2:4", {}, 90),
     ("train-default", "train", "bf16-pallas", {}, 150),
     ("train-fuselast", "train", "bf16-pallas-fuselast", {}, 150),
     ("profile-default", "profile", "bfloat16:exact:fused", {}, 150),
