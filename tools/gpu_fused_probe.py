@@ -4,7 +4,8 @@ error against the XLA model in f32, one JSON line appended to OUT/fused_probe.js
 
     python3 tools/gpu_fused_probe.py OUT_DIR {trivial|xla|wgmma[:OPTS]|BLOCK:SPLIT:WARPS:STAGES[:exact|:raw][:f16]} [POINTS]
 
-wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`), colon-separated: a number = weight ring
+wgmma's OPTS (`vsm_jax.kernels.config.WgmmaConfig`, changed from its defaults; each record's
+`config` names the whole configuration), colon-separated: a number = weight ring
 slots, serial = one accumulator and the activations in registers (with
 wgmma:serial:cl2:r232 the layout before the two-accumulator default), pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, ppe = the
 same handing over before the GEMM's last K chunk is done, pipe = two
