@@ -38,9 +38,11 @@ class KernelConfig:
 @dataclasses.dataclass(frozen=True)
 class WgmmaConfig:
     """The Mosaic GPU forward kernel's schedule (`kernels.wgmma.wgmma_forward`). The defaults
-    are the fastest layout measured on an H100, 1.65e9 points/s with the weights multicast to
-    CTA pairs (docs/speed.md); the other fields are opt-in variants, to be made defaults only
-    by a measurement on the card."""
+    are the fastest layout measured on an H100: two accumulators a compute warpgroup with
+    each hidden layer's last block as a shared-memory A operand (`act_split`), 240 registers,
+    unpaired CTAs, 1.72e9 points/s against 1.64e9 for the earlier one-accumulator layout with
+    CTA pairs in the same run (docs/speed.md). The other fields are opt-in variants, to be made
+    defaults only by a measurement on the card."""
 
     slots: int | None = None  # weight ring slots, 32 KB each (None: wgmma.default_slots)
     # FlashAttention-3's ping-pong: the two compute warpgroups alternate by a barrier
@@ -49,21 +51,26 @@ class WgmmaConfig:
     # so the other warpgroup issues its GEMM only once this one's is done (strict
     # alternation on the tensor cores, whatever order they take the two warpgroups'
     # instructions in; the issue-ordered ping-pong measured 0.97x the default, its warps
-    # waiting at the rendezvous while the pipes stayed serialised). Not measured
+    # waiting at the rendezvous while the pipes stayed serialised). Measured slower on an H100
+    # (1.49e9 against 1.65e9 in one run): one accumulator in flight a warpgroup hides only
+    # about half of the other's sines (tools/wgmma_rate.py)
     pingpong_wait: bool = False
     # with pingpong_wait: the hand-over once all but the GEMM's last K-chunk group are done
     # (wgmma.wait_group 1), so the other warpgroup's GEMM is queued behind that last chunk
-    # instead of after a round trip through the barrier on an idle tensor pipe. Not measured
+    # instead of after a round trip through the barrier on an idle tensor pipe. Measured
+    # slower on an H100 (1.57e9 against 1.65e9 in one run)
     pingpong_early: bool = False
     # two accumulators a warpgroup: the next output block's GEMMs (and the next layer's, as
     # soon as their input block exists) are issued before this block's sines, so the tensor
-    # cores work while the same warpgroup takes its sines
+    # cores work while the same warpgroup takes its sines. With all activations in registers
+    # ptxas serialises its wgmma groups (C7512); with `act_split` it does not
     pipeline: bool = True
     # leading weight chunks (in order of use) loaded once per CTA and kept in shared memory
     # for all its tiles instead of streamed through the ring every tile (fewer L2 reads)
     resident: int = 0
     # registers a compute-warpgroup thread gets by setmaxnreg (the memory warpgroup gets
-    # what is left of the launch's 168 x 384: 504 - 2 x regs, at least 24)
+    # what is left of the launch's 168 x 384: 504 - 2 x regs, at least 24); 240 leaves the
+    # default schedule 4 bytes of spills a thread, 232 leaves 56
     regs: int = 240
     # sine blocks whose sines run as a float32 polynomial on the FMA pipes
     # (`core.sine.turn_sin`) instead of the MUFU: 0 .. kc-1 the coordinate layer's 128-column
@@ -75,7 +82,9 @@ class WgmmaConfig:
     int_pack: bool = False
     # CTAs a cluster: 2 runs the CTAs in pairs that take their weight chunks by one multicast
     # copy (each loads half of a chunk into both), half the weight traffic from L2; measured
-    # 1.07x the unpaired CTAs in one run on an H100 (1 keeps them unpaired)
+    # 1.07x the unpaired CTAs with one accumulator, but no faster with the default schedule
+    # (1.72e9 either way in one run on an H100), where the pair's barrier addresses spill
+    # (176 bytes a thread against 4)
     cluster: int = 1
     # the width of the weight chunks and of the output blocks, 128 or 64: with 64 an
     # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
@@ -103,12 +112,16 @@ class WgmmaConfig:
     # registers: with the two-accumulator `pipeline` the registers' peak falls from 224 a
     # thread (two accumulators, the input blocks and the next layer's first block) to 192,
     # beside the ring of 5 (the buffer is 16 KB a warpgroup). The buffer is rewritten only
-    # once the GEMMs that read it are done (the layer's last block's wait). Not measured
+    # once the GEMMs that read it are done (the layer's last block's wait). ptxas then keeps
+    # the two accumulators' groups asynchronous: 1.72e9 points/s on an H100 against 1.54e9
+    # for the two accumulators in registers
     act_split: bool = True
     # with pipeline: one schedule across a CTA's tiles (`wgmma.tile_stream`): the next
     # tile's coordinate layer and its first GEMMs are issued before this tile's last block's
     # sines, so the tensor cores are not idle through those sines and the coordinate
-    # layer's at every tile's start. Not measured
+    # layer's at every tile's start. Measured slower on an H200 (1.49e9 against 1.69e9 in
+    # one run): the loop carries the next tile's coordinate block beside both accumulators,
+    # and ptxas serialises the wgmma groups again (C7512)
     cross_tile: bool = False
 
     def __post_init__(self):

@@ -7,32 +7,34 @@ registers the activations take leave room for one CTA per SM, so nothing overlap
 
 - a memory warpgroup streams the head's weights through a ring of shared-memory slots by
   TMA, 128 x 128 bf16 chunks in the order they are used, while
-- two compute warpgroups, 64 points each, run the layers: the activations stay in
-  registers as the wgmma A operand, the weights are the B operand in shared memory, and
-  while one warpgroup waits on its tensor-core work the other takes its sines (MUFU).
+- two compute warpgroups, 64 points each, run the layers: the activations are the wgmma A
+  operand, in registers but for each hidden layer's last block, which goes to one
+  shared-memory buffer (`act_split`); the weights are the B operand in shared memory. Each
+  warpgroup has two accumulators (`pipeline`, `schedule`): its next block's GEMMs run on the
+  tensor cores while it takes this block's sines (MUFU).
 
 The CTAs are persistent (one per SM, looping over tiles of points), so the weight stream
-never drains between tiles, and run in clusters of two whose memory warpgroups each load half
-of every weight chunk into both CTAs' shared memory (TMA multicast): half the weight traffic
-from L2. Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate layer in f32 on the
-FMA pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
-(`tools/gpu_fused_probe.py OUT wgmma`, 16.8 M points of one pose, docs/speed.md): 1.65e9
-points/s on an H100, 1.54e9 with unpaired CTAs in the same run (8.65e8 for the Triton kernel
-in another), the same error.
+never drains between tiles; they can run in clusters of two whose memory warpgroups each
+load half of every weight chunk into both CTAs' shared memory (TMA multicast, `cluster=2`).
+Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate layer in f32 on the FMA
+pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
+(`tools/gpu_fused_probe.py OUT wgmma`, 16.8 M points of one pose, docs/speed.md): 1.72e9
+points/s on an H100, against 1.64e9 for the earlier layout in the same run (one accumulator,
+CTA pairs), and 8.65e8 for the Triton kernel in another; the same error.
 
-That speed is, by inference, the GEMMs and the sines one after the other: under Nsight
-Compute the tensor pipe is active 59.8 % of the cycles and the XU (MUFU) pipe issues at
-41.9 % of its peak (docs/speed.md). `WgmmaConfig` holds
-the schedules that attack this, opt-in until measured on the card: `pipeline` (two
-accumulators a warpgroup, so its next GEMMs run under its own sines: `schedule`), `resident`
-(leading weight chunks kept in shared memory instead of re-streamed from L2 every tile),
-`regs` (the compute warpgroups' register share), FlashAttention-3's `pingpong`, `poly`
-(some sines as an FMA-pipe polynomial), `int_pack` (bf16 by integer ops), `chunk` (64-wide
-chunks and accumulators), `relay` (pair releases through the memory warpgroups) and
-`smem_act` (the activations as a shared-memory A operand), `act_split` (a layer's last
-block alone there); `cluster` (the multicast pairs)
-is the one measured faster. The others measured slower; ptxas serialises their wgmma
-groups (its C7512) or spills for most of them.
+Why two accumulators: one warpgroup's GEMMs hide the other's sines only in part while one
+accumulator is in flight, and 88 % of them with two (`tools/wgmma_rate.py`, docs/speed.md).
+With all the activations in registers ptxas serialises the two accumulators' wgmma groups
+(its C7512), which `act_split` removes. `WgmmaConfig` also holds the layouts measured
+slower, opt-in:
+- `cross_tile`: the schedule run across tiles;
+- FlashAttention-3's `pingpong`, also waiting for the GEMM (`pingpong_wait`, `pingpong_early`);
+- `resident`: leading weight chunks kept in shared memory;
+- `poly`: some sines as an FMA-pipe polynomial;
+- `int_pack`: bf16 by integer ops;
+- `chunk`: 64-wide chunks and accumulators;
+- `relay`: pair releases through the memory warpgroups;
+- `smem_act`: all activations in shared memory.
 """
 
 from __future__ import annotations
@@ -392,8 +394,8 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     register A operand nor the layouts this kernel uses, so the CPU tests check its operands,
     its schedule and its lowering instead.
     cfg: the schedule (`kernels.config.WgmmaConfig`; the default is the measured layout:
-    5 weight slots for the paper's network of 10 chunks, no ping-pong, one accumulator, CTA
-    pairs sharing each weight chunk by multicast)."""
+    5 weight slots for the paper's network of 10 chunks, two accumulators a warpgroup, each
+    hidden layer's last block in shared memory, unpaired CTAs)."""
     import jax.experimental.pallas as pl  # Mosaic GPU: imported only where the kernel is built
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
