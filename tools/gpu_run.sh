@@ -80,8 +80,11 @@
 #   probe [CONFIG...]    tools/gpu_fused_probe.py, one process per configuration (default:
 #                        wgmma:5 128:2:8:1:raw xla; `trivial` checks that Pallas runs at all);
 #                        PTXAS=1 adds Mosaic GPU's ptxas report -> fused_probe.jsonl, probe.log
+#   rate [ITERS]         tools/wgmma_rate.py: the tensor cores' and the MUFU's rates for the
+#                        forward kernel's blocks alone, and GEMMs beside another warpgroup's
+#                        sines (ITERS: 4000) -> wgmma_rate.jsonl
 #   ncu [CONFIG...]      the forward kernel under Nsight Compute, one process per configuration
-#                        (default: wgmma wgmma:pipe), NCU_POINTS (4194304) points: the
+#                        (default: wgmma wgmma:serial:cl2:r232), NCU_POINTS (4194304) points: the
 #                        third launch's speed of light, pipe and warp-stall sections and the
 #                        per-pipe instruction rates; Mosaic GPU's PTX, ptxas report and SASS;
 #                        the warp-stall samples per SASS instruction (tools/ncu_sass_summary.py)
@@ -111,7 +114,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" ncu warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
+JOBS=" ncu rate warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -336,8 +339,10 @@ case $JOB in
     pack ;;
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
+  rate)
+    step rate.log "$PY" tools/wgmma_rate.py "$W" "${1:-4000}" ;;
   ncu)
-    [ $# -gt 0 ] || set -- wgmma wgmma:pipe
+    [ $# -gt 0 ] || set -- wgmma wgmma:serial:cl2:r232
     NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null \
       | sort -V | tail -1)
     [ -n "$NCU" ] || { echo "gpu_run.sh: error: ncu not found" | tee -a "$W/ncu.log"; pack; exit 1; }
