@@ -266,8 +266,7 @@ def smem_bytes(C: int, H: int, n_hidden: int, cfg: WgmmaConfig, slots: int) -> i
     1 KB of what the lowering allocates: two buffers each of x and of the per-pose vectors,
     the ring and resident chunks, the output rows, with `smem_act` two activation buffers a
     compute warpgroup (a layer's input and output), with `act_split` one block's buffer a
-    compute warpgroup, the barriers (8 bytes each) and Pallas'
-    reduction scratch."""
+    compute warpgroup, the barriers (8 bytes each) and Pallas' reduction scratch."""
     ch = cfg.chunk
     kc, kh = C // ch, H // ch
     r = rows(kc, kh, n_hidden)[2] + kh
