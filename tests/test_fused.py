@@ -89,6 +89,7 @@ def _emulate_wgmma(
     smem_act=False,
     act_split=False,
     cross=False,
+    cross_wait=False,
 ):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
@@ -103,7 +104,8 @@ def _emulate_wgmma(
     (`wgmma.split_block`); either way read from there, and it fails where a GEMM reads a
     block that the layer before (of the same tile) did not write, or a block is overwritten
     while a GEMM reading it is in flight. cross: the two-accumulator schedule run across the
-    tiles (`wgmma.stream_ops`), accumulators and GEMM groups carried from tile to tile."""
+    tiles (`wgmma.stream_ops`), accumulators and GEMM groups carried from tile to tile;
+    cross_wait: with its wait before the next tile's start (`WgmmaConfig.cross_wait`)."""
     from vsm_jax.core.sine import turn_sin
     from vsm_jax.kernels.wgmma import (
         _INV_2PI,
@@ -126,7 +128,7 @@ def _emulate_wgmma(
     bl = blocks(kc, kh, n_hidden)
     P = x.shape[0]
     if cross:
-        steps = stream_ops(kc, kh, n_hidden, P)
+        steps = stream_ops(kc, kh, n_hidden, P, cross_wait)
     else:
         tile = [("coord", 0, 0)] + schedule(kc, kh, n_hidden, pipeline)
         steps = [(*o, p) for p in range(P) for o in tile]
@@ -146,6 +148,9 @@ def _emulate_wgmma(
                 h[(t, -1, i)] = a = sine(z0[:, i * ch : (i + 1) * ch], i)
                 if smem_act:
                     write((act_buffer(-1), i), t, -1, a)
+            continue
+        if op == "wait":  # wgmma.wait_group k
+            in_flight = in_flight[len(in_flight) - k :] if k else []
             continue
         li, n, nk, first = bl[j]
         s = j % 2 if pipeline or cross else 0
@@ -234,8 +239,9 @@ def test_wgmma_pipelined_schedule_computes_the_serial_field(trained):
         # the two-accumulator schedule across the tiles (`cross_tile`), where it exists: the
         # next tile's start under this one's last block, in registers or split
         if W.tile_stream(C // 128, H // 128, nh) is not None:
-            for split in (False, True):
-                got = _emulate_wgmma(chunks, vec, x, C, H, nh, True, act_split=split, cross=True)
+            for split, wait in ((False, False), (True, False), (True, True)):
+                kw = dict(act_split=split, cross=True, cross_wait=wait)
+                got = _emulate_wgmma(chunks, vec, x, C, H, nh, True, **kw)
                 np.testing.assert_allclose(got, serial, rtol=1e-12, atol=1e-12)
         # both consume the chunks in the order the memory warpgroup streams them
         bl = W.blocks(C // 128, H // 128, nh)
@@ -481,6 +487,7 @@ def _kernel_mlir(cfg, folded):
         _serial(act_split=True),
         WgmmaConfig(cross_tile=True),
         WgmmaConfig(cross_tile=True, act_split=False, cluster=2),
+        WgmmaConfig(cross_tile=True, cross_wait=True),
     ],
     ids=[
         "pipeline",
@@ -500,6 +507,7 @@ def _kernel_mlir(cfg, folded):
         "serial-split",
         "cross-tile",
         "cross-tile-registers-pairs",
+        "cross-tile-wait",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -519,7 +527,8 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     ch = cfg.chunk
     kc, kh = 128 // ch, 256 // ch
     if cfg.cross_tile:  # tile 0's start, the loop's tile, the last tile: each traced once
-        steps = [o[:3] for part in W.tile_stream(kc, kh, 2) for o in part if o[0] != "coord"]
+        stream = W.tile_stream(kc, kh, 2, cfg.cross_wait)
+        steps = [o[:3] for part in stream for o in part if o[0] != "coord"]
     else:
         steps = W.schedule(kc, kh, 2, cfg.pipeline)
     want = ["C" if op == "mma" else f"W{n}" for op, _, n in steps]
@@ -649,6 +658,14 @@ def test_wgmma_config_rejects_bad_schedules(trained):
         _serial(cluster=4)
     with pytest.raises(ValueError, match="relay"):
         _serial(relay=True, cluster=1)
+    with pytest.raises(ValueError, match="cross_tile needs pipeline"):
+        _serial(cross_tile=True)
+    with pytest.raises(ValueError, match="cross_tile needs pipeline"):
+        WgmmaConfig(cross_tile=True, act_split=False, smem_act=True)
+    with pytest.raises(ValueError, match="cross_wait needs cross_tile"):
+        WgmmaConfig(cross_wait=True)
+    with pytest.raises(ValueError, match="two layouts"):
+        WgmmaConfig(smem_act=True)  # the default's act_split beside it
     folded = fused.fold(trained, jnp.zeros((1, 4), jnp.float32))
     # two accumulators hold 4 chunks at once: a ring of 2 would deadlock; 4 + 4 chunks
     # overflow shared memory
@@ -678,6 +695,18 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
         folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
     )
     assert "mosaic_gpu" in exp.mlir_module()
+    # the default schedule for the other networks the kernel covers (two coordinate blocks;
+    # 128-column layers, an odd count of hidden layers), across tiles too
+    for mc in (
+        ModelConfig(coord_width=256, head_layers=2),
+        ModelConfig(head_width=128, head_layers=4),
+    ):
+        other = fused.fold(init_params(jax.random.PRNGKey(0), mc), jnp.zeros((2, 4), jnp.float32))
+        for cfg in (WgmmaConfig(), WgmmaConfig(cross_tile=True)):
+            g = jax.jit(lambda fo, x, c=cfg: fused_wgmma.wgmma_forward(fo, x, cfg=c, num_sms=132))
+            export.export(g, platforms=["cuda"])(
+                other, jax.ShapeDtypeStruct((2, 700, 3), jnp.float32)
+            )
     # a ring that does not divide the tile's 10 chunks takes its slots in turn (3, 6);
     # rings that deadlock (1: an output block waits on 2 chunks before it frees any) or
     # overflow shared memory (10) are refused

@@ -14,7 +14,8 @@ polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
 weight chunks and output blocks, relay = slot releases relayed between a pair's memory
 warpgroups, sa = activations in shared memory (the wgmma A operand), split = a
-layer's last block alone there, xt = the two-accumulator schedule across tiles, smsN = N persistent
+layer's last block alone there, xt = the two-accumulator schedule across tiles, xtw = the same waiting for all but one
+GEMM group before the next tile's start, smsN = N persistent
 CTAs (e.g. wgmma:pipe:r240, wgmma:res2:4, wgmma:pipe:poly2,4,6, wgmma:cl2:sms128,
 wgmma:ch64:pipe:sa, wgmma:pp:6).
 """
@@ -79,6 +80,8 @@ def wgmma_config(what):
             kw["act_split"] = True
         elif t == "xt":
             kw["cross_tile"] = True
+        elif t == "xtw":
+            kw["cross_tile"] = kw["cross_wait"] = True
         elif t == "relay":
             kw["relay"] = True
         elif t == "ipack":

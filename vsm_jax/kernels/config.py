@@ -123,6 +123,12 @@ class WgmmaConfig:
     # one run): the loop carries the next tile's coordinate block beside both accumulators,
     # and ptxas serialises the wgmma groups again (C7512)
     cross_tile: bool = False
+    # with cross_tile: before the next tile's coordinate layer, wait for all but this tile's
+    # last GEMM group, so the last layer's register A block is no longer live beside the
+    # coordinate layer's f32 values (the plain cross_tile's register peak, where ptxas
+    # serialises); the tensor cores keep that last group and then the next tile's first
+    # GEMMs through the sines. Not measured
+    cross_wait: bool = False
 
     def __post_init__(self):
         if not isinstance(self.poly, tuple) or not all(
@@ -157,9 +163,15 @@ class WgmmaConfig:
                 "(smem_act=False: the next tile's coordinate layer would overwrite a buffer "
                 "under this tile's last GEMMs)"
             )
+        if self.cross_wait and not self.cross_tile:
+            raise ValueError("WgmmaConfig.cross_wait needs cross_tile=True")
         if self.act_split and self.smem_act:
             raise ValueError(
-                "WgmmaConfig: act_split and smem_act are two layouts of the activations"
+                "WgmmaConfig: act_split and smem_act are two layouts of the activations "
+                "(act_split is on by default: pass act_split=False with smem_act=True)"
             )
         if self.pingpong and self.pipeline:
-            raise ValueError("WgmmaConfig: pingpong and pipeline are two different schedules")
+            raise ValueError(
+                "WgmmaConfig: pingpong and pipeline are two different schedules (pipeline is "
+                "on by default: pass pipeline=False with pingpong=True)"
+            )

@@ -155,15 +155,17 @@ def ring_need(
     return need
 
 
-def tile_stream(kc: int, kh: int, n_hidden: int):
+def tile_stream(kc: int, kh: int, n_hidden: int, wait: bool = False):
     """The two-accumulator schedule run across a CTA's tiles (`WgmmaConfig.cross_tile`), as
     (first, steady, last) lists of (op, j, k, d) steps, d the tile they belong to (0 this
     one, 1 the next): `first` starts tile 0 (its coordinate layer, ("coord", 0, 0, 0), and
     the GEMMs of its block 0), `steady` is the rest of a tile with the next tile's start
     moved before its last block's sines, which then wait with the next tile's block-0
     groups left in flight, so the tensor cores have that work while the coordinate layer's
-    and the last block's sines run; `last` is the rest of the CTA's last tile. None where the
-    last block shares block 0's accumulator (an odd count of blocks)."""
+    and the last block's sines run; `last` is the rest of the CTA's last tile. wait
+    (`cross_wait`): the next tile's start first waits for all but one GEMM group in flight,
+    ("wait", 0, 1, 0). None where the last block shares block 0's accumulator (an odd count
+    of blocks)."""
     ops = schedule(kc, kh, n_hidden, True)
     nb = len(blocks(kc, kh, n_hidden))
     n0 = 0
@@ -176,6 +178,7 @@ def tile_stream(kc: int, kh: int, n_hidden: int):
     _, j, n = rest[-1]
     steady = (
         [(*o, 0) for o in rest[:-1]]
+        + ([("wait", 0, 1, 0)] if wait else [])
         + [("coord", 0, 0, 1)]
         + [(*o, 1) for o in head]
         + [("done", j, n + n0, 0)]
@@ -183,9 +186,9 @@ def tile_stream(kc: int, kh: int, n_hidden: int):
     return first, steady, [(*o, 0) for o in rest]
 
 
-def stream_ops(kc: int, kh: int, n_hidden: int, n_tiles: int):
+def stream_ops(kc: int, kh: int, n_hidden: int, n_tiles: int, wait: bool = False):
     """`tile_stream`'s steps for n_tiles tiles in a row, as (op, j, k, tile)."""
-    first, steady, last = tile_stream(kc, kh, n_hidden)
+    first, steady, last = tile_stream(kc, kh, n_hidden, wait)
     out = [(op, j, k, d) for op, j, k, d in first]
     for t in range(n_tiles):
         out += [(op, j, k, t + d) for op, j, k, d in (steady if t + 1 < n_tiles else last)]
@@ -414,7 +417,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
     bl = blocks(kc, kh, n_hidden)
     ops = schedule(kc, kh, n_hidden, cfg.pipeline)
-    stream = tile_stream(kc, kh, n_hidden) if cfg.cross_tile else None
+    stream = tile_stream(kc, kh, n_hidden, cfg.cross_wait) if cfg.cross_tile else None
     pingpong = cfg.pingpong
     poly = frozenset(cfg.poly)
     relay = cfg.relay
@@ -589,6 +592,9 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                     if op == "coord":
                         for kk, t in enumerate(coord_layer(s2)):
                             h[(d, -1, kk)] = t
+                        continue
+                    if op == "wait":  # at most k groups left in flight
+                        plgpu.wgmma_wait(k)
                         continue
                     li, n, nk, first = bl[j]
                     acc = accs[j % 2]
