@@ -83,8 +83,8 @@ class WgmmaConfig:
     # CTAs a cluster: 2 runs the CTAs in pairs that take their weight chunks by one multicast
     # copy (each loads half of a chunk into both), half the weight traffic from L2; measured
     # 1.07x the unpaired CTAs with one accumulator, but no faster with the default schedule
-    # (1.72e9 either way in one run on an H100), where the pair's barrier addresses spill
-    # (176 bytes a thread against 4)
+    # (1.72e9 either way in one run on an H100), where ptxas spills 176 bytes a thread for
+    # the pairs against 4
     cluster: int = 1
     # the width of the weight chunks and of the output blocks, 128 or 64: with 64 an
     # accumulator is 32 registers a thread instead of 64, so the two-accumulator `pipeline`
@@ -113,8 +113,8 @@ class WgmmaConfig:
     # thread (two accumulators, the input blocks and the next layer's first block) to 192,
     # beside the ring of 5 (the buffer is 16 KB a warpgroup). The buffer is rewritten only
     # once the GEMMs that read it are done (the layer's last block's wait). ptxas then keeps
-    # the two accumulators' groups asynchronous: 1.72e9 points/s on an H100 against 1.54e9
-    # for the two accumulators in registers
+    # the two accumulators' groups asynchronous: 1.69e9 points/s on an H100 against 1.54e9
+    # for the two accumulators in registers in one run (1.72e9 unpaired in another)
     act_split: bool = True
     # with pipeline: one schedule across a CTA's tiles (`wgmma.tile_stream`): the next
     # tile's coordinate layer and its first GEMMs are issued before this tile's last block's
