@@ -442,12 +442,11 @@ def test_wgmma_poly_blocks_keep_the_field(trained):
         _serial(poly=[1])
 
 
-def _kernel_mlir(cfg, folded):
-    """The Mosaic GPU kernel's MLIR for cfg, as the lowering hands it to its serialiser."""
+def _lowered_mlir(f, *args):
+    """The last Mosaic GPU module of jitted f exported for CUDA at args, as the lowering
+    hands it to its serialiser."""
     from jax import export
     from jax.experimental.mosaic.gpu import core as MC
-
-    from vsm_jax.kernels import wgmma as W
 
     texts, orig = [], MC._run_serde_pass
 
@@ -457,14 +456,19 @@ def _kernel_mlir(cfg, folded):
 
     MC._run_serde_pass = grab
     try:
-        f = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, cfg=cfg, num_sms=132))
-        export.export(f, platforms=["cuda"])(
-            folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32)
-        )
+        export.export(f, platforms=["cuda"])(*args)
     finally:
         MC._run_serde_pass = orig
     assert texts, "the kernel's module was not captured"
     return texts[-1]
+
+
+def _kernel_mlir(cfg, folded):
+    """The forward kernel's MLIR for cfg."""
+    from vsm_jax.kernels import wgmma as W
+
+    f = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, cfg=cfg, num_sms=132))
+    return _lowered_mlir(f, folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
 
 
 @pytest.mark.parametrize(
@@ -774,9 +778,6 @@ def test_gpu_tools_configs_parse_and_lower(trained):
     import sys
     from pathlib import Path
 
-    from jax import export
-    from jax.experimental.mosaic.gpu import core as MC
-
     from vsm_jax.kernels import wgmma as W
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
@@ -791,25 +792,14 @@ def test_gpu_tools_configs_parse_and_lower(trained):
         W.check_config(128, 256, 2, gpu_fused_probe.wgmma_config(arg))
     assert gpu_fused_probe.wgmma_config("wgmma:serial:cl2:r232") == _serial()
     assert gpu_fused_probe.wgmma_config("wgmma") == WgmmaConfig()
-    texts, orig = [], MC._run_serde_pass
-
-    def grab(module, **kw):
-        texts.append(module.operation.get_asm(enable_debug_info=False))
-        return orig(module, **kw)
-
-    MC._run_serde_pass = grab
-    try:
-        for kind, wgs, chains, n, smem_a in [("mma", 2, 2, 128, False), ("mix", 2, 1, 128, True)]:
-            f = wgmma_rate.rate_kernel(kind, wgs, chains, n, smem_a, 10, 132)
-            export.export(f, platforms=["cuda"])(
-                jax.ShapeDtypeStruct((256, n), jnp.bfloat16),
-                jax.ShapeDtypeStruct((2, 64, 128), jnp.bfloat16),
-            )
-            text = texts[-1]
-            # a loop step: chains x 2 K chunks of 128 / 16 instructions; 64 sines a thread
-            mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
-            assert len(mmas) == chains * 2 * 8 and {m for m, _ in mmas} == {str(n)}
-            assert {a for _, a in mmas} == ({""} if smem_a else {"{"})  # the A operand's source
-            assert text.count("sin.approx.f32") == (64 if kind == "mix" else 0)
-    finally:
-        MC._run_serde_pass = orig
+    for kind, wgs, chains, n, smem_a in [("mma", 2, 2, 128, False), ("mix", 2, 1, 128, True)]:
+        text = _lowered_mlir(
+            wgmma_rate.rate_kernel(kind, wgs, chains, n, smem_a, 10, 132),
+            jax.ShapeDtypeStruct((256, n), jnp.bfloat16),
+            jax.ShapeDtypeStruct((2, 64, 128), jnp.bfloat16),
+        )
+        # a loop step: chains x 2 K chunks of 128 / 16 instructions; 64 sines a thread
+        mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
+        assert len(mmas) == chains * 2 * 8 and {m for m, _ in mmas} == {str(n)}
+        assert {a for _, a in mmas} == ({""} if smem_a else {"{"})  # the A operand's source
+        assert text.count("sin.approx.f32") == (64 if kind == "mix" else 0)

@@ -13,13 +13,15 @@ Each configuration: WGS compute warpgroups a CTA (1, 2), CHAINS accumulators a w
 (independent dependency chains, issued interleaved before the wait), N output columns a
 block (128, the kernel's; 256), the A operand from registers (the kernel's) or shared memory.
 Two more kinds time the MUFU the same way: `sin`, each warpgroup taking the sines of a
-64 x 128 f32 block in registers (a block's sines in the kernel) ITERS times; and `mix`, one
+64 x 128 f32 block in registers (a block's sines in the kernel) SIN_PER_MMA x ITERS times;
+and `mix`, one
 warpgroup's GEMMs beside the other's sines, which says whether the two overlap at all when
 they come from different warps of the same SMSPs (the premise of every schedule that
 alternates them).
 """
 
 import json
+import os
 import sys
 import time
 
@@ -146,12 +148,14 @@ def rates(kind, wgs, chains, n, iters, sms, s):
 
 
 def main():
+    if len(sys.argv) not in (2, 3) or (
+        len(sys.argv) == 3 and not (sys.argv[2].isdigit() and int(sys.argv[2]) > 0)
+    ):
+        sys.exit("usage: python3 tools/wgmma_rate.py OUT_DIR [ITERS (a positive integer)]")
     out = sys.argv[1]
     iters = int(sys.argv[2]) if len(sys.argv) > 2 else 4000
     sms = int(getattr(jax.devices()[0], "core_count", 0) or 132)
     key = jax.random.PRNGKey(0)
-    import os
-
     os.makedirs(out, exist_ok=True)
     for kind, wgs, chains, n, sm_a in CONFIGS:
         row = dict(

@@ -465,18 +465,16 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.barrier_arrive(done)
                 plgpu.barrier_wait(done)
 
-        tile_i = [None]  # the compute warpgroups' tile index, while its tile is traced
-
-        def weights(c, i=None):  # chunk c's smem ref (of tile i), after waiting if streamed
+        def weights(c, i):  # chunk c's smem ref in tile i, after waiting for it if streamed
             if c < res:
                 return r_smem.at[c]
-            slot = slot_of(c, tile_i[0] if i is None else i)
+            slot = slot_of(c, i)
             plgpu.barrier_wait(w_full.at[slot])
             return w_smem.at[slot]
 
-        def free(c, i=None):
+        def free(c, i):
             if c >= res:
-                plgpu.barrier_arrive(w_free.at[slot_of(c, tile_i[0] if i is None else i)])
+                plgpu.barrier_arrive(w_free.at[slot_of(c, i)])
 
         @pl.when(wg < _WGS)
         def _compute():
@@ -547,7 +545,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                 plgpu.commit_smem()  # visible to the next layer's wgmma
                 return operand(li + 1, n)
 
-            def serial_tile(s2):  # one accumulator: each block's GEMMs, then its sines
+            def serial_tile(s2, i):  # one accumulator: each block's GEMMs, then its sines
                 h = coord_layer(s2)
                 out = None
                 for li in range(n_hidden + 1):
@@ -559,7 +557,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
                         def mma(acc_ref, first=first, h=h, nk=nk):
                             rendezvous()  # the other warpgroup has issued (or finished) its GEMM
                             for k in range(nk):
-                                plgpu.wgmma(acc_ref, h[k], weights(first + k))
+                                plgpu.wgmma(acc_ref, h[k], weights(first + k, i))
                             if not cfg.pingpong_wait:
                                 rendezvous()  # ... and takes its sines while this GEMM runs
                             elif cfg.pingpong_early and nk > 1:
@@ -572,7 +570,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
 
                         acc = pl.run_scoped(mma, plgpu.ACC((_BM, ch), jnp.float32))
                         for k in range(nk):
-                            free(first + k)
+                            free(first + k, i)
                         a = head_sine(s2, li * kh + n, acc, r_b[li + 1] + n)
                         if li < n_hidden:
                             new.append(keep(li, n, a))
@@ -635,8 +633,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
 
             def tile_body(i, carry):
                 s2 = lax.rem(i, 2)
-                tile_i[0] = i  # for the ring slots of a ring that does not divide the tile
-                out = pipelined_tile(s2, i) if cfg.pipeline else serial_tile(s2)
+                out = (pipelined_tile if cfg.pipeline else serial_tile)(s2, i)
                 store_tile(i, out)
                 return carry
 
