@@ -147,16 +147,31 @@ def test_bad_input(setup):
         {"block_k": None, "col_first": False, "col_sums": False},
         {"block_k": 16, "stages": 2, "block_n": 16, "col_first": True, "col_sums": True},
         {"block_n": 16, "fuse_last": True},
+        {
+            "block_n": 16,
+            "fuse_last": True,
+            "wgrad": True,
+            "wgrad_block_k": 16,
+            "wgrad_block_m": 16,
+            "wgrad_block_n": 16,
+        },
     ],
-    ids=["one-k-row-first-xla-sums", "k-loop-col-first-sums", "fused-last-layer"],
+    ids=[
+        "one-k-row-first-xla-sums",
+        "k-loop-col-first-sums",
+        "fused-last-layer",
+        "fused-last-and-weight-grads",
+    ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     """gemm=PallasGemm (each GEMM and its elementwise neighbours in one Pallas kernel; run by
     the interpreter here) against jax.grad of jax.grad, points padded to the kernel's tile;
     with the K dimension in one block, row tiles first and the bias sums left to XLA, and as
     a loop over 16-wide K tiles with 16-column tiles launched column-first and the bias
-    gradient's sums taken in the zbar kernel; and with the last layer's adjoint in one kernel
-    (`fuse_last`: z̄_L and the sums for its bias and the output weights from the GEMM)."""
+    gradient's sums taken in the zbar kernel; with the last layer's adjoint in one kernel
+    (`fuse_last`: z̄_L and the sums for its bias and the output weights from the GEMM); and
+    with each layer's weight gradient summed by its own kernel (`wgrad`: 16 x 16 tiles of the
+    32 x 48 and 48 x 48 gradients)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

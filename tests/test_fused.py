@@ -803,3 +803,74 @@ def test_gpu_tools_configs_parse_and_lower(trained):
         assert len(mmas) == chains * 2 * 8 and {m for m, _ in mmas} == {str(n)}
         assert {a for _, a in mmas} == ({""} if smem_a else {"{"})  # the A operand's source
         assert text.count("sin.approx.f32") == (64 if kind == "mix" else 0)
+
+
+@pytest.mark.parametrize("dt", [jnp.float32, jnp.bfloat16])
+def test_weight_gradient_kernel_sums_both_pairs(dt):
+    """wgrad_sum (one Pallas kernel a layer's weight gradient; the interpreter here) against
+    numpy's float64 sums of a^T b over all points: 600 points, not a multiple of the 16-point
+    step (zero rows padded), cut into 4 splits of unequal length over 2 row tiles; in bf16
+    the inputs are rounded first and the sums still taken in f32."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    ks = jax.random.split(jax.random.PRNGKey(5), 4)
+    a1, a2 = (jax.random.normal(ks[i], (3, 200, 32)) for i in (0, 1))
+    b1, b2 = (jax.random.normal(ks[i], (3, 200, 64)) for i in (2, 3))
+    cfg = KernelConfig(wgrad=True, wgrad_block_k=16, wgrad_block_m=16, wgrad_block_n=64)
+    assert fused.wgrad_splits(38, 2, 7) == (4, 10)  # 38 steps of 16 points: 10, 10, 10, 8
+    got = fused.wgrad_sum([(a1, b1), (a2, b2)], dt, cfg=cfg, interpret=True, num_sms=7)
+    r = lambda t: np.asarray(t.astype(dt), np.float64)  # noqa: E731
+    ref = np.einsum("pnk,pnm->km", r(a1), r(b1)) + np.einsum("pnk,pnm->km", r(a2), r(b2))
+    assert got.shape == (32, 64) and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4 * np.abs(ref).max())
+    # one pair, whole-width tiles (widths the blocks do not divide), one split
+    one = fused.wgrad_sum([(a1[:, :, :24], b1[:, :, :40])], dt, cfg=cfg, interpret=True, num_sms=1)
+    ref1 = np.einsum("pnk,pnm->km", r(a1)[:, :, :24], r(b1)[:, :, :40])
+    np.testing.assert_allclose(np.asarray(one), ref1, atol=1e-4 * np.abs(ref1).max())
+    with pytest.raises(ValueError, match="pairs"):
+        fused.wgrad_sum([(a1, b1), (a1[:, :, :16], b1)], dt, cfg=cfg, interpret=True)
+    with pytest.raises(ValueError, match="power of two"):
+        KernelConfig(wgrad_block_m=48)
+
+
+def test_weight_gradient_kernel_lowers_for_cuda():
+    """The weight-gradient kernel at the paper batch lowers through Pallas' Triton backend for
+    CUDA: one program per output tile and split (grid x the 2 x 2 tiles of a 256 x 256
+    gradient, grid y the splits of 4,800 steps of 64 points over 132 SMs), 8 warps, 3
+    stages."""
+    from jax._src.pallas.triton import lowering as TL
+    from jax._src.pallas.triton import pallas_call_registration as R
+
+    from vsm_jax.kernels.config import KernelConfig
+
+    seen, orig = [], TL.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kw):
+        res = orig(*args, **kw)
+        seen.append(res.module.operation.get_asm(enable_debug_info=False))
+        return res
+
+    act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+    f = jax.jit(
+        lambda a, b, c, d: fused.wgrad_sum(
+            [(a, b), (c, d)],
+            jnp.bfloat16,
+            cfg=KernelConfig(wgrad=True),
+            interpret=False,
+            num_sms=132,
+        )
+    )
+    R.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        text = f.trace(act, act, act, act).lower(lowering_platforms=("cuda",)).as_text()
+    finally:
+        R.lowering.lower_jaxpr_to_triton_module = orig
+    splits, per = fused.wgrad_splits(4800, 4, 132)
+    assert (splits, per) == (33, 146)
+    assert 'name = "weight_grad"' in text and "num_warps = 8" in text and "num_stages = 3" in text
+    assert "grid_x = 4 : i32" in text and f"grid_y = {splits} : i32" in text
+    assert "tensor<33x256x256xf32>" in text
+    (ttir,) = seen
+    # the a block is transposed into the dot (a^T b), two loops (one a pair), bf16 operands
+    assert ttir.count("tt.trans") == 2 and ttir.count("tt.dot") == 2 and ttir.count("scf.for") == 2
+    assert "tensor<64x128xbf16>" in ttir

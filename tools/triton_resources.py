@@ -52,6 +52,14 @@ def main():
     p.add_argument("--stages", type=int, default=1, help="with --epilogue: pipeline stages")
     p.add_argument("--col-first", action="store_true", help="with --epilogue: column-first grid")
     p.add_argument("--col-sums", action="store_true", help="with --epilogue: column sums out")
+    p.add_argument(
+        "--wgrad",
+        type=int,
+        metavar="K",
+        help="instead of the forward kernel: the weight-gradient kernel (wgrad_sum) of a K x 256 "
+        "layer, two pairs; `block` = its K loop's points, `split` = the gradient rows a "
+        "program, --block-n its columns (default 128), --stages its pipeline",
+    )
     a = p.parse_args()
     params = vsm_jax.load_pretrained()
     folded = F.fold(params, jnp.zeros((1, 4)))
@@ -65,7 +73,24 @@ def main():
         return res
 
     R.lowering.lower_jaxpr_to_triton_module = capture
-    if a.epilogue:
+    if a.wgrad:
+        act = jax.ShapeDtypeStruct((32, 9600, a.wgrad), jnp.bfloat16)
+        out = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+        kcfg = F.KernelConfig(
+            wgrad=True,
+            wgrad_block_k=a.block,
+            wgrad_block_m=a.split,
+            wgrad_block_n=a.block_n or 128,
+            wgrad_warps=a.warps,
+            wgrad_stages=a.stages,
+        )
+        fn = jax.jit(
+            lambda a1, b1, a2, b2: F.wgrad_sum(
+                [(a1, b1), (a2, b2)], jnp.bfloat16, cfg=kcfg, interpret=False, num_sms=132
+            )
+        )
+        fn.trace(act, out, act, out).lower(lowering_platforms=("cuda",))
+    elif a.epilogue:
         n_in = {"sincos": 0, "mul": 1, "mul2": 2, "zbar": 3}[a.epilogue]
         act = jnp.zeros((2, 1024, 256), jnp.bfloat16)
         b = jnp.zeros((2, 256)) if a.epilogue == "sincos" else None

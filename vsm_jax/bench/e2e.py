@@ -86,8 +86,8 @@ class E2EConfig:
             raise ValueError("train.steps and train.lr must be positive")
 
 
-def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, **kw) -> dict:
-    kernel = dataclasses.replace(T.TrainConfig().kernel, fuse_last=fuse_last)
+def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, wgrad=False, **kw) -> dict:
+    kernel = dataclasses.replace(T.TrainConfig().kernel, fuse_last=fuse_last, wgrad=wgrad)
     train = T.TrainConfig(
         kernel=kernel,
         steps=steps,
@@ -153,6 +153,14 @@ CONFIGS = {
         width=320,
         height=240,
         **_gpu(20_000, batch_poses=256, points=288, lr=2e-4, fuse_last=True),
+    ),
+    # gpu-g with each layer's weight gradient in one Pallas kernel (KernelConfig.wgrad)
+    "gpu-h": E2EConfig(
+        "gpu-h",
+        poses=6000,
+        width=320,
+        height=240,
+        **_gpu(20_000, batch_poses=256, points=288, lr=2e-4, fuse_last=True, wgrad=True),
     ),
     # `make train`: the cpu preset, its dataset and its network, schedule and batch
     "cpu": E2EConfig(

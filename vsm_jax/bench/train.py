@@ -11,7 +11,8 @@ tiles: K loop tile, stages, warps, points, columns (-k1: K in one block); -cf = 
 of a row launched together; -cs = the bias gradient's sums in the zbar kernel; highest = f32
 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 =
 Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas kernel
-(KernelConfig.fuse_last). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
+(KernelConfig.fuse_last); wgrad = each layer's weight gradient in one Pallas kernel
+(KernelConfig.wgrad; wgrads4: its loop over 4 stages). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
 
 from __future__ import annotations
 
@@ -100,6 +101,12 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         vcfg = dataclasses.replace(vcfg, kernel=kcfg)
     if "fuselast" in v:  # the last layer's adjoint in one kernel
         vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_last=True))
+    wg = re.search(r"wgrad(?:s(\d+))?", v)
+    if wg:  # the weight gradients in one Pallas kernel a layer (sN: its pipeline's stages)
+        kern = dataclasses.replace(vcfg.kernel, wgrad=True)
+        if wg.group(1):
+            kern = dataclasses.replace(kern, wgrad_stages=int(wg.group(1)))
+        vcfg = dataclasses.replace(vcfg, kernel=kern)
     return mcfg, vcfg, prec
 
 

@@ -52,6 +52,9 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 # In XLA each is a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with
 # gemm=PallasGemm() each is one Pallas kernel that applies `epilogue` to the accumulator on
 # chip (vsm_jax.kernels.fused.mm_epilogue). Activations are (P, N, width); b is (M,) or per pose (P, M).
+# The weight gradients are sums over all points of a^T b (K = the point batch): XLA GEMMs, or,
+# with a gemm that has a `wgrad(pairs, dt)` (the Pallas kernels' `wgrad_sum`), one call a
+# layer over both of its pairs.
 N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1, "last": 1}
 
 
@@ -145,6 +148,10 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     f32 = lambda t: t.astype(jnp.float32)  # noqa: E731
     gw = [None] * (L + 1)
     gb = [None] * (L + 1)
+    # gw_i = ē_{i-1}^T d_i + h_{i-1}^T z̄_i: two XLA GEMMs, or (gemm.wgrad) one kernel a
+    # layer once both pairs exist
+    wgrad = getattr(gemm, "wgrad", None)
+    pairs = [[] for _ in range(L + 1)]
 
     # Adjoint of the x-sweep, from g back to d_L: d̄_0 = ḡ W0, then per layer
     # c̄_i = d̄_i e_i (kept for the second sweep) and ē_i = d̄_i c_i, d̄_{i+1} = ē_i W_{i+1}.
@@ -153,7 +160,10 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     c_bar = [(d_bar * f32(es[0])).astype(rdt)]
     e_bar = (d_bar * f32(cs[0])).astype(rdt)
     for i in range(L):
-        gw[i + 1] = _wgrad(e_bar, ds[i + 1], dt)
+        if wgrad is None:
+            gw[i + 1] = _wgrad(e_bar, ds[i + 1], dt)
+        else:
+            pairs[i + 1].append((e_bar, ds[i + 1]))
         if i + 1 < L:
             cb, e_bar = _step(
                 "mul2", e_bar, ws[i + 1], None, (es[i + 1], cs[i + 1]), dt, rdt, sine, gemm
@@ -181,7 +191,10 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
             z_sum = jnp.sum(zf, axis=1)
         gb[i] = z_sum if bs[i].ndim == 2 else jnp.sum(z_sum, axis=0)
         if i > 0:
-            gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
+            if wgrad is None:
+                gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
+            else:
+                gw[i] = wgrad(pairs[i] + [(hs[i - 1], z_bar)], dt)
             z_bar, *z_sum = _step(
                 "zbar",
                 z_bar,

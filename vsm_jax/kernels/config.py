@@ -27,12 +27,39 @@ class KernelConfig:
     # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
     # through HBM and three XLA passes over it
     fuse_last: bool = False
+    # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
+    # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one
+    # accumulator, the points split over the SMs, instead of two XLA GEMMs a layer with
+    # 128- or 256-wide outputs. Its tiles: 128 x 128 at 8 warps, 64 points a step, take 176
+    # registers without spills (ptxas for sm_90a, tools/triton_resources.py --wgrad); 128 x
+    # 256 tiles take 255 and spill
+    wgrad: bool = False
+    wgrad_block_k: int = 64  # points a step of its loop over each split's points
+    wgrad_block_m: int = 128  # rows of the gradient a program
+    wgrad_block_n: int = 128  # columns of the gradient a program
+    wgrad_warps: int = 8
+    wgrad_stages: int = 3
 
     def __post_init__(self):
-        for name in ("block", "num_warps", "stages"):
+        for name in (
+            "block",
+            "num_warps",
+            "stages",
+            "wgrad_block_k",
+            "wgrad_block_m",
+            "wgrad_block_n",
+            "wgrad_warps",
+            "wgrad_stages",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"KernelConfig.{name} must be a positive integer, got {v!r}")
+        for name in ("wgrad_block_k", "wgrad_block_m", "wgrad_block_n"):
+            v = getattr(self, name)
+            if v < 16 or v & (v - 1):
+                raise ValueError(
+                    f"KernelConfig.{name} must be a power of two >= 16 (a Triton block), got {v}"
+                )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -423,6 +423,111 @@ def mm_epilogue(
     return outs
 
 
+def wgrad_splits(chunks: int, tiles: int, num_sms: int) -> tuple[int, int]:
+    """(splits, chunks a split) of a weight-gradient sum over `chunks` blocks of points: about
+    one program an SM over all (output tile, split) pairs, every split non-empty (the last
+    may be shorter)."""
+    want = max(1, min(chunks, -(-num_sms // tiles)))
+    per = -(-chunks // want)
+    return -(-chunks // per), per
+
+
+@functools.partial(
+    jax.jit, static_argnames=("bk", "bm", "bn", "num_warps", "stages", "num_sms", "interpret")
+)
+def _wgrad_sum(pairs, bk, bm, bn, num_warps, stages, num_sms, interpret):
+    R, Ka = pairs[0][0].shape
+    Mb = pairs[0][1].shape[1]
+    chunks = R // bk
+    nt = Mb // bn
+    tiles = (Ka // bm) * nt
+    splits, per = wgrad_splits(chunks, tiles, num_sms)
+    tn = (((0,), (0,)), ((), ()))  # a^T b: contract the point axis of both
+
+    def kernel(*refs):
+        # grid x (fastest) runs over the output tiles, so the programs of one split read the
+        # same a and b blocks at about the same time and the second read comes from L2
+        t, s = pl.program_id(0), pl.program_id(1)
+        m, j = t // nt, t % nt
+        start = s * per
+        n = jnp.minimum(per, chunks - start)
+        acc = jnp.zeros((bm, bn), jnp.float32)
+        for p in range(len(pairs)):
+            a_ref, b_ref = refs[2 * p], refs[2 * p + 1]
+
+            def body(c, acc, a_ref=a_ref, b_ref=b_ref):
+                rows = pl.ds((start + c) * bk, bk)
+                a, b = a_ref[rows, pl.ds(m * bm, bm)], b_ref[rows, pl.ds(j * bn, bn)]
+                return acc + jax.lax.dot_general(a, b, tn, preferred_element_type=jnp.float32)
+
+            # one loop a pair: Triton pipelines each over `stages` buffers
+            acc = jax.lax.fori_loop(0, n, body, acc)
+        refs[-1][...] = acc
+
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=stages)
+    part = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((splits, Ka, Mb), jnp.float32),
+        grid=(tiles, splits),
+        in_specs=[pl.no_block_spec] * (2 * len(pairs)),
+        out_specs=pl.BlockSpec((None, bm, bn), lambda t, s: (s, t // nt, t % nt)),
+        interpret=interpret,
+        name="weight_grad",
+        **kw,
+    )(*[t for ab in pairs for t in ab])
+    return jnp.sum(part, axis=0)
+
+
+def wgrad_sum(pairs, dt, *, cfg: KernelConfig = KernelConfig(), interpret=None, num_sms=None):
+    """sum over pairs (a (P, N, K), b (P, N, M)) of a^T b over all P N points, f32 (K, M): a
+    layer's weight gradient in one Pallas kernel. The points are cut into splits, about one
+    program an SM over the splits and the output's tiles (cfg.wgrad_block_m x
+    cfg.wgrad_block_n), each summing its split's blocks of cfg.wgrad_block_k points on the
+    tensor cores; XLA adds the splits' partial sums.
+    Inputs are taken in dt (bf16 on the GPU); f32 accumulation throughout."""
+    if interpret is None:
+        interpret = not _on_gpu()
+    shapes = {(a.shape, b.shape) for a, b in pairs}
+    (sa, sb), *rest = shapes
+    if rest or len(sa) != 3 or sa[:2] != sb[:2]:
+        raise ValueError(
+            f"wgrad_sum takes pairs of (P, N, K) and (P, N, M) arrays, all pairs alike; got "
+            f"{sorted(shapes)}"
+        )
+    K, M = sa[2], sb[2]
+    bk, bm, bn = cfg.wgrad_block_k, min(cfg.wgrad_block_m, K), min(cfg.wgrad_block_n, M)
+    # widths a block does not divide (only the interpreter takes them): one tile across
+    bm, bn = (bm if K % bm == 0 else K), (bn if M % bn == 0 else M)
+    if not interpret and not (pallas_width(K) and pallas_width(M)):
+        raise ValueError(
+            f"the Pallas weight-gradient kernel needs layer widths that are powers of two >= "
+            f"16 (Triton blocks); got {K} x {M}: use KernelConfig(wgrad=False)"
+        )
+    R = sa[0] * sa[1]
+    pad = -R % bk  # zero rows add nothing
+
+    def rows(t):
+        t = t.reshape(R, t.shape[-1]).astype(dt)
+        return jnp.pad(t, ((0, pad), (0, 0))) if pad else t
+
+    if num_sms is None:
+        num_sms = getattr(jax.devices()[0], "core_count", None) or 132
+    return _wgrad_sum(
+        tuple((rows(a), rows(b)) for a, b in pairs),
+        bk,
+        bm,
+        bn,
+        cfg.wgrad_warps,
+        cfg.wgrad_stages,
+        int(num_sms),
+        interpret,
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class PallasGemm:
     """The sweeps' GEMM + elementwise steps of `core.fieldgrad.field_and_grad` as Pallas
@@ -436,6 +541,13 @@ class PallasGemm:
     def fuse_last(self) -> bool:  # field_and_grad runs the "last" step (KernelConfig)
         return self.cfg.fuse_last
 
+    @property
+    def wgrad(self):
+        """field_and_grad's weight-gradient sum (`wgrad_sum`), or None: XLA's GEMMs."""
+        if not self.cfg.wgrad:
+            return None
+        return functools.partial(wgrad_sum, cfg=self.cfg, interpret=self.interpret)
+
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         del sine  # the kernels use the GPU's hardware sine
         return mm_epilogue(
@@ -443,4 +555,12 @@ class PallasGemm:
         )
 
 
-__all__ = ["KernelConfig", "PallasGemm", "fold", "fused_forward", "fused_sdf", "mm_epilogue"]
+__all__ = [
+    "KernelConfig",
+    "PallasGemm",
+    "fold",
+    "fused_forward",
+    "fused_sdf",
+    "mm_epilogue",
+    "wgrad_sum",
+]
