@@ -730,6 +730,24 @@ def test_wgmma_kernel_lowers_for_cuda(trained):
             )(folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
 
 
+def test_wgmma_default_schedule_runs_across_tiles_where_it_can(trained):
+    """Without a cfg the kernel runs `default_config`: for the paper's network (C 128, H 256,
+    two hidden layers: an even count of output blocks a tile) the schedule across tiles with
+    its wait; for 128-wide layers with two hidden layers (an
+    odd count, where `tile_stream` has no schedule) the per-tile one. The lowered module
+    without a cfg is the one with that config, and not the per-tile one."""
+    from vsm_jax.kernels import wgmma as W
+
+    cross = WgmmaConfig(cross_tile=True, cross_wait=True)
+    assert W.default_config(128, 256, 2) == cross
+    assert W.default_config(128, 128, 2) == WgmmaConfig()
+    folded = fused.fold(trained, jnp.zeros((3, 4), jnp.float32))
+    f = jax.jit(lambda fo, x: W.wgmma_forward(fo, x, num_sms=132))
+    plain = _lowered_mlir(f, folded, jax.ShapeDtypeStruct((3, 1001, 3), jnp.float32))
+    assert plain == _kernel_mlir(cross, folded)
+    assert plain != _kernel_mlir(WgmmaConfig(), folded)
+
+
 def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
     from vsm_jax.kernels import wgmma as fused_wgmma
 

@@ -154,14 +154,6 @@ CONFIGS = {
         height=240,
         **_gpu(20_000, batch_poses=256, points=288, lr=2e-4, fuse_last=True),
     ),
-    # gpu-g with each layer's weight gradient in one Pallas kernel (KernelConfig.wgrad)
-    "gpu-h": E2EConfig(
-        "gpu-h",
-        poses=6000,
-        width=320,
-        height=240,
-        **_gpu(20_000, batch_poses=256, points=288, lr=2e-4, fuse_last=True, wgrad=True),
-    ),
     # `make train`: the cpu preset, its dataset and its network, schedule and batch
     "cpu": E2EConfig(
         "cpu",

@@ -65,11 +65,12 @@ class KernelConfig:
 @dataclasses.dataclass(frozen=True)
 class WgmmaConfig:
     """The Mosaic GPU forward kernel's schedule (`kernels.wgmma.wgmma_forward`). The defaults
-    are the fastest layout measured on an H100: two accumulators a compute warpgroup with
-    each hidden layer's last block as a shared-memory A operand (`act_split`), 240 registers,
-    unpaired CTAs, 1.72e9 points/s against 1.64e9 for the earlier one-accumulator layout with
-    CTA pairs in the same run (docs/speed.md). The other fields are opt-in variants, to be made
-    defaults only by a measurement on the card."""
+    are the fastest per-tile layout measured on an H100: two accumulators a compute warpgroup
+    with each hidden layer's last block as a shared-memory A operand (`act_split`), 240
+    registers, unpaired CTAs, 1.72e9 points/s against 1.64e9 for the earlier one-accumulator
+    layout with CTA pairs in the same run (docs/speed.md). The kernel's own default
+    (`wgmma.default_config`) adds `cross_tile` and `cross_wait` where the network allows. The
+    other fields are opt-in variants, to be made defaults only by a measurement on the card."""
 
     slots: int | None = None  # weight ring slots, 32 KB each (None: wgmma.default_slots)
     # FlashAttention-3's ping-pong: the two compute warpgroups alternate by a barrier
@@ -154,7 +155,9 @@ class WgmmaConfig:
     # last GEMM group, so the last layer's register A block is no longer live beside the
     # coordinate layer's f32 values (the plain cross_tile's register peak, where ptxas
     # serialises); the tensor cores keep that last group and then the next tile's first
-    # GEMMs through the sines. Not measured
+    # GEMMs through the sines. With cross_tile, the kernel's default where the network allows
+    # (`wgmma.default_config`): 1.75e9 points/s against 1.72e9 per tile in one run on an
+    # H100, no C7512, 104 bytes of spills a thread (the per-tile schedule: 4)
     cross_wait: bool = False
 
     def __post_init__(self):

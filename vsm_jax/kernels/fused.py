@@ -214,7 +214,7 @@ def fused_sdf(
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
     (use `model.query_sdf` for gradients). backend: "wgmma" (`fused_wgmma`, Hopper GPUs,
-    bf16, the body network at widths of 128 or 256; 1.72e9 points/s on an H100), "triton" (this
+    bf16, the body network at widths of 128 or 256; 1.75e9 points/s on an H100), "triton" (this
     module's kernel, any GPU, interpreted on the CPU; 8.7e8) or "auto": wgmma where it
     applies, triton elsewhere."""
     if backend not in ("auto", "triton", "wgmma"):

@@ -18,16 +18,20 @@ never drains between tiles; they can run in clusters of two whose memory warpgro
 load half of every weight chunk into both CTAs' shared memory (TMA multicast, `cluster=2`).
 Same arithmetic as `fused.fused_forward`: the 3 -> C coordinate layer in f32 on the FMA
 pipes, bf16 GEMMs with f32 accumulation, the hardware sine. Measured
-(`tools/gpu_fused_probe.py OUT wgmma`, 16.8 M points of one pose, docs/speed.md): 1.72e9
-points/s on an H100, against 1.64e9 for the earlier layout in the same run (one accumulator,
-CTA pairs), and 8.65e8 for the Triton kernel in another; the same error.
+(`tools/gpu_fused_probe.py OUT wgmma:xtw`, 16.8 M points of one pose, docs/speed.md): 1.75e9
+points/s on an H100 with one schedule across a CTA's tiles (`default_config`: `cross_tile`
+with `cross_wait`), against 1.72e9 for the per-tile schedule in the same run; in an earlier
+run the per-tile schedule 1.72e9 against 1.64e9 for the one-accumulator layout with CTA
+pairs, and 8.65e8 for the Triton kernel in another; the same error.
 
 Why two accumulators: one warpgroup's GEMMs hide the other's sines only in part while one
 accumulator is in flight, and 88 % of them with two (`tools/wgmma_rate.py`, docs/speed.md).
 With all the activations in registers ptxas serialises the two accumulators' wgmma groups
-(its C7512), which `act_split` removes. `WgmmaConfig` also holds the layouts measured
-slower, opt-in:
-- `cross_tile`: the schedule run across tiles;
+(its C7512), which `act_split` removes. Run across tiles, the schedule also keeps the
+tensor cores busy through each tile's first and last sines, once it waits for all but its
+last GEMM group before the next tile's start (`cross_wait`; without it ptxas serialises
+again). `WgmmaConfig` also holds the layouts measured slower, opt-in:
+- `cross_tile` without `cross_wait`;
 - FlashAttention-3's `pingpong`, also waiting for the GEMM (`pingpong_wait`, `pingpong_early`);
 - `resident`: leading weight chunks kept in shared memory;
 - `poly`: some sines as an FMA-pipe polynomial;
@@ -389,15 +393,31 @@ def pack(folded: dict, ch: int = _CH):
     return chunks, vec
 
 
+def default_config(C: int, H: int, n_hidden: int) -> WgmmaConfig:
+    """The kernel's schedule for a network when none is given: `WgmmaConfig`'s defaults with
+    the schedule run across tiles and its wait (`cross_tile`, `cross_wait`) where the network
+    has one (an even block count a tile) and its ring fits; 1.75e9 points/s against 1.72e9
+    for the per-tile schedule in one run on an H100 (docs/speed.md)."""
+    cross = WgmmaConfig(cross_tile=True, cross_wait=True)
+    if tile_stream(C // cross.chunk, H // cross.chunk, n_hidden) is not None:
+        try:
+            check_config(C, H, n_hidden, cross)
+            return cross
+        except ValueError:
+            pass
+    return WgmmaConfig()
+
+
 @functools.partial(jax.jit, static_argnames=("cfg", "num_sms"))
-def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms: int | None = None):
+def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: int | None = None):
     """Field f32[P, N] (metres) at x f32[P, N, 3] (metres) for `fused.fold`'s poses. GPU
     (sm_90) only: Mosaic GPU's interpreter (private in jax 0.10) covers neither the
     register A operand nor the layouts this kernel uses, so the CPU tests check its operands,
     its schedule and its lowering instead.
-    cfg: the schedule (`kernels.config.WgmmaConfig`; the default is the measured layout:
-    5 weight slots for the paper's network of 10 chunks, two accumulators a warpgroup, each
-    hidden layer's last block in shared memory, unpaired CTAs)."""
+    cfg: the schedule (`kernels.config.WgmmaConfig`; None: `default_config`, the measured
+    layout: 5 weight slots for the paper's network of 10 chunks, two accumulators a
+    warpgroup, each hidden layer's last block in shared memory, unpaired CTAs, one schedule
+    across a CTA's tiles)."""
     import jax.experimental.pallas as pl  # Mosaic GPU: imported only where the kernel is built
     import jax.experimental.pallas.mosaic_gpu as plgpu
 
@@ -406,6 +426,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig = WgmmaConfig(), num_sms:
         return jnp.zeros((P, N), jnp.float32)
     C, H = folded["w1"].shape
     n_hidden = len(folded["hidden"])
+    cfg = cfg or default_config(C, H, n_hidden)
     ch = cfg.chunk
     plan = _plan(C, H, n_hidden, ch)
     n_chunks = len(plan)
