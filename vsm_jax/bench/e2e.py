@@ -86,8 +86,8 @@ class E2EConfig:
             raise ValueError("train.steps and train.lr must be positive")
 
 
-def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, wgrad=False, **kw) -> dict:
-    kernel = dataclasses.replace(T.TrainConfig().kernel, fuse_last=fuse_last, wgrad=wgrad)
+def _gpu(steps, batch_poses=32, points=4800, lr=1e-4, fuse_last=False, **kw) -> dict:
+    kernel = dataclasses.replace(T.TrainConfig().kernel, fuse_last=fuse_last)
     train = T.TrainConfig(
         kernel=kernel,
         steps=steps,
