@@ -47,12 +47,17 @@ def top_kernels(fn, label, n=14):
         if any(t in k[1] for t in ("gemm", "nvjet", "cutlass", "sm90", "dot"))
     )
     print(f"   device kernels: {sum(dev.values()) / 3:.1f} us/call, of which GEMMs {gemm / 3:.1f}")
-    # by kind: the Pallas kernels (named epilogue_<step> by kernels.fused), cuBLAS / cutlass
+    # by kind: the Pallas kernels (named epilogue_<step> and weight_grad by kernels.fused), cuBLAS / cutlass
     # GEMMs, XLA's own fusions (and Triton GEMM fusions), the rest
     kinds = defaultdict(float)
     for (_, name), us in dev.items():
         low = name.lower()
-        if "epilogue_" in low or "mosaic" in low or low.startswith("kernel"):
+        if (
+            "epilogue_" in low
+            or "weight_grad" in low
+            or "mosaic" in low
+            or low.startswith("kernel")
+        ):
             kinds["pallas"] += us
         elif any(t in low for t in ("gemm", "nvjet", "cutlass", "sm90", "xmma", "cublas")):
             kinds["cublas/cutlass gemm"] += us
