@@ -47,8 +47,8 @@ def top_kernels(fn, label, n=14):
         if any(t in k[1] for t in ("gemm", "nvjet", "cutlass", "sm90", "dot"))
     )
     print(f"   device kernels: {sum(dev.values()) / 3:.1f} us/call, of which GEMMs {gemm / 3:.1f}")
-    # by kind: the Pallas kernels (named epilogue_<step> and weight_grad by kernels.fused), cuBLAS / cutlass
-    # GEMMs, XLA's own fusions (and Triton GEMM fusions), the rest
+    # by kind: the Pallas kernels (named epilogue_<step> and weight_grad by kernels.fused),
+    # cuBLAS / cutlass GEMMs, XLA's own fusions (and Triton GEMM fusions), the rest
     kinds = defaultdict(float)
     for (_, name), us in dev.items():
         low = name.lower()

@@ -12,7 +12,8 @@ of a row launched together; -cs = the bias gradient's sums in the zbar kernel; h
 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 =
 Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas kernel
 (KernelConfig.fuse_last); wgrad = each layer's weight gradient in one Pallas kernel
-(KernelConfig.wgrad; wgrads4: its loop over 4 stages). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
+(KernelConfig.wgrad; wgrads4: its loop over 4 stages). Each row reports its GEMM TFLOP/s and
+the fraction of the bf16 peak."""
 
 from __future__ import annotations
 

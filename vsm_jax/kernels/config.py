@@ -32,7 +32,9 @@ class KernelConfig:
     # accumulator, the points split over the SMs, instead of two XLA GEMMs a layer with
     # 128- or 256-wide outputs. Its tiles: 128 x 128 at 8 warps, 64 points a step, take 176
     # registers without spills (ptxas for sm_90a, tools/triton_resources.py --wgrad); 128 x
-    # 256 tiles take 255 and spill
+    # 256 tiles take 255 and spill. Measured no faster on an H100 (5.07 against 5.02 ms a
+    # step; 4.77 against 4.80 with fuse_last, one run): its 0.58 ms a step is about the HBM
+    # time of its reads, where XLA's GEMMs already were
     wgrad: bool = False
     wgrad_block_k: int = 64  # points a step of its loop over each split's points
     wgrad_block_m: int = 128  # rows of the gradient a program
