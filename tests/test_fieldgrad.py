@@ -155,12 +155,14 @@ def test_bad_input(setup):
             "wgrad_block_m": 16,
             "wgrad_block_n": 16,
         },
+        {"block_n": 16, "fuse_last": True, "sweeps": True, "sweep_block": 16},
     ],
     ids=[
         "one-k-row-first-xla-sums",
         "k-loop-col-first-sums",
         "fused-last-layer",
         "fused-last-and-weight-grads",
+        "forward-and-x-sweep-kernels",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -171,7 +173,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     gradient's sums taken in the zbar kernel; with the last layer's adjoint in one kernel
     (`fuse_last`: z̄_L and the sums for its bias and the output weights from the GEMM); and
     with each layer's weight gradient summed by its own kernel (`wgrad`: 16 x 16 tiles of the
-    32 x 48 and 48 x 48 gradients)."""
+    32 x 48 and 48 x 48 gradients); and with the forward pass and the x-sweep each one kernel
+    over all layers (`sweeps`, 16-point tiles: 40 points a pose padded to 48)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

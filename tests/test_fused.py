@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsm_jax.core.model import ModelConfig, init_params, query_sdf
+from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, query_sdf
 from vsm_jax.kernels import fused as fused
 from vsm_jax.kernels.config import WgmmaConfig
 
@@ -892,3 +892,58 @@ def test_weight_gradient_kernel_lowers_for_cuda():
     # the a block is transposed into the dot (a^T b), two loops (one a pair), bf16 operands
     assert ttir.count("tt.trans") == 2 and ttir.count("tt.dot") == 2 and ttir.count("scf.for") == 2
     assert "tensor<64x128xbf16>" in ttir
+
+
+def test_sweep_kernels_give_the_forward_residuals_and_lower_for_cuda(trained):
+    """kernels.sweeps (the train step's forward pass and x-sweep, one kernel each over all
+    layers; the interpreter here) against fieldgrad's forward through XLA in f32: f, g and
+    every residual, 1,001 points a pose padded to 64. Then both kernels at the paper batch
+    lower for CUDA through Pallas' Triton backend: 4,800 programs of 64 points, 4 warps,
+    ten 64 x 128 x 128 block GEMMs each (2 + 4 + 4 layer by layer, and back), the MUFU sine
+    and cosine in the forward one; bad widths and dtypes are refused."""
+    from jax._src.pallas.triton import lowering as TL
+    from jax._src.pallas.triton import pallas_call_registration as R
+
+    from vsm_jax.core import fieldgrad as FG
+    from vsm_jax.kernels.config import KernelConfig
+    from vsm_jax.kernels.sweeps import forward_sweeps
+
+    a = jax.random.uniform(jax.random.PRNGKey(3), (2, 4), minval=-1.5, maxval=1.5)
+    x = jax.random.uniform(jax.random.PRNGKey(4), (2, 1001, 3), minval=-0.8, maxval=0.8)
+    k = jax.vmap(lambda q: kinematic_features(trained, q))(a)
+    ws, bs, w_out, _ = FG.folded_layers(trained, k)
+    ref = FG._forward(ws, bs, w_out, x, jnp.float32, jnp.float32, "exact", FG.XlaGemm())
+    got = forward_sweeps(ws, bs, w_out, x, jnp.float32, interpret=True)
+    for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        assert r.shape == g.shape
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=2e-5 * float(np.abs(r).max()))
+
+    seen, orig = [], TL.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kw):
+        res = orig(*args, **kw)
+        seen.append(res.module.operation.get_asm(enable_debug_info=False))
+        return res
+
+    cfg = KernelConfig(sweeps=True)
+    f = jax.jit(lambda *t: forward_sweeps(*t, jnp.bfloat16, cfg=cfg, interpret=False))
+    ws32, bs32, w32, _ = FG.folded_layers(trained, jnp.zeros((32, k.shape[1])))
+    R.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        text = (
+            f.trace(ws32, bs32, w32, jax.ShapeDtypeStruct((32, 9600, 3), jnp.float32))
+            .lower(lowering_platforms=("cuda",))
+            .as_text()
+        )
+    finally:
+        R.lowering.lower_jaxpr_to_triton_module = orig
+    assert 'name = "forward_sweep"' in text and 'name = "x_sweep"' in text
+    assert text.count("grid_x = 4800 : i32") == 2 and text.count("num_warps = 4") == 2
+    fwd, xs = seen
+    assert fwd.count("tt.dot") == 10 and xs.count("tt.dot") == 10
+    assert "sin.approx.f32" in fwd and "cos.approx.f32" in fwd and "approx" not in xs
+    with pytest.raises(ValueError, match="powers of two >= 128"):
+        forward_sweeps(ws[:1] + [ws[1][:, :96]], bs, w_out, x, jnp.bfloat16, interpret=False)
+    gemm = fused.PallasGemm(cfg, interpret=True)
+    with pytest.raises(ValueError, match="residuals in the matmul dtype"):
+        gemm.forward(ws, bs, w_out, x, jnp.bfloat16, jnp.float32)

@@ -60,20 +60,42 @@ def main():
         "layer, two pairs; `block` = its K loop's points, `split` = the gradient rows a "
         "program, --block-n its columns (default 128), --stages its pipeline",
     )
+    p.add_argument(
+        "--sweeps",
+        action="store_true",
+        help="instead of the forward kernel: the train step's forward and x-sweep kernels "
+        "(kernels.sweeps) for the paper's network; `block` = points a program",
+    )
     a = p.parse_args()
     params = vsm_jax.load_pretrained()
     folded = F.fold(params, jnp.zeros((1, 4)))
-    ttir = tempfile.NamedTemporaryFile(suffix=".ttir", delete=False).name
+    ttirs = []  # every Triton module lowered, in order
     orig = TL.lower_jaxpr_to_triton_module
 
     def capture(*args, **kw):
         res = orig(*args, **kw)
-        with open(ttir, "w") as f:
+        ttirs.append(tempfile.NamedTemporaryFile(suffix=".ttir", delete=False).name)
+        with open(ttirs[-1], "w") as f:
             f.write(res.module.operation.get_asm(enable_debug_info=False))
         return res
 
     R.lowering.lower_jaxpr_to_triton_module = capture
-    if a.wgrad:
+    if a.sweeps:
+        from vsm_jax.core import fieldgrad as FG
+        from vsm_jax.kernels.sweeps import forward_sweeps
+
+        k = jnp.zeros((32, params["net"]["head_0"]["kernel"].shape[0] - 128))
+        ws, bs, w_out, _ = FG.folded_layers(params, k)
+        kcfg = F.KernelConfig(sweeps=True, sweep_block=a.block, sweep_warps=a.warps)
+        fn = jax.jit(
+            lambda ws, bs, w, x: forward_sweeps(
+                ws, bs, w, x, jnp.bfloat16, cfg=kcfg, interpret=False
+            )
+        )
+        fn.trace(ws, bs, w_out, jax.ShapeDtypeStruct((32, 9600, 3), jnp.float32)).lower(
+            lowering_platforms=("cuda",)
+        )
+    elif a.wgrad:
         act = jax.ShapeDtypeStruct((32, 9600, a.wgrad), jnp.bfloat16)
         out = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
         kcfg = F.KernelConfig(
@@ -120,12 +142,13 @@ def main():
             lambda fo, x: F.fused_forward(fo, x, block=a.block, split=a.split, num_warps=a.warps)
         )
         fn.trace(folded, jnp.zeros((1, 4096, 3))).lower(lowering_platforms=("cuda",))
-    print(f"block {a.block}, split {a.split}, {a.warps} warps: ", end="", flush=True)
-    subprocess.run(
-        [a.triton_python, "-c", COMPILE, ttir, str(a.warps), str(a.stages)],
-        check=True,
-        env={"TRITON_DEFAULT_FP_FUSION": "1", "PATH": "/usr/bin:/bin"},
-    )
+    for ttir in ttirs:
+        print(f"block {a.block}, split {a.split}, {a.warps} warps: ", end="", flush=True)
+        subprocess.run(
+            [a.triton_python, "-c", COMPILE, ttir, str(a.warps), str(a.stages)],
+            check=True,
+            env={"TRITON_DEFAULT_FP_FUSION": "1", "PATH": "/usr/bin:/bin"},
+        )
 
 
 if __name__ == "__main__":

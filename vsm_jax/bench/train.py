@@ -12,8 +12,9 @@ of a row launched together; -cs = the bias gradient's sums in the zbar kernel; h
 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 =
 Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas kernel
 (KernelConfig.fuse_last); wgrad = each layer's weight gradient in one Pallas kernel
-(KernelConfig.wgrad; wgrads4: its loop over 4 stages). Each row reports its GEMM TFLOP/s and
-the fraction of the bf16 peak."""
+(KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
+x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
+program on 8 warps). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
 
 from __future__ import annotations
 
@@ -107,6 +108,14 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         kern = dataclasses.replace(vcfg.kernel, wgrad=True)
         if wg.group(1):
             kern = dataclasses.replace(kern, wgrad_stages=int(wg.group(1)))
+        vcfg = dataclasses.replace(vcfg, kernel=kern)
+    sw = re.search(r"sweeps(?:b(\d+))?(?:w(\d+))?", v)
+    if sw:  # the forward pass and the x-sweep each in one kernel (bN points, wN warps)
+        kern = dataclasses.replace(vcfg.kernel, sweeps=True)
+        if sw.group(1):
+            kern = dataclasses.replace(kern, sweep_block=int(sw.group(1)))
+        if sw.group(2):
+            kern = dataclasses.replace(kern, sweep_warps=int(sw.group(2)))
         vcfg = dataclasses.replace(vcfg, kernel=kern)
     return mcfg, vcfg, prec
 

@@ -116,7 +116,10 @@ def _step(kind, a, w, b, ins, dt, rdt, sine, gemm):
 
 def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     """f (P, N), g (P, N, 3) and the residuals. ws[i] (K_i, M_i); bs[i] (M_i,) or, for the
-    first head layer, (P, M_1)."""
+    first head layer, (P, M_1). A gemm with a `forward` (the Pallas kernels' sweeps) runs
+    it all in its own kernels."""
+    if getattr(gemm, "forward", None) is not None:
+        return gemm.forward(ws, bs, w_out, x, dt, rdt)
     f32 = jnp.float32
     # the coordinate layer (K = 3) in f32 on the vector units: x's phase needs the precision
     s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)

@@ -41,6 +41,13 @@ class KernelConfig:
     wgrad_block_n: int = 128  # columns of the gradient a program
     wgrad_warps: int = 8
     wgrad_stages: int = 3
+    # the forward pass and the x-sweep each in one kernel over all layers
+    # (`kernels.sweeps.forward_sweeps`): a tile's activations stay on chip between layers,
+    # and only the residuals the backward keeps are written, instead of a kernel a layer
+    # that reads its input back from HBM and XLA's passes for the coordinate layer, f and d_L
+    sweeps: bool = False
+    sweep_block: int = 64  # points a program
+    sweep_warps: int = 4
 
     def __post_init__(self):
         for name in (
@@ -52,11 +59,13 @@ class KernelConfig:
             "wgrad_block_n",
             "wgrad_warps",
             "wgrad_stages",
+            "sweep_block",
+            "sweep_warps",
         ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"KernelConfig.{name} must be a positive integer, got {v!r}")
-        for name in ("wgrad_block_k", "wgrad_block_m", "wgrad_block_n"):
+        for name in ("wgrad_block_k", "wgrad_block_m", "wgrad_block_n", "sweep_block"):
             v = getattr(self, name)
             if v < 16 or v & (v - 1):
                 raise ValueError(

@@ -548,6 +548,24 @@ class PallasGemm:
             return None
         return functools.partial(wgrad_sum, cfg=self.cfg, interpret=self.interpret)
 
+    @property
+    def forward(self):
+        """field_and_grad's forward pass and x-sweep (`kernels.sweeps.forward_sweeps`), or
+        None: a kernel a layer."""
+        if not self.cfg.sweeps:
+            return None
+        from vsm_jax.kernels.sweeps import forward_sweeps  # it imports this module
+
+        def fwd(ws, bs, w_out, x, dt, rdt):
+            if jnp.dtype(dt) != jnp.dtype(rdt):
+                raise ValueError(
+                    f"the sweep kernels keep their residuals in the matmul dtype; got "
+                    f"matmul {jnp.dtype(dt).name}, residuals {jnp.dtype(rdt).name}"
+                )
+            return forward_sweeps(ws, bs, w_out, x, dt, cfg=self.cfg, interpret=self.interpret)
+
+        return fwd
+
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         del sine  # the kernels use the GPU's hardware sine
         return mm_epilogue(
