@@ -158,14 +158,12 @@ def _sweeps(ws, bs, w_out, x, cfg, dt, interpret):
     w0 = jnp.pad(ws[0], ((0, 1), (0, 0)))  # 4 rows: Triton blocks are powers of two
     args = [xr[:, 0], xr[:, 1], xr[:, 2], w0, bs[0]]
     specs = [row, row, row, full(w0.shape), full(bs[0].shape)]
-    for i, (w, b) in enumerate(zip(ws[1:], bs[1:])):
-        args.append(w.astype(dt))
+    for w, b in zip(ws[1:], bs[1:]):
+        args += [w.astype(dt), b.astype(f32)]
         specs.append(full(w.shape))
         if b.ndim == 2:  # one bias row per pose: tile g lies in pose g // T
-            args.append(b.astype(f32))
             specs.append(pl.BlockSpec((None, b.shape[1]), lambda g: (g // T, 0)))
         else:
-            args.append(b.astype(f32))
             specs.append(full(b.shape))
     args.append(w_out.astype(f32))
     specs.append(full(w_out.shape))
