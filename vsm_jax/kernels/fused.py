@@ -25,12 +25,12 @@ from vsm_jax.core import fieldgrad as FG
 from vsm_jax.core import model as M
 from vsm_jax.kernels import wgmma
 from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.kernels.sweeps import forward_sweeps
+from vsm_jax.kernels.triton_ops import mufu as _mufu
+from vsm_jax.kernels.triton_ops import on_gpu as _on_gpu
+from vsm_jax.kernels.triton_ops import pallas_width
 
 _TWO_PI = 2.0 * math.pi
-
-
-def _on_gpu() -> bool:
-    return jax.default_backend() == "gpu"
 
 
 def _sin(z, approx):
@@ -41,20 +41,6 @@ def _sin(z, approx):
         return jnp.sin(z)
     r = z if approx == "raw" else z - _TWO_PI * jnp.floor(z * (1.0 / _TWO_PI) + 0.5)
     return _mufu("sin", r)
-
-
-def _mufu(op: str, z):
-    """The GPU's hardware sin.approx / cos.approx (MUFU) on an f32 tile, by inline PTX."""
-    from jax.experimental.pallas import triton as plgpu
-
-    (out,) = plgpu.elementwise_inline_asm(
-        f"{op}.approx.f32 $0, $1;",
-        args=[z],
-        constraints="=f,f",
-        pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct(z.shape, jnp.float32)],
-    )
-    return out
 
 
 def fold(params: dict, a, matmul_dtype: str = "bfloat16") -> dict:
@@ -371,12 +357,6 @@ def _mm_epilogue(
     return res
 
 
-def pallas_width(n: int) -> bool:
-    """Whether a layer width suits the Pallas training kernels (Triton blocks: a power of
-    two, at least 16)."""
-    return n >= 16 and n & (n - 1) == 0
-
-
 def mm_epilogue(
     kind: str, a, w, b, ins, out_dtype, *, cfg: KernelConfig = KernelConfig(), interpret=None
 ):
@@ -554,7 +534,6 @@ class PallasGemm:
         None: a kernel a layer."""
         if not self.cfg.sweeps:
             return None
-        from vsm_jax.kernels.sweeps import forward_sweeps  # it imports this module
 
         def fwd(ws, bs, w_out, x, dt, rdt):
             if jnp.dtype(dt) != jnp.dtype(rdt):
@@ -580,5 +559,6 @@ __all__ = [
     "fused_forward",
     "fused_sdf",
     "mm_epilogue",
+    "pallas_width",
     "wgrad_sum",
 ]

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from vsm_jax.kernels.config import KernelConfig
-from vsm_jax.kernels.fused import _mufu, _on_gpu, pallas_width
+from vsm_jax.kernels.triton_ops import mufu, on_gpu, pallas_width
 
 
 def _blocks(n: int) -> int:
@@ -37,7 +37,7 @@ def _blocks(n: int) -> int:
 def _sincos(z, interpret):
     if interpret:
         return jnp.sin(z), jnp.cos(z)
-    return _mufu("sin", z), _mufu("cos", z)
+    return mufu("sin", z), mufu("cos", z)
 
 
 def _forward_kernel(*refs, n_head: int, dt, interpret: bool):
@@ -216,7 +216,7 @@ def forward_sweeps(ws, bs, w_out, x, dt, *, cfg: KernelConfig = KernelConfig(), 
     normalised points x (P, N, 3). Points are padded to cfg.sweep_block (zero rows, cut off
     after)."""
     if interpret is None:
-        interpret = not _on_gpu()
+        interpret = not on_gpu()
     widths = [w.shape[1] for w in ws]
     if not interpret and not all(pallas_width(n) and n >= 128 for n in widths):
         raise ValueError(
