@@ -44,7 +44,8 @@ class KernelConfig:
     # the forward pass and the x-sweep each in one kernel over all layers
     # (`kernels.sweeps.forward_sweeps`): a tile's activations stay on chip between layers,
     # and only the residuals the backward keeps are written, instead of a kernel a layer
-    # that reads its input back from HBM and XLA's passes for the coordinate layer, f and d_L
+    # that reads its input back from HBM and XLA's passes for the coordinate layer, f and d_L.
+    # Measured slower on an H100 (4.89 against 4.78 ms a step with fuse_last, one run)
     sweeps: bool = False
     sweep_block: int = 64  # points a program
     sweep_warps: int = 4

@@ -13,7 +13,9 @@ Two kernels, not one: the x-sweep reads back the c_i the forward stored, which i
 program would need a barrier between the threads that store them and those that load them.
 The GEMMs are bf16 with f32 accumulation in 128-column blocks (one f32 accumulator block
 live at a time), the coordinate layer and g on the FMA pipes in f32, the sines the GPU's
-hardware sin / cos (MUFU), as in the per-layer kernels.
+hardware sin / cos (MUFU), as in the per-layer kernels. Opt-in (`KernelConfig.sweeps`):
+measured slower than the per-layer kernels on an H100 (4.89 against 4.78 ms a step at the
+paper batch, one run; docs/speed.md).
 """
 
 from __future__ import annotations
