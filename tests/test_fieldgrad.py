@@ -236,3 +236,31 @@ def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
     with pytest.raises(NotImplementedError):
         field_and_grad(M.init_params(jax.random.PRNGKey(0), two), jnp.zeros((1, 4, 3)), None)
     assert resolve_grad_impl("auto", two) == "autodiff"
+
+
+def test_coordinate_products_run_in_full_f32(setup):
+    """The coordinate layer x W_0 and g = d_0 W_0^T (K = 3 and N = 3) ask for full f32
+    precision: at XLA's default, f32 products run in TF32 on recent GPUs (~1e-3 relative,
+    ~1e-2 rad of phase at omega0 = 30). Checked in the step's jaxpr: both dot_generals with a
+    3-wide operand carry Precision.HIGHEST."""
+    p, x, _, k = setup
+    jaxpr = jax.make_jaxpr(lambda x: field_and_grad(p, x, k))(x)
+
+    def eqns(j):  # every equation, inside the custom VJP's and jit's own jaxprs too
+        for e in j.eqns:
+            yield e
+            for v in e.params.values():
+                for sub in v if isinstance(v, (tuple, list)) else (v,):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        yield from eqns(inner)
+
+    dots = [e for e in eqns(jaxpr.jaxpr) if e.primitive.name == "dot_general"]
+
+    def three_wide(e):
+        return any(v.aval.shape[-1] == 3 for v in e.invars) or e.outvars[0].aval.shape[-1] == 3
+
+    coord = [e for e in dots if three_wide(e)]
+    assert len(coord) == 2
+    for e in coord:
+        assert e.params["precision"] == (jax.lax.Precision.HIGHEST,) * 2, e.params["precision"]

@@ -31,6 +31,8 @@ from vsm_jax.core.model import config_from_params
 from vsm_jax.core.parts import PART_KEY
 from vsm_jax.core.sine import fast_sincos, sincos
 
+_F32 = jax.lax.Precision.HIGHEST  # the coordinate products: true f32, not TF32
+
 
 def _mm(a, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
     return jnp.einsum("pnk,km->pnm", a.astype(dt), w.astype(dt), preferred_element_type=out)
@@ -121,8 +123,10 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     if getattr(gemm, "forward", None) is not None:
         return gemm.forward(ws, bs, w_out, x, dt, rdt)
     f32 = jnp.float32
-    # the coordinate layer (K = 3) in f32 on the vector units: x's phase needs the precision
-    s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0]) + bs[0], sine)
+    # the coordinate layer (K = 3) in full f32: x's phase needs the precision (the default
+    # precision of an f32 product is TF32 on recent GPUs, ~1e-3 relative: ~1e-2 rad at
+    # omega0 = 30), as the Pallas kernels take it on the FMA pipes
+    s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0], precision=_F32) + bs[0], sine)
     hs, cs = [s.astype(rdt)], [c.astype(rdt)]
     for w, b in zip(ws[1:], bs[1:]):
         s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
@@ -135,7 +139,7 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
         e, d = _step("mul", d, ws[i].T, None, (cs[i - 1],), dt, rdt, sine, gemm)
         es.insert(0, e)
         ds.insert(0, d)
-    g = jnp.einsum("pnm,km->pnk", d.astype(f32), ws[0])  # K = 3: plain f32
+    g = jnp.einsum("pnm,km->pnk", d.astype(f32), ws[0], precision=_F32)  # full f32 too
     return f, g, (hs, cs, es, ds)
 
 
