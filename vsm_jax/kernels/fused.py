@@ -7,8 +7,8 @@ layers on chip: it reads 12 bytes a point and writes 4.
 
 `fused_sdf(params, x, a)` gives the same field as `model.query_sdf` (bf16 matmuls with f32
 accumulation, the GPU's hardware sine). On Hopper GPUs it runs `fused_wgmma`'s Mosaic GPU
-kernel (1.8x this one); on a machine without a GPU, this kernel through Pallas' interpreter
-(slow; used by the tests).
+kernel (2.1x this one in the query bench on an H100); on a machine without a GPU, this
+kernel through Pallas' interpreter (slow; used by the tests).
 """
 
 from __future__ import annotations
@@ -472,7 +472,7 @@ def wgrad_sum(pairs, dt, *, cfg: KernelConfig = KernelConfig(), interpret=None, 
     if interpret is None:
         interpret = not _on_gpu()
     shapes = {(a.shape, b.shape) for a, b in pairs}
-    (sa, sb), *rest = shapes
+    (sa, sb), *rest = shapes or {((), ())}
     if rest or len(sa) != 3 or sa[:2] != sb[:2]:
         raise ValueError(
             f"wgrad_sum takes pairs of (P, N, K) and (P, N, M) arrays, all pairs alike; got "

@@ -132,14 +132,6 @@ def _x_sweep_kernel(*refs, n_head: int, dt):
         g_out[k][...] = g
 
 
-def _params(cfg: KernelConfig, interpret: bool) -> dict:
-    if interpret:
-        return {}
-    from jax.experimental.pallas import triton as plgpu
-
-    return {"compiler_params": plgpu.CompilerParams(num_warps=cfg.sweep_warps, num_stages=1)}
-
-
 @functools.partial(jax.jit, static_argnames=("cfg", "dt", "interpret"))
 def _sweeps(ws, bs, w_out, x, cfg, dt, interpret):
     P, N, _ = x.shape
@@ -155,6 +147,23 @@ def _sweeps(ws, bs, w_out, x, cfg, dt, interpret):
 
     def full(shape):
         return pl.BlockSpec(shape, lambda g: (0,) * len(shape))
+
+    def call(kernel, name, args, specs, shapes, out_specs):  # one program a tile of points
+        kw = {}
+        if not interpret:
+            from jax.experimental.pallas import triton as plgpu  # a GPU backend's module
+
+            kw["compiler_params"] = plgpu.CompilerParams(num_warps=cfg.sweep_warps, num_stages=1)
+        return pl.pallas_call(
+            kernel,
+            out_shape=shapes,
+            grid=(P * T,),
+            in_specs=specs,
+            out_specs=out_specs,
+            interpret=interpret,
+            name=name,
+            **kw,
+        )(*args)
 
     xr = x.reshape(P * N, 3)
     w0 = jnp.pad(ws[0], ((0, 1), (0, 0)))  # 4 rows: Triton blocks are powers of two
@@ -172,16 +181,8 @@ def _sweeps(ws, bs, w_out, x, cfg, dt, interpret):
     shapes = [jax.ShapeDtypeStruct((P * N, m), dt) for m in widths] * 2
     shapes += [jax.ShapeDtypeStruct((P * N,), f32), jax.ShapeDtypeStruct((P * N, widths[-1]), dt)]
     out_specs = [tile(m) for m in widths] * 2 + [row, tile(widths[-1])]
-    outs = pl.pallas_call(
-        functools.partial(_forward_kernel, n_head=n_head, dt=dt, interpret=interpret),
-        out_shape=shapes,
-        grid=(P * T,),
-        in_specs=specs,
-        out_specs=out_specs,
-        interpret=interpret,
-        name="forward_sweep",
-        **_params(cfg, interpret),
-    )(*args)
+    kernel = functools.partial(_forward_kernel, n_head=n_head, dt=dt, interpret=interpret)
+    outs = call(kernel, "forward_sweep", args, specs, shapes, out_specs)
     hs, cs = list(outs[: n_head + 1]), list(outs[n_head + 1 : 2 * n_head + 2])
     f, d_last = outs[2 * n_head + 2 :]
 
@@ -191,16 +192,8 @@ def _sweeps(ws, bs, w_out, x, cfg, dt, interpret):
     shapes = [jax.ShapeDtypeStruct((P * N, m), dt) for m in widths[:-1]] * 2
     shapes += [jax.ShapeDtypeStruct((P * N,), f32)] * 3
     out_specs = [tile(m) for m in widths[:-1]] * 2 + [row] * 3
-    outs = pl.pallas_call(
-        functools.partial(_x_sweep_kernel, n_head=n_head, dt=dt),
-        out_shape=shapes,
-        grid=(P * T,),
-        in_specs=specs,
-        out_specs=out_specs,
-        interpret=interpret,
-        name="x_sweep",
-        **_params(cfg, interpret),
-    )(*args)
+    kernel = functools.partial(_x_sweep_kernel, n_head=n_head, dt=dt)
+    outs = call(kernel, "x_sweep", args, specs, shapes, out_specs)
     es, ds = list(outs[:n_head]), list(outs[n_head : 2 * n_head]) + [d_last]
     g = jnp.stack(outs[2 * n_head :], axis=-1)
     rs = lambda t: t.reshape(P, N, *t.shape[1:])  # noqa: E731
