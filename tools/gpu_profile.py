@@ -50,7 +50,9 @@ def top_kernels(fn, label, n=14):
     # by kind: the Pallas kernels (named epilogue_<step> and weight_grad by kernels.fused),
     # cuBLAS / cutlass GEMMs, XLA's own fusions (and Triton GEMM fusions), the rest
     kinds = defaultdict(float)
-    for (_, name), us in dev.items():
+    others = {}
+    for key, us in dev.items():
+        name = key[1]
         low = name.lower()
         if (
             "epilogue_" in low
@@ -65,11 +67,16 @@ def top_kernels(fn, label, n=14):
             kinds["xla fusion"] += us
         else:
             kinds["other"] += us
+            others[key] = us
     print(
         "   by kind (us/call): " + ", ".join(f"{k} {v / 3:.1f}" for k, v in sorted(kinds.items()))
     )
     rows = sorted(dev.items(), key=lambda kv: -kv[1])[:n]
     for (pid, name), us in rows:
+        print(f"  {us / 3:10.1f} us/call  pid={pid}  {name[:110]}")
+    # what "other" holds (copies, memsets, unnamed kernels), largest first
+    print(f"   other: {len(others)} kernels; the largest:")
+    for (pid, name), us in sorted(others.items(), key=lambda kv: -kv[1])[:10]:
         print(f"  {us / 3:10.1f} us/call  pid={pid}  {name[:110]}")
 
 

@@ -21,6 +21,7 @@ from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
 from vsm_jax.data.collect import PRESETS as COLLECT_PRESETS
 from vsm_jax.data.collect import CollectConfig
+from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.training.loop import TrainConfig
 
 
@@ -87,6 +88,9 @@ PRESETS: dict[str, TrainPreset] = {
             steps_per_call=100,
             val_every=2000,
             ckpt_every=5000,
+            # the last layer's adjoint in one kernel: the fastest step measured on an H100
+            # (4.77-4.80 against 5.00-5.02 ms, docs/speed.md)
+            kernel=KernelConfig(fuse_last=True),
         ),
         collect=COLLECT_PRESETS["gpu"],
     ),
