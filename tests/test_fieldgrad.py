@@ -156,6 +156,7 @@ def test_bad_input(setup):
             "wgrad_block_n": 16,
         },
         {"block_n": 16, "fuse_last": True, "sweeps": True, "sweep_block": 16},
+        {"block_n": 16, "fuse_last": True, "fuse_out": True},
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -163,6 +164,7 @@ def test_bad_input(setup):
         "fused-last-layer",
         "fused-last-and-weight-grads",
         "forward-and-x-sweep-kernels",
+        "fused-output-layer",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -174,7 +176,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     (`fuse_last`: z̄_L and the sums for its bias and the output weights from the GEMM); and
     with each layer's weight gradient summed by its own kernel (`wgrad`: 16 x 16 tiles of the
     32 x 48 and 48 x 48 gradients); and with the forward pass and the x-sweep each one kernel
-    over all layers (`sweeps`, 16-point tiles: 40 points a pose padded to 48)."""
+    over all layers (`sweeps`, 16-point tiles: 40 points a pose padded to 48); and with f and
+    d_L from the last forward layer's kernel (`fuse_out`: the row sums of 16-column tiles)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 
@@ -195,9 +198,11 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
 
 
-def test_fused_last_step_in_xla_matches_autodiff(setup):
-    """The "last" step (`XlaGemm(fuse_last=True)`): the same gradients as jax.grad of
-    jax.grad, in f32 and (as a descent direction) with bf16 GEMMs and residuals."""
+@pytest.mark.parametrize("fuse_out", [False, True], ids=["last", "last-and-out"])
+def test_fused_last_step_in_xla_matches_autodiff(setup, fuse_out):
+    """The "last" step (`XlaGemm(fuse_last=True)`), and with it the "out" step (f and d_L
+    from the last forward layer's GEMM): the same gradients as jax.grad of jax.grad, in f32
+    and (as a descent direction) with bf16 GEMMs and residuals."""
     from vsm_jax.core.fieldgrad import XlaGemm
 
     p, x, a, _ = setup
@@ -207,7 +212,7 @@ def test_fused_last_step_in_xla_matches_autodiff(setup):
     def grads(fg):
         return jax.value_and_grad(lambda net: _loss(fg, {**p, "net": net}, x, a, wf, wg))(p["net"])
 
-    fused = XlaGemm(fuse_last=True)
+    fused = XlaGemm(fuse_last=True, fuse_out=fuse_out)
     got = grads(lambda p, x, k: field_and_grad(p, x, k, gemm=fused))
     ref = grads(_autodiff)
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)

@@ -894,6 +894,26 @@ def test_weight_gradient_kernel_lowers_for_cuda():
     assert "tensor<64x128xbf16>" in ttir
 
 
+def test_output_layer_kernel_lowers_for_cuda():
+    """The "out" step's kernel (KernelConfig.fuse_out) at the paper batch lowers through
+    Pallas' Triton backend for CUDA: three bf16 tiles out (sin z, cos z, d_L) and a row of
+    f's shares per 128-column tile, 2 x 307,200 f32."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+    w = jax.ShapeDtypeStruct((256, 256), jnp.bfloat16)
+    vec = jax.ShapeDtypeStruct((256,), jnp.float32)
+    f = jax.jit(
+        lambda a, w, b, wo: fused.mm_epilogue(
+            "out", a, w, b, (wo,), jnp.bfloat16, cfg=KernelConfig(fuse_out=True), interpret=False
+        )
+    )
+    text = f.trace(act, w, vec, vec).lower(lowering_platforms=("cuda",)).as_text()
+    assert 'name = "epilogue_out"' in text
+    assert text.count("tensor<307200x256xbf16>") >= 4  # a and the three tiles out
+    assert "tensor<2x307200xf32>" in text
+
+
 def test_sweep_kernels_give_the_forward_residuals_and_lower_for_cuda(trained):
     """kernels.sweeps (the train step's forward pass and x-sweep, one kernel each over all
     layers; the interpreter here) against fieldgrad's forward through XLA in f32: f, g and

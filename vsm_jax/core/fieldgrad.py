@@ -44,6 +44,9 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 
 # The four GEMM + elementwise steps of the sweeps, named by their elementwise part:
 #   "sincos"  forward layer      z = h W + b       -> (sin z, cos z)
+#   "out"     the last forward layer and the output layer's two vector products, fused
+#             (opt-in, `fuse_out`): z_L = h W_L + b_L -> (sin z_L, cos z_L, d_L = cos z_L w)
+#             and f's share sin z_L . w over the step's columns; ins carries w = w_out
 #   "mul"     x-sweep            e = d W^T         -> (e, cos z_prev * e)
 #   "mul2"    first adjoint      d̄ = ē W           -> (c̄ = d̄ e, ē' = d̄ cos z)
 #   "zbar"    second adjoint     h̄ = z̄ W^T         -> z̄' = h̄ cos z - c̄ sin z
@@ -57,15 +60,20 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 # The weight gradients are sums over all points of a^T b (K = the point batch): XLA GEMMs, or,
 # with a gemm that has a `wgrad(pairs, dt)` (the Pallas kernels' `wgrad_sum`), one call a
 # layer over both of its pairs.
-N_OUT = {"sincos": 2, "mul": 2, "mul2": 2, "zbar": 1, "last": 1}
+N_OUT = {"sincos": 2, "out": 3, "mul": 2, "mul2": 2, "zbar": 1, "last": 1}
 
 
 def epilogue(kind, acc, ins, sincos=None, vecs=()):
     """The elementwise part of step `kind` on the f32 GEMM result acc; ins are the tiles it
     reads (residuals), sincos the (sin, cos) function of the forward step, vecs the column
-    vectors it reads ("last": w_out). "last" returns z̄_L and the output weights' gradient
-    term, whose sums over points the caller takes (the second is not stored)."""
+    vectors it reads ("last", "out": w_out). "last" returns z̄_L and the output weights'
+    gradient term, whose sums over points the caller takes (the second is not stored); "out"
+    returns sin z, cos z, d = cos z w and the row sums of sin z w (f's share of these columns)."""
     f32 = jnp.float32
+    if kind == "out":
+        h, c = (sincos or (lambda z: (jnp.sin(z), jnp.cos(z))))(acc)
+        (w,) = vecs
+        return h, c, c * w, jnp.sum(h * w, axis=-1)
     if kind == "last":
         c, h, fb = (t.astype(f32) for t in ins)
         (w,) = vecs
@@ -95,12 +103,17 @@ class XlaGemm:
 
     out_f32: bool = False
     fuse_last: bool = False  # the "last" step: z̄_L and its sums from the GEMM in one pass
+    fuse_out: bool = False  # the "out" step: f and d_L from the last layer's GEMM
 
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         if kind == "last":  # b is w_out; ins (cos z_L, sin z_L, f̄ (P, N))
             acc = _mm(a, w, dt)
             z, gw = epilogue(kind, acc, (ins[0], ins[1], ins[2][..., None]), vecs=(b,))
             return z.astype(rdt), jnp.sum(z, axis=1), jnp.sum(gw, axis=1)
+        if kind == "out":  # ins (w_out,); f (P, N) f32
+            acc = _mm(a, w, dt) + (b[:, None, :] if b.ndim == 2 else b)
+            *hcd, f = epilogue(kind, acc, (), lambda z: sincos(z, sine), vecs=ins)
+            return (*(t.astype(rdt) for t in hcd), f)
         out = jnp.float32 if (kind == "sincos" or self.out_f32) else rdt
         acc = _mm(a, w, dt, out).astype(jnp.float32)
         if b is not None:
@@ -128,12 +141,18 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     # omega0 = 30), as the Pallas kernels take it on the FMA pipes
     s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0], precision=_F32) + bs[0], sine)
     hs, cs = [s.astype(rdt)], [c.astype(rdt)]
-    for w, b in zip(ws[1:], bs[1:]):
+    n_sc = len(ws) - 1 if getattr(gemm, "fuse_out", False) else len(ws)
+    for w, b in zip(ws[1:n_sc], bs[1:n_sc]):
         s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
         hs.append(s)
         cs.append(c)
-    f = jnp.einsum("pnm,m->pn", hs[-1].astype(f32), w_out)
-    d = (cs[-1].astype(f32) * w_out).astype(rdt)
+    if n_sc < len(ws):  # f and d_L from the last layer's accumulator: h_L, c_L not read back
+        s, c, d, f = _step("out", hs[-1], ws[-1], bs[-1], (w_out,), dt, rdt, sine, gemm)
+        hs.append(s)
+        cs.append(c)
+    else:
+        f = jnp.einsum("pnm,m->pn", hs[-1].astype(f32), w_out)
+        d = (cs[-1].astype(f32) * w_out).astype(rdt)
     es, ds = [], [d]
     for i in range(len(ws) - 1, 0, -1):
         e, d = _step("mul", d, ws[i].T, None, (cs[i - 1],), dt, rdt, sine, gemm)

@@ -27,6 +27,10 @@ class KernelConfig:
     # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
     # through HBM and three XLA passes over it
     fuse_last: bool = False
+    # the last forward layer's kernel also forms f's share (sin z_L . w_out over its columns)
+    # and d_L = cos z_L w_out, the x-sweep's start ("out" step of core.fieldgrad), instead
+    # of XLA reading sin z_L and cos z_L back from HBM for them
+    fuse_out: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one
     # accumulator, the points split over the SMs, instead of two XLA GEMMs a layer with

@@ -286,13 +286,17 @@ def _mm_epilogue(
     tile = spec((bm, bn), lambda i, j: (i, j))
     specs, args = [row, spec((K, bn), lambda i, j: (0, j))], [a2, w]
     last = kind == "last"  # b is w_out (read, not added); ins' last entry f̄ is one per point
+    out = kind == "out"  # ins is (w_out,): a vector the epilogue reads
     if b is not None:
         if b.ndim == 2:  # one bias row per pose: tile i lies in pose i // T
             specs.append(spec((None, bn), lambda i, j: (i // T, j)))
         else:
             specs.append(spec((bn,), lambda i, j: (j,)))
         args.append(b.astype(jnp.float32))
-    for t in ins[:-1] if last else ins:
+    if out:
+        specs.append(spec((bn,), lambda i, j: (j,)))
+        args.append(ins[0].astype(jnp.float32))
+    for t in ins[:-1] if last else () if out else ins:
         specs.append(tile)
         args.append(t.reshape(P * N, M))
     if last:
@@ -321,6 +325,8 @@ def _mm_epilogue(
             vecs, extra[-1] = (refs[2][...][None, :],), extra[-1][:, None]
         elif b is not None:
             acc = acc + refs[2][...][None, :]
+        if out:
+            vecs, extra = (extra[0][None, :],), []
         mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
         outs = FG.epilogue(kind, acc, extra, mufu, vecs)
         n_out = FG.N_OUT[kind]
@@ -330,6 +336,8 @@ def _mm_epilogue(
         # "last", of the output weights' gradient term
         for r, o in zip(refs[n_in + n_out :], (outs[0], outs[-1])[:n_sums]):
             r[...] = jnp.sum(o, axis=0)
+        if out:  # f's share of this tile's columns, one value a point
+            refs[-1][...] = outs[-1]
 
     kw = {}
     if not interpret:
@@ -341,6 +349,9 @@ def _mm_epilogue(
     for _ in range(n_sums):
         out_shape.append(jax.ShapeDtypeStruct((P * T, M), jnp.float32))
         out_specs.append(spec((None, bn), lambda i, j: (i, j)))
+    if out:  # a row of f's shares for each column tile
+        out_shape.append(jax.ShapeDtypeStruct((M // bn, P * N), jnp.float32))
+        out_specs.append(spec((None, bm), lambda i, j: (j, i)))
     outs = pl.pallas_call(
         kernel,
         out_shape=out_shape,
@@ -353,6 +364,8 @@ def _mm_epilogue(
     )(*args)
     res = tuple(o.reshape(P, N, M) for o in outs[: FG.N_OUT[kind]])
     # per pose: the tiles of pose p are rows p T .. p T + T - 1
+    if out:
+        return res + (jnp.sum(outs[-1], axis=0).reshape(P, N),)
     res += tuple(o.reshape(P, T, M).sum(axis=1) for o in outs[FG.N_OUT[kind] :])
     return res
 
@@ -378,9 +391,9 @@ def mm_epilogue(
             f"(Triton blocks); got {K} -> {w.shape[1]}: use grad_impl='manual'"
         )
     pad = -N % block
-    if pad:  # zero rows: nothing in the sums ("last": f̄ (P, N) too)
+    if pad:  # zero rows: nothing in the sums ("last": f̄ (P, N) too; "out": w_out is a vector)
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
-        a, ins = padn(a), tuple(padn(t) for t in ins)
+        a, ins = padn(a), ins if kind == "out" else tuple(padn(t) for t in ins)
     bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
     outs = _mm_epilogue(
         kind,
@@ -398,8 +411,9 @@ def mm_epilogue(
         cfg.col_first,
         col_sums,
     )
-    if pad:
-        outs = tuple(o[:, :N] for o in outs[: FG.N_OUT[kind]]) + outs[FG.N_OUT[kind] :]
+    if pad:  # the tiles ("out": and f) cut back to the points
+        n = FG.N_OUT[kind] + (kind == "out")
+        outs = tuple(o[:, :N] for o in outs[:n]) + outs[n:]
     return outs
 
 
@@ -520,6 +534,10 @@ class PallasGemm:
     @property
     def fuse_last(self) -> bool:  # field_and_grad runs the "last" step (KernelConfig)
         return self.cfg.fuse_last
+
+    @property
+    def fuse_out(self) -> bool:  # field_and_grad runs the "out" step (KernelConfig)
+        return self.cfg.fuse_out
 
     @property
     def wgrad(self):

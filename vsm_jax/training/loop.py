@@ -98,7 +98,7 @@ def gemm_step(cfg: TrainConfig, grad_impl: str):
     """The GEMM + elementwise step of the hand-written backward for a resolved grad_impl."""
     if grad_impl == "fused":
         return PallasGemm(cfg.kernel)
-    return XlaGemm(cfg.gemm_out_f32, cfg.kernel.fuse_last)
+    return XlaGemm(cfg.gemm_out_f32, cfg.kernel.fuse_last, cfg.kernel.fuse_out)
 
 
 def resolve_grad_impl(grad_impl: str, model_cfg: ModelConfig | None) -> str:
