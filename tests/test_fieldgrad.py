@@ -157,6 +157,7 @@ def test_bad_input(setup):
         },
         {"block_n": 16, "fuse_last": True, "sweeps": True, "sweep_block": 16},
         {"block_n": 16, "fuse_last": True, "fuse_out": True},
+        {"block_n": 16, "block_k": 16, "fuse_last": True, "fuse_out": True, "fuse_coord": True},
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -165,6 +166,7 @@ def test_bad_input(setup):
         "fused-last-and-weight-grads",
         "forward-and-x-sweep-kernels",
         "fused-output-layer",
+        "fused-coordinate-and-output-layers",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -177,7 +179,9 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     with each layer's weight gradient summed by its own kernel (`wgrad`: 16 x 16 tiles of the
     32 x 48 and 48 x 48 gradients); and with the forward pass and the x-sweep each one kernel
     over all layers (`sweeps`, 16-point tiles: 40 points a pose padded to 48); and with f and
-    d_L from the last forward layer's kernel (`fuse_out`: the row sums of 16-column tiles)."""
+    d_L from the last forward layer's kernel (`fuse_out`: the row sums of 16-column tiles),
+    and the coordinate layer inside the first head layer's kernel too (`fuse_coord`: sin z0
+    as the A operand in 16-wide K blocks, its residuals written by the first column tile)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

@@ -914,6 +914,41 @@ def test_output_layer_kernel_lowers_for_cuda():
     assert "tensor<2x307200xf32>" in text
 
 
+def test_coordinate_layer_kernel_lowers_for_cuda():
+    """The coordinate layer inside the first head layer's kernel (KernelConfig.fuse_coord)
+    at the paper batch lowers through Pallas' Triton backend for CUDA: x in, sin and cos of
+    both layers out (128 and 256 wide, bf16), the coordinate sines by the MUFU."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    sd = jax.ShapeDtypeStruct
+    f = jax.jit(
+        lambda x, w0, b0, w1, b1: fused.coord_sincos(
+            x, w0, b0, w1, b1, jnp.bfloat16, cfg=KernelConfig(fuse_coord=True), interpret=False
+        )
+    )
+    args = (
+        sd((32, 9600, 3), jnp.float32),
+        sd((3, 128), jnp.float32),
+        sd((128,), jnp.float32),
+        sd((128, 256), jnp.bfloat16),
+        sd((32, 256), jnp.float32),
+    )
+    text = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert 'name = "epilogue_coord"' in text
+    assert "sin.approx.f32" in text and "cos.approx.f32" in text
+    assert text.count("tensor<307200x256xbf16>") >= 2 and text.count("tensor<307200x128xbf16>") >= 2
+    with pytest.raises(ValueError, match="powers of two"):
+        fused.coord_sincos(
+            jnp.zeros((1, 64, 3)),
+            jnp.zeros((3, 96)),
+            jnp.zeros(96),
+            jnp.zeros((96, 256)),
+            jnp.zeros((1, 256)),
+            jnp.bfloat16,
+            interpret=False,
+        )
+
+
 def test_sweep_kernels_give_the_forward_residuals_and_lower_for_cuda(trained):
     """kernels.sweeps (the train step's forward pass and x-sweep, one kernel each over all
     layers; the interpreter here) against fieldgrad's forward through XLA in f32: f, g and

@@ -12,7 +12,8 @@ of a row launched together; -cs = the bias gradient's sums in the zbar kernel; h
 matmuls at 'highest' precision (no TF32); flatadam = Adam over one flattened vector; mu16 =
 Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas kernel
 (KernelConfig.fuse_last); fuseout = f and d_L from the last forward layer's Pallas kernel
-(KernelConfig.fuse_out); wgrad = each layer's weight gradient in one Pallas kernel
+(KernelConfig.fuse_out); fusecoord = the coordinate layer inside the first head layer's
+Pallas kernel (KernelConfig.fuse_coord); wgrad = each layer's weight gradient in one Pallas kernel
 (KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
 x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
 program on 8 warps). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
@@ -106,6 +107,8 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_last=True))
     if "fuseout" in v:  # f and d_L from the last forward layer's kernel
         vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_out=True))
+    if "fusecoord" in v:  # the coordinate layer inside the first head layer's kernel
+        vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_coord=True))
     wg = re.search(r"wgrad(?:s(\d+))?", v)
     if wg:  # the weight gradients in one Pallas kernel a layer (sN: its pipeline's stages)
         kern = dataclasses.replace(vcfg.kernel, wgrad=True)

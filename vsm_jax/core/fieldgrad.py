@@ -136,13 +136,18 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     if getattr(gemm, "forward", None) is not None:
         return gemm.forward(ws, bs, w_out, x, dt, rdt)
     f32 = jnp.float32
-    # the coordinate layer (K = 3) in full f32: x's phase needs the precision (the default
-    # precision of an f32 product is TF32 on recent GPUs, ~1e-3 relative: ~1e-2 rad at
-    # omega0 = 30), as the Pallas kernels take it on the FMA pipes
-    s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0], precision=_F32) + bs[0], sine)
-    hs, cs = [s.astype(rdt)], [c.astype(rdt)]
     n_sc = len(ws) - 1 if getattr(gemm, "fuse_out", False) else len(ws)
-    for w, b in zip(ws[1:n_sc], bs[1:n_sc]):
+    coord = getattr(gemm, "coord", None) if n_sc > 1 else None
+    if coord is not None:  # layers 0 and 1 in one step: sin z0 not read back from HBM
+        s0, c0, s1, c1 = coord(x, ws[0], bs[0], ws[1], bs[1], dt, rdt)
+        hs, cs = [s0, s1], [c0, c1]
+    else:
+        # the coordinate layer (K = 3) in full f32: x's phase needs the precision (the
+        # default precision of an f32 product is TF32 on recent GPUs, ~1e-3 relative: ~1e-2
+        # rad at omega0 = 30), as the Pallas kernels take it on the FMA pipes
+        s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0], precision=_F32) + bs[0], sine)
+        hs, cs = [s.astype(rdt)], [c.astype(rdt)]
+    for w, b in zip(ws[len(hs) : n_sc], bs[len(hs) : n_sc]):
         s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
         hs.append(s)
         cs.append(c)

@@ -31,6 +31,10 @@ class KernelConfig:
     # and d_L = cos z_L w_out, the x-sweep's start ("out" step of core.fieldgrad), instead
     # of XLA reading sin z_L and cos z_L back from HBM for them
     fuse_out: bool = False
+    # the coordinate layer inside the first head layer's kernel (`kernels.fused.coord_sincos`):
+    # x W0 + b0 on the FMA pipes and its sine as the GEMM's A operand, instead of XLA's
+    # product, sine and cosine and the kernel's read of sin z0 back from HBM
+    fuse_coord: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one
     # accumulator, the points split over the SMs, instead of two XLA GEMMs a layer with

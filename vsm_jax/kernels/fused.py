@@ -417,6 +417,142 @@ def mm_epilogue(
     return outs
 
 
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "out_dtype",
+        "block",
+        "block_n",
+        "block_k",
+        "num_warps",
+        "stages",
+        "col_first",
+        "interpret",
+    ),
+)
+def _coord_sincos(
+    x, w0, b0, w1, b1, out_dtype, block, block_n, block_k, num_warps, stages, col_first, interpret
+):
+    P, N, _ = x.shape
+    C, M = w1.shape
+    bm, bn = block, min(block_n or block, M)
+    T = N // bm
+    col_first = col_first and M > bn and P * T <= 65535
+    grid = (M // bn, P * T) if col_first else (P * T, M // bn)
+    bk = block_k if block_k and C % block_k == 0 and C > block_k else C
+
+    def spec(shape, f):  # f(i = row tile, j = column tile) -> block index
+        return pl.BlockSpec(shape, (lambda j, i: f(i, j)) if col_first else f)
+
+    pts = spec((bm,), lambda i, j: (i,))
+    full = lambda shape: spec(shape, lambda i, j: (0,) * len(shape))  # noqa: E731
+    specs = [
+        pts,
+        pts,
+        pts,
+        full((4, C)),
+        full((C,)),
+        spec((C, bn), lambda i, j: (0, j)),
+    ]
+    specs.append(spec((None, bn), lambda i, j: (i // T, j)))
+    x2 = x.reshape(P * N, 3)
+    args = [x2[:, 0], x2[:, 1], x2[:, 2], jnp.pad(w0, ((0, 1), (0, 0))), b0, w1, b1]
+    sin_cos = (
+        (jnp.sin, jnp.cos)
+        if interpret
+        else (functools.partial(_mufu, "sin"), functools.partial(_mufu, "cos"))
+    )
+
+    def kernel(
+        x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref, s1_ref, c1_ref, s0_ref, c0_ref
+    ):
+        xs = (x0_ref[...], x1_ref[...], x2_ref[...])
+
+        def z0(cols):  # the coordinate layer (K = 3) on the FMA pipes in f32
+            return (
+                xs[0][:, None] * w0_ref[0, cols][None, :]
+                + xs[1][:, None] * w0_ref[1, cols][None, :]
+                + xs[2][:, None] * w0_ref[2, cols][None, :]
+                + b0_ref[cols][None, :]
+            )
+
+        def body(k, acc):
+            ks = pl.ds(k * bk, bk)
+            a_ = sin_cos[0](z0(ks)).astype(w1_ref.dtype)
+            return acc + jnp.dot(a_, w1_ref[ks, :], preferred_element_type=jnp.float32)
+
+        acc = jax.lax.fori_loop(0, C // bk, body, jnp.zeros((bm, bn), jnp.float32))
+        acc = acc + b1_ref[...][None, :]
+        s1_ref[...] = sin_cos[0](acc).astype(s1_ref.dtype)
+        c1_ref[...] = sin_cos[1](acc).astype(c1_ref.dtype)
+
+        # the coordinate layer's residuals, once a row tile: by its first column tile (the
+        # same f32 sines as the A operand, so the same bf16 values)
+        @pl.when(pl.program_id(0 if col_first else 1) == 0)
+        def _():
+            z = z0(pl.ds(0, C))
+            s0_ref[...] = sin_cos[0](z).astype(s0_ref.dtype)
+            c0_ref[...] = sin_cos[1](z).astype(c0_ref.dtype)
+
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(
+            num_warps=num_warps, num_stages=stages if bk < C else 1
+        )
+    tile = spec((bm, bn), lambda i, j: (i, j))
+    row0 = spec((bm, C), lambda i, j: (i, 0))
+    s1, c1, s0, c0 = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * 2
+        + [jax.ShapeDtypeStruct((P * N, C), out_dtype)] * 2,
+        grid=grid,
+        in_specs=specs,
+        out_specs=[tile, tile, row0, row0],
+        interpret=interpret,
+        name="epilogue_coord",
+        **kw,
+    )(*args)
+    return tuple(t.reshape(P, N, -1) for t in (s0, c0, s1, c1))
+
+
+def coord_sincos(
+    x, w0, b0, w1, b1, out_dtype, *, cfg: KernelConfig = KernelConfig(), interpret=None
+):
+    """The coordinate layer and the first head layer in one Pallas kernel: z0 = x W0 + b0 on
+    the FMA pipes in f32, its sine as the GEMM's A operand (never read from HBM), z1 = sin z0
+    W1 + b1 (b1 one row per pose, (P, M)); returns (sin z0, cos z0, sin z1, cos z1) in
+    out_dtype, x (P, N, 3), points padded to the tile. cfg: the tiles (`mm_epilogue`'s)."""
+    if interpret is None:
+        interpret = not _on_gpu()
+    P, N, _ = x.shape
+    C, M = w1.shape
+    if not interpret and not (pallas_width(C) and pallas_width(M)):
+        raise ValueError(
+            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
+            f"(Triton blocks); got {C} -> {M}: use KernelConfig(fuse_coord=False)"
+        )
+    pad = -N % cfg.block
+    xp = jnp.pad(x, ((0, 0), (0, pad), (0, 0))) if pad else x
+    outs = _coord_sincos(
+        xp.astype(jnp.float32),
+        w0.astype(jnp.float32),
+        b0.astype(jnp.float32),
+        w1,
+        jnp.broadcast_to(b1, (P, M)).astype(jnp.float32),
+        out_dtype,
+        cfg.block,
+        cfg.block_n,
+        cfg.block_k,
+        cfg.num_warps,
+        cfg.stages,
+        cfg.col_first,
+        interpret,
+    )
+    return tuple(t[:, :N] for t in outs) if pad else outs
+
+
 def wgrad_splits(chunks: int, tiles: int, num_sms: int) -> tuple[int, int]:
     """(splits, chunks a split) of a weight-gradient sum over `chunks` blocks of points: about
     one program an SM over all (output tile, split) pairs, every split non-empty (the last
@@ -540,6 +676,20 @@ class PallasGemm:
         return self.cfg.fuse_out
 
     @property
+    def coord(self):
+        """field_and_grad's coordinate layer and first head layer (`coord_sincos`), or None:
+        the coordinate layer in XLA."""
+        if not self.cfg.fuse_coord:
+            return None
+
+        def run(x, w0, b0, w1, b1, dt, rdt):
+            return coord_sincos(
+                x, w0, b0, w1.astype(dt), b1, rdt, cfg=self.cfg, interpret=self.interpret
+            )
+
+        return run
+
+    @property
     def wgrad(self):
         """field_and_grad's weight-gradient sum (`wgrad_sum`), or None: XLA's GEMMs."""
         if not self.cfg.wgrad:
@@ -573,6 +723,7 @@ class PallasGemm:
 __all__ = [
     "KernelConfig",
     "PallasGemm",
+    "coord_sincos",
     "fold",
     "fused_forward",
     "fused_sdf",
