@@ -248,10 +248,10 @@ def test_auto_grad_impl_is_the_hand_written_backward_off_gpu():
 
 
 def test_coordinate_products_run_in_full_f32(setup):
-    """The coordinate layer x W_0 and g = d_0 W_0^T (K = 3 and N = 3) ask for full f32
-    precision: at XLA's default, f32 products run in TF32 on recent GPUs (~1e-3 relative,
-    ~1e-2 rad of phase at omega0 = 30). Checked in the step's jaxpr: both dot_generals with a
-    3-wide operand carry Precision.HIGHEST."""
+    """The coordinate layer x W_0 (K = 3) and g = d_0 W_0^T (N = 3) in full f32: at XLA's
+    default, f32 products run in TF32 on recent GPUs (~1e-3 relative, ~1e-2 rad of phase at
+    omega0 = 30). Checked in the step's jaxpr: the coordinate layer is no dot_general (three
+    f32 multiply-adds), g's carries Precision.HIGHEST; and x W_0 matches float64."""
     p, x, _, k = setup
     jaxpr = jax.make_jaxpr(lambda x: field_and_grad(p, x, k))(x)
 
@@ -270,6 +270,11 @@ def test_coordinate_products_run_in_full_f32(setup):
         return any(v.aval.shape[-1] == 3 for v in e.invars) or e.outvars[0].aval.shape[-1] == 3
 
     coord = [e for e in dots if three_wide(e)]
-    assert len(coord) == 2
-    for e in coord:
-        assert e.params["precision"] == (jax.lax.Precision.HIGHEST,) * 2, e.params["precision"]
+    assert len(coord) == 1 and coord[0].outvars[0].aval.shape[-1] == 3  # g = d_0 W_0^T
+    assert coord[0].params["precision"] == (jax.lax.Precision.HIGHEST,) * 2
+    from vsm_jax.core.fieldgrad import _coord_mm
+
+    w0 = np.asarray(p["net"]["coord_0"]["kernel"], np.float64)
+    got = np.asarray(_coord_mm(x, jnp.asarray(w0, jnp.float32)), np.float64)
+    want = np.asarray(x, np.float64) @ w0
+    np.testing.assert_allclose(got, want, rtol=0, atol=4e-7 * np.abs(want).max())

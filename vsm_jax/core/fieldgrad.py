@@ -38,6 +38,13 @@ def _mm(a, w, dt, out=jnp.float32):  # (P, N, K) @ (K, M)
     return jnp.einsum("pnk,km->pnm", a.astype(dt), w.astype(dt), preferred_element_type=out)
 
 
+def _coord_mm(a, w):
+    """a (P, N, 3) @ w (3, C) as three f32 multiply-adds: exact f32 (a GPU's f32 GEMM runs in
+    TF32 by default, ~1e-2 rad of phase at omega0 = 30), and elementwise, so XLA fuses it into
+    its consumers; as a K = 3 GEMM it wrote its f32 output to HBM for them to read back."""
+    return a[..., 0:1] * w[0] + a[..., 1:2] * w[1] + a[..., 2:3] * w[2]
+
+
 def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
     return jnp.einsum("pnk,pnm->km", a.astype(dt), b.astype(dt), preferred_element_type=jnp.float32)
 
@@ -142,10 +149,9 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
         s0, c0, s1, c1 = coord(x, ws[0], bs[0], ws[1], bs[1], dt, rdt)
         hs, cs = [s0, s1], [c0, c1]
     else:
-        # the coordinate layer (K = 3) in full f32: x's phase needs the precision (the
-        # default precision of an f32 product is TF32 on recent GPUs, ~1e-3 relative: ~1e-2
-        # rad at omega0 = 30), as the Pallas kernels take it on the FMA pipes
-        s, c = sincos(jnp.einsum("pnk,km->pnm", x, ws[0], precision=_F32) + bs[0], sine)
+        # the coordinate layer (K = 3) in full f32, as the Pallas kernels take it on the FMA
+        # pipes: x's phase needs the precision
+        s, c = sincos(_coord_mm(x, ws[0]) + bs[0], sine)
         hs, cs = [s.astype(rdt)], [c.astype(rdt)]
     for w, b in zip(ws[len(hs) : n_sc], bs[len(hs) : n_sc]):
         s, c = _step("sincos", hs[-1], w, b, (), dt, rdt, sine, gemm)
@@ -186,7 +192,7 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
 
     # Adjoint of the x-sweep, from g back to d_L: d̄_0 = ḡ W0, then per layer
     # c̄_i = d̄_i e_i (kept for the second sweep) and ē_i = d̄_i c_i, d̄_{i+1} = ē_i W_{i+1}.
-    d_bar = jnp.einsum("pnk,km->pnm", g_bar, ws[0])
+    d_bar = _coord_mm(g_bar, ws[0])  # fused into c̄_0 and ē_0 below: d̄_0 not in HBM
     gw[0] = jnp.einsum("pnk,pnm->km", g_bar, f32(ds[0]))  # g = d_0 W0^T
     c_bar = [(d_bar * f32(es[0])).astype(rdt)]
     e_bar = (d_bar * f32(cs[0])).astype(rdt)
