@@ -25,7 +25,7 @@ class KernelConfig:
     col_sums: bool = True
     # the last layer's adjoint in one kernel ("last" step of core.fieldgrad): z̄_L and the
     # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
-    # through HBM and three XLA passes over it
+    # through HBM and three XLA passes over it (on in the gpu training preset)
     fuse_last: bool = False
     # the last forward layer's kernel also forms f's share (sin z_L . w_out over its columns)
     # and d_L = cos z_L w_out, the x-sweep's start ("out" step of core.fieldgrad), instead
@@ -33,7 +33,9 @@ class KernelConfig:
     fuse_out: bool = False
     # the coordinate layer inside the first head layer's kernel (`kernels.fused.coord_sincos`):
     # x W0 + b0 on the FMA pipes and its sine as the GEMM's A operand, instead of XLA's
-    # product, sine and cosine and the kernel's read of sin z0 back from HBM
+    # product, sine and cosine and the kernel's read of sin z0 back from HBM. With fuse_out
+    # and fuse_last, 4.68 against 4.88 ms a step on an H100 (fuse_out alone 4.78, this alone
+    # 4.87; one run); opt-in until a precision run covers them (docs/speed.md)
     fuse_coord: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one

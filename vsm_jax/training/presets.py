@@ -88,8 +88,9 @@ PRESETS: dict[str, TrainPreset] = {
             steps_per_call=100,
             val_every=2000,
             ckpt_every=5000,
-            # the last layer's adjoint in one kernel: the fastest step measured on an H100
-            # (4.77-4.80 against 5.00-5.02 ms, docs/speed.md)
+            # the last layer's adjoint in one kernel: faster on an H100 (4.77-4.80 against
+            # 5.00-5.02 ms) at the same accuracy (1,000 poses, 2,000 steps: 3.13 / 19.68 mm
+            # against 2.84 / 19.87 mm for autodiff in f32; results/fused-kernels/)
             kernel=KernelConfig(fuse_last=True),
         ),
         collect=COLLECT_PRESETS["gpu"],
