@@ -446,14 +446,9 @@ def _coord_sincos(
 
     pts = spec((bm,), lambda i, j: (i,))
     full = lambda shape: spec(shape, lambda i, j: (0,) * len(shape))  # noqa: E731
-    specs = [
-        pts,
-        pts,
-        pts,
-        full((4, C)),
-        full((C,)),
-        spec((C, bn), lambda i, j: (0, j)),
-    ]
+    # x's three coordinates, W0 (padded to 4 rows: a Triton block), b0, W1's column tile and
+    # the pose's row of b1
+    specs = [pts, pts, pts, full((4, C)), full((C,)), spec((C, bn), lambda i, j: (0, j))]
     specs.append(spec((None, bn), lambda i, j: (i // T, j)))
     x2 = x.reshape(P * N, 3)
     args = [x2[:, 0], x2[:, 1], x2[:, 2], jnp.pad(w0, ((0, 1), (0, 0))), b0, w1, b1]
