@@ -103,12 +103,11 @@ def variant_configs(v: str, cfg: T.TrainConfig):
             col_sums="-cs" in v,
         )
         vcfg = dataclasses.replace(vcfg, kernel=kcfg)
-    if "fuselast" in v:  # the last layer's adjoint in one kernel
-        vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_last=True))
-    if "fuseout" in v:  # f and d_L from the last forward layer's kernel
-        vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_out=True))
-    if "fusecoord" in v:  # the coordinate layer inside the first head layer's kernel
-        vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_coord=True))
+    # the last layer's adjoint, f and d_L, the coordinate layer: each in its neighbour's kernel
+    fuse = {"fuselast": "fuse_last", "fuseout": "fuse_out", "fusecoord": "fuse_coord"}
+    on = {field: True for tag, field in fuse.items() if tag in v}
+    if on:
+        vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, **on))
     wg = re.search(r"wgrad(?:s(\d+))?", v)
     if wg:  # the weight gradients in one Pallas kernel a layer (sN: its pipeline's stages)
         kern = dataclasses.replace(vcfg.kernel, wgrad=True)

@@ -78,7 +78,7 @@ def epilogue(kind, acc, ins, sincos=None, vecs=()):
     returns sin z, cos z, d = cos z w and the row sums of sin z w (f's share of these columns)."""
     f32 = jnp.float32
     if kind == "out":
-        h, c = (sincos or (lambda z: (jnp.sin(z), jnp.cos(z))))(acc)
+        h, c = epilogue("sincos", acc, (), sincos)
         (w,) = vecs
         return h, c, c * w, jnp.sum(h * w, axis=-1)
     if kind == "last":

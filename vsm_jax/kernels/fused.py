@@ -26,9 +26,9 @@ from vsm_jax.core import model as M
 from vsm_jax.kernels import wgmma
 from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.kernels.sweeps import forward_sweeps
+from vsm_jax.kernels.triton_ops import coord_tile, pallas_width
 from vsm_jax.kernels.triton_ops import mufu as _mufu
 from vsm_jax.kernels.triton_ops import on_gpu as _on_gpu
-from vsm_jax.kernels.triton_ops import pallas_width
 
 _TWO_PI = 2.0 * math.pi
 
@@ -92,20 +92,12 @@ def _kernel(*refs, n_hidden: int, approx, dt, split: int):
     x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref = refs[:7]
     hid = refs[7 : 7 + 2 * n_hidden]
     wo_ref, bo_ref, o_ref = refs[7 + 2 * n_hidden :]
-    x0, x1, x2 = x0_ref[...], x1_ref[...], x2_ref[...]
-    # 3 -> C on the FMA pipes in f32 (a K=3 GEMM would waste a tensor-core tile, and bf16
-    # inputs would cost ~1e-2 rad of phase at omega0 = 30).
+    xs = (x0_ref[...], x1_ref[...], x2_ref[...])
     C = w0_ref.shape[1]
     c = C // split
     h = []
     for j in range(split):
-        cols = pl.ds(j * c, c)
-        z = (
-            x0[:, None] * w0_ref[0, cols][None, :]
-            + x1[:, None] * w0_ref[1, cols][None, :]
-            + x2[:, None] * w0_ref[2, cols][None, :]
-            + b0_ref[cols][None, :]
-        )
+        z = coord_tile(xs, w0_ref, b0_ref, pl.ds(j * c, c))
         h.append(_sin(z, approx).astype(dt))
     H = w1_ref.shape[1]
     nb = H // split
@@ -187,6 +179,21 @@ def fused_forward(
         **kwargs,
     )(*args)
     return out[:, :N]
+
+
+def _tile_grid(P, T, M, bn, col_first):
+    """The (row tile, column tile) grid of the training kernels: (grid, spec, the column
+    tile's grid axis), spec(shape, f) a BlockSpec from f(i = row tile, j = column tile).
+    col_first: the column tiles of one row tile are neighbours in launch order (grid x runs
+    fastest), so the second read of that row tile comes from L2 rather than HBM. CUDA caps
+    grid y at 65,535 rows of tiles."""
+    col_first = col_first and M > bn and P * T <= 65535
+    grid = (M // bn, P * T) if col_first else (P * T, M // bn)
+
+    def spec(shape, f):
+        return pl.BlockSpec(shape, (lambda j, i: f(i, j)) if col_first else f)
+
+    return grid, spec, 0 if col_first else 1
 
 
 def _hopper() -> bool:
@@ -272,15 +279,7 @@ def _mm_epilogue(
     M = w.shape[1]
     bm, bn = block, min(block_n or block, M)
     T = N // bm
-    # col_first: the column tiles of one row tile are neighbours in launch order (grid x runs
-    # fastest), so the second read of that row tile of `a` comes from L2 rather than HBM.
-    # CUDA caps grid y at 65,535 rows of tiles.
-    col_first = col_first and M > bn and P * T <= 65535
-    grid = (M // bn, P * T) if col_first else (P * T, M // bn)
-
-    def spec(shape, f):  # f(i = row tile, j = column tile) -> block index
-        return pl.BlockSpec(shape, (lambda j, i: f(i, j)) if col_first else f)
-
+    grid, spec, _ = _tile_grid(P, T, M, bn, col_first)
     a2 = a.reshape(P * N, K)
     row = spec((bm, K), lambda i, j: (i, 0))
     tile = spec((bm, bn), lambda i, j: (i, j))
@@ -437,13 +436,8 @@ def _coord_sincos(
     C, M = w1.shape
     bm, bn = block, min(block_n or block, M)
     T = N // bm
-    col_first = col_first and M > bn and P * T <= 65535
-    grid = (M // bn, P * T) if col_first else (P * T, M // bn)
+    grid, spec, j_axis = _tile_grid(P, T, M, bn, col_first)
     bk = block_k if block_k and C % block_k == 0 and C > block_k else C
-
-    def spec(shape, f):  # f(i = row tile, j = column tile) -> block index
-        return pl.BlockSpec(shape, (lambda j, i: f(i, j)) if col_first else f)
-
     pts = spec((bm,), lambda i, j: (i,))
     full = lambda shape: spec(shape, lambda i, j: (0,) * len(shape))  # noqa: E731
     # x's three coordinates, W0 (padded to 4 rows: a Triton block), b0, W1's column tile and
@@ -462,14 +456,7 @@ def _coord_sincos(
         x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref, s1_ref, c1_ref, s0_ref, c0_ref
     ):
         xs = (x0_ref[...], x1_ref[...], x2_ref[...])
-
-        def z0(cols):  # the coordinate layer (K = 3) on the FMA pipes in f32
-            return (
-                xs[0][:, None] * w0_ref[0, cols][None, :]
-                + xs[1][:, None] * w0_ref[1, cols][None, :]
-                + xs[2][:, None] * w0_ref[2, cols][None, :]
-                + b0_ref[cols][None, :]
-            )
+        z0 = functools.partial(coord_tile, xs, w0_ref, b0_ref)
 
         def body(k, acc):
             ks = pl.ds(k * bk, bk)
@@ -483,7 +470,7 @@ def _coord_sincos(
 
         # the coordinate layer's residuals, once a row tile: by its first column tile (the
         # same f32 sines as the A operand, so the same bf16 values)
-        @pl.when(pl.program_id(0 if col_first else 1) == 0)
+        @pl.when(pl.program_id(j_axis) == 0)
         def _():
             z = z0(pl.ds(0, C))
             s0_ref[...] = sin_cos[0](z).astype(s0_ref.dtype)
@@ -521,8 +508,13 @@ def coord_sincos(
     out_dtype, x (P, N, 3), points padded to the tile. cfg: the tiles (`mm_epilogue`'s)."""
     if interpret is None:
         interpret = not _on_gpu()
-    P, N, _ = x.shape
     C, M = w1.shape
+    if x.ndim != 3 or x.shape[-1] != 3 or w0.shape != (3, C) or b0.shape != (C,):
+        raise ValueError(
+            f"coord_sincos takes x (P, N, 3), w0 (3, C), b0 (C,) and w1 (C, M); got x "
+            f"{x.shape}, w0 {w0.shape}, b0 {b0.shape}, w1 {w1.shape}"
+        )
+    P, N, _ = x.shape
     if not interpret and not (pallas_width(C) and pallas_width(M)):
         raise ValueError(
             f"the Pallas training kernels need layer widths that are powers of two >= 16 "

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from vsm_jax.kernels.config import KernelConfig
-from vsm_jax.kernels.triton_ops import mufu, on_gpu, pallas_width
+from vsm_jax.kernels.triton_ops import coord_tile, mufu, on_gpu, pallas_width
 
 
 def _blocks(n: int) -> int:
@@ -58,10 +58,7 @@ def _forward_kernel(*refs, n_head: int, dt, interpret: bool):
     h = []
     for j in range(C // cb):
         cols = pl.ds(j * cb, cb)
-        z = b0_ref[cols][None, :]
-        for k in range(3):
-            z = z + x[k][:, None] * w0_ref[k, cols][None, :]
-        s, c = _sincos(z, interpret)
+        s, c = _sincos(coord_tile(x, w0_ref, b0_ref, cols), interpret)
         h_out[0][:, cols] = s.astype(h_out[0].dtype)
         c_out[0][:, cols] = c.astype(c_out[0].dtype)
         h.append(s.astype(dt))
