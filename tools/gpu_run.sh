@@ -33,7 +33,8 @@
 #                        poses at 640x480, STEPS (9000) steps or MIN (2) minutes each, in
 #                        MD/GI (float32/autodiff) arithmetic -> loss_{paper,metric}{.log,_heldout.json}
 #   precision            accuracy of train-step variants on the same data: RUNS ("autodiff:float32
-#                        fused:bfloat16", grad-impl:matmul-dtype), POSES (1000), STEPS (2000)
+#                        fused:bfloat16", grad-impl:matmul-dtype[:kernel flags, e.g.
+#                        fuse-out,fuse-coord]), POSES (1000), STEPS (2000)
 #                        -> precision_<variant>{.log,_heldout.json}
 #   bench-collect [ARGS] `experiments.bench collect --full --backends analytic,mjx --sizes
 #                        320x240,640x480`                                  [make bench-collect]
@@ -269,10 +270,11 @@ case $JOB in
   precision)
     collect_small /tmp/data${POSES:-1000} "${POSES:-1000}"
     for v in ${RUNS:-autodiff:float32 fused:bfloat16}; do
-      gi=${v%%:*}; md=${v##*:}; tag=${gi}_${md}
+      IFS=: read -r gi md kf <<<"$v"; tag=${gi}_${md}${kf:+_${kf//,/_}}
+      kargs=(); for k in ${kf//,/ }; do kargs+=("--kernel-$k"); done
       step "precision_$tag.log" "$PY" -m experiments.train --preset gpu --kin-omega0 3 \
         --data /tmp/data${POSES:-1000} --out /tmp/run_$tag --grad-impl "$gi" --matmul-dtype "$md" \
-        --steps "${STEPS:-2000}" --eval-poses 20 --no-progress
+        "${kargs[@]}" --steps "${STEPS:-2000}" --eval-poses 20 --no-progress
       cp /tmp/run_$tag/heldout_metrics.json "$W/precision_${tag}_heldout.json" 2>/dev/null
     done
     pack ;;

@@ -13,6 +13,8 @@ where the checkpoint, learning curve and metrics are.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 
 from vsm_jax.cli.common import add_config_args, config_from_args, parser, run
@@ -21,6 +23,7 @@ from vsm_jax.core.model import ModelConfig
 from vsm_jax.data.collect import CollectConfig
 from vsm_jax.data.render import BACKENDS
 from vsm_jax.evaluation.runs import summary_lines, train_run
+from vsm_jax.kernels.config import KernelConfig
 from vsm_jax.training.loop import GRAD_IMPLS, TrainConfig
 from vsm_jax.training.presets import PRESETS, TrainPreset
 
@@ -76,6 +79,15 @@ def build_parser():
         choices={"schedule": ("cosine", "constant"), "grad_impl": GRAD_IMPLS},
         title="training (TrainConfig)",
     )
+    # the Pallas step's kernel choices (grad-impl fused); its tiles stay the measured defaults
+    add_config_args(
+        p,
+        KernelConfig,
+        prefix="kernel-",
+        skip=tuple(f.name for f in dataclasses.fields(KernelConfig) if f.type not in (bool, "bool")),
+        defaults={k: v.train.kernel for k, v in presets.items()},
+        title="Pallas train-step kernels, --grad-impl fused (KernelConfig)",
+    )
     add_config_args(
         p,
         CollectConfig,
@@ -94,7 +106,10 @@ def preset_from_args(a) -> TrainPreset:
     return TrainPreset(
         model=config_from_args(a, pre.model),
         loss=config_from_args(a, pre.loss, "loss-"),
-        train=config_from_args(a, pre.train),
+        train=dataclasses.replace(
+            config_from_args(a, pre.train),
+            kernel=config_from_args(a, pre.train.kernel, "kernel-"),
+        ),
         collect=config_from_args(a, pre.collect, "collect-"),
     )
 
