@@ -35,7 +35,8 @@ class KernelConfig:
     # x W0 + b0 on the FMA pipes and its sine as the GEMM's A operand, instead of XLA's
     # product, sine and cosine and the kernel's read of sin z0 back from HBM. With fuse_out
     # and fuse_last, 4.68 against 4.88 ms a step on an H100 (fuse_out alone 4.78, this alone
-    # 4.87; one run); opt-in until a precision run covers them (docs/speed.md)
+    # 4.87; one run) at the same held-out accuracy; all three are on in the gpu training
+    # preset (docs/speed.md)
     fuse_coord: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one

@@ -88,10 +88,11 @@ PRESETS: dict[str, TrainPreset] = {
             steps_per_call=100,
             val_every=2000,
             ckpt_every=5000,
-            # the last layer's adjoint in one kernel: faster on an H100 (4.77-4.80 against
-            # 5.00-5.02 ms) at the same accuracy (1,000 poses, 2,000 steps: 3.13 / 19.68 mm
-            # against 2.84 / 19.87 mm for autodiff in f32; results/fused-kernels/)
-            kernel=KernelConfig(fuse_last=True),
+            # the last layer's adjoint, f and d_L, and the coordinate layer each inside a
+            # neighbour's kernel: 4.68 against 5.02 ms a step on an H100 without them, at the
+            # same accuracy (1,000 poses, 2,000 steps, on an H200: 3.18 / 19.75 mm against
+            # 3.18 / 20.27 mm with fuse_last alone; results/fused-kernels/)
+            kernel=KernelConfig(fuse_last=True, fuse_out=True, fuse_coord=True),
         ),
         collect=COLLECT_PRESETS["gpu"],
     ),
