@@ -90,6 +90,8 @@ def _emulate_wgmma(
     act_split=False,
     cross=False,
     cross_wait=False,
+    operand=None,
+    poly_half=False,
 ):
     """The kernel's dataflow in float64 numpy, reading the operands at the kernel's offsets
     (`wgmma.rows`, chunks in `_plan`'s order) and taking its steps in `wgmma.schedule`'s
@@ -105,8 +107,11 @@ def _emulate_wgmma(
     block that the layer before (of the same tile) did not write, or a block is overwritten
     while a GEMM reading it is in flight. cross: the two-accumulator schedule run across the
     tiles (`wgmma.stream_ops`), accumulators and GEMM groups carried from tile to tile;
-    cross_wait: with its wait before the next tile's start (`WgmmaConfig.cross_wait`)."""
-    from vsm_jax.core.sine import turn_sin
+    cross_wait: with its wait before the next tile's start (`WgmmaConfig.cross_wait`).
+    operand: the dtype the activations are rounded to for the next GEMM (the kernel's
+    operand type; None: not rounded); poly_half: the polynomial in float16 numpy
+    (`WgmmaConfig.poly_half`)."""
+    from vsm_jax.core.sine import turn_sin, turn_sin_half
     from vsm_jax.kernels.wgmma import (
         _INV_2PI,
         act_buffer,
@@ -119,8 +124,10 @@ def _emulate_wgmma(
 
     def sine(z, block):
         if block not in poly:
-            return np.sin(z)
-        return turn_sin((z * _INV_2PI).astype(np.float32)).astype(np.float64)
+            s = np.sin(z)
+        else:
+            s = (turn_sin_half if poly_half else turn_sin)((z * _INV_2PI).astype(np.float32))
+        return s.astype(operand or np.float64).astype(np.float64)
 
     chunks, vec, x = (np.asarray(t, np.float64) for t in (chunks, vec, x))
     kc, kh = C // ch, H // ch
@@ -442,6 +449,53 @@ def test_wgmma_poly_blocks_keep_the_field(trained):
         _serial(poly=[1])
 
 
+def test_wgmma_float16_operands_are_closer_to_the_model(trained):
+    """float16 operands (`WgmmaConfig.operand`): weight chunks and activations rounded to f16
+    instead of bf16 bring the kernel's field several times closer to the f32 model (3 more
+    mantissa bits; the values fit f16's range); the f16-pair polynomial (`poly_half`) on
+    every sine block keeps it within the bf16 kernel's error."""
+    import ml_dtypes
+
+    from vsm_jax.kernels import wgmma as W
+
+    x, a, folded, _, vec, C, H, nh = _wgmma_operands(trained, 11)
+    ref = np.asarray(_reference(trained, x, a)) - float(folded["b_out"][0])
+    errs = {}
+    for name, dt in (("bf16", ml_dtypes.bfloat16), ("f16", np.float16)):
+        chunks, _ = W.pack(folded, dtype=dt)
+        assert chunks.dtype == dt
+        got = _emulate_wgmma(chunks, vec, x, C, H, nh, True, cross=True, operand=dt)
+        errs[name] = np.abs(got - ref)
+    chunks, _ = W.pack(folded, dtype=np.float16)
+    every = tuple(range(C // 128 + 3 * H // 128))
+    got = _emulate_wgmma(chunks, vec, x, C, H, nh, True, every, cross=True, operand=np.float16,
+                         poly_half=True)  # fmt: skip
+    errs["f16-poly-half"] = np.abs(got - ref)
+    med = {k: float(np.median(e)) for k, e in errs.items()}
+    top = {k: float(e.max()) for k, e in errs.items()}
+    assert med["bf16"] < 3e-4 and top["bf16"] < 3e-3, (med, top)  # sub-millimetre (metres)
+    assert med["f16"] < med["bf16"] / 4 and top["f16"] < top["bf16"] / 3, (med, top)
+    assert med["f16-poly-half"] < med["bf16"] and top["f16-poly-half"] < top["bf16"], (med, top)
+    with pytest.raises(ValueError, match="poly_half needs operand"):
+        WgmmaConfig(poly_half=True)
+    with pytest.raises(ValueError, match="operand must be"):
+        WgmmaConfig(operand="float32")
+    with pytest.raises(ValueError, match="int_pack"):
+        WgmmaConfig(operand="float16", int_pack=True)
+
+
+def test_turn_sin_half_against_the_sine():
+    """The f16-pair polynomial: within 4e-3 of sin(2 pi t) over many turns, a median of
+    4e-4 (f32's polynomial: 2.6e-4), in float16."""
+    from vsm_jax.core.sine import turn_sin_half
+
+    t = np.linspace(-40, 40, 400_001).astype(np.float32)
+    got = turn_sin_half(t)
+    assert got.dtype == np.float16
+    err = np.abs(got.astype(np.float64) - np.sin(2 * np.pi * t.astype(np.float64)))
+    assert err.max() < 4e-3 and np.median(err) < 4e-4, (err.max(), np.median(err))
+
+
 def _lowered_mlir(f, *args):
     """The last Mosaic GPU module of jitted f exported for CUDA at args, as the lowering
     hands it to its serialiser."""
@@ -492,6 +546,10 @@ def _kernel_mlir(cfg, folded):
         WgmmaConfig(cross_tile=True),
         WgmmaConfig(cross_tile=True, act_split=False, cluster=2),
         WgmmaConfig(cross_tile=True, cross_wait=True),
+        WgmmaConfig(operand="float16"),
+        WgmmaConfig(
+            cross_tile=True, cross_wait=True, operand="float16", poly=(0, 3), poly_half=True
+        ),  # fmt: skip
     ],
     ids=[
         "pipeline",
@@ -512,6 +570,8 @@ def _kernel_mlir(cfg, folded):
         "cross-tile",
         "cross-tile-registers-pairs",
         "cross-tile-wait",
+        "float16",
+        "cross-tile-wait-float16-poly-half",
     ],
 )
 def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
@@ -543,13 +603,13 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     # reduction reaches the module unfolded (t + 1.5 * 2**23, then minus it)
     n_sine = kc + 3 * kh
     assert text.count("sin.approx.f32") == copies * ch // 2 * (n_sine - len(cfg.poly))
-    assert text.count("arith.constant 0x4B400000 : f32") == 2 * len(cfg.poly)
+    assert text.count("arith.constant 0x4B400000 : f32") == copies * 2 * len(cfg.poly)
     # radians to turns: the coordinate block's bias and three weight columns; a head block's
     # accumulator, and its bias where the accumulator does not start at it (serially)
     coord = sum(b < kc for b in cfg.poly)
     head = len(cfg.poly) - coord
     n_scale = text.count("arith.constant 0.159154937 : f32")
-    assert n_scale == 4 * coord + (1 if cfg.pipeline else 2) * head
+    assert n_scale == copies * (4 * coord + (1 if cfg.pipeline else 2) * head)
     # bf16 activations by the F2FP conversion, or by integer ops alone
     assert ("arith.truncf" in text) != cfg.int_pack
     # in clusters of two every weight chunk is one multicast copy, and the pair's CTAs free
@@ -568,6 +628,10 @@ def test_wgmma_variants_lower_in_schedule_order(trained, cfg):
     mmas = re.findall(r"wgmma\.mma_async\.sync\.aligned\.m64n(\d+)k16[^}]*\}, (\{?)", text)
     assert len(mmas) == copies * n_chunks * ch // 16  # one instruction a K step of 16
     assert {n for n, _ in mmas} == {str(ch)}
+    # the operand type, bf16 or f16, in every GEMM; the f16-pair polynomial's arithmetic
+    short = {"bfloat16": "bf16", "float16": "f16"}[cfg.operand]
+    assert text.count(f"m64n{ch}k16.f32.{short}.{short}") == len(mmas)
+    assert ("vector<2xf16>" in " ".join(re.findall(r"arith\.mulf [^\n]*", text))) == cfg.poly_half
     # in shared memory: every A operand (smem_act), or the hidden layers' last K chunk of
     # each output block (act_split: 2 layers x kh blocks x one chunk of ch / 16 steps)
     from_smem = sum(a == "" for _, a in mmas)
@@ -767,7 +831,10 @@ def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
 
     def fake(folded, x, **kw):
         calls.append(folded["w1"].shape)
+        ops.append((kw["cfg"].operand, folded["w1"].dtype))
         return jnp.zeros(x.shape[:2])
+
+    ops = []
 
     with monkeypatch.context() as m:
         m.setattr(fused, "_hopper", lambda: True)
@@ -775,6 +842,15 @@ def test_wgmma_backend_choice_and_errors(trained, monkeypatch):
         m.setattr(fused_wgmma, "wgmma_forward", fake)
         fused.fused_sdf(trained, x, a)
         assert calls == [(128, 256)]
+        # float16 operands: the same kernel, its operand type set; a cfg that disagrees fails
+        fused.fused_sdf(trained, x, a, matmul_dtype="float16")
+        # (f32 weights: the kernel's pack rounds them once, to its operand type)
+        assert calls[-1] == (128, 256)
+        assert ops == [("bfloat16", jnp.float32), ("float16", jnp.float32)]
+        with pytest.raises(ValueError, match="disagree"):
+            fused.fused_sdf(trained, x, a, matmul_dtype="float16", backend="wgmma",
+                            cfg=WgmmaConfig())  # fmt: skip
+        del calls[1:]
         six = init_params(jax.random.PRNGKey(0), ModelConfig(head_layers=2))  # 6 chunks
         fused.fused_sdf(six, x, a)
         # 6 chunks, 4 held at once by the two-accumulator default: no ring of 4-5 divides

@@ -10,7 +10,8 @@ slots, serial = one accumulator and the activations in registers (with
 wgmma:serial:cl2:r232 the layout before the two-accumulator default), pp = ping-pong, ppw = the ping-pong alternating after each GEMM's wait, ppe = the
 same handing over before the GEMM's last K chunk is done, pipe = two
 accumulators (`pipeline`), resN = N resident chunks, rN = N registers a compute thread,
-polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial,
+polyA,B,.. = sine blocks A, B, .. by the FMA-pipe polynomial, f16 = float16 operands,
+ph = with f16, the polynomial in f16 pairs,
 ipack = bf16 by integer rounding, clN = CTAs a cluster (weights multicast), chN = N-wide
 weight chunks and output blocks, relay = slot releases relayed between a pair's memory
 warpgroups, sa = activations in shared memory (the wgmma A operand), split = a
@@ -86,6 +87,10 @@ def wgmma_config(what):
             kw["relay"] = True
         elif t == "ipack":
             kw["int_pack"] = True
+        elif t == "f16":  # float16 operands
+            kw["operand"] = "float16"
+        elif t == "ph":  # the poly blocks' polynomial in f16 pairs (with f16)
+            kw["poly_half"] = True
         elif t.startswith("poly") and all(b.isdigit() for b in t[4:].split(",")):
             kw["poly"] = tuple(int(b) for b in t[4:].split(","))
         elif t.startswith("r") and t[1:].isdigit():
@@ -156,7 +161,7 @@ def wgmma_probe(row, what, params, x, a):
     if sms:
         kw["num_sms"] = sms[-1]
     row["config"] = repr(kw["cfg"])
-    fo = F.fold(params, a)
+    fo = F.fold(params, a, "float32")  # pack rounds to the operand type
     c = compile_and_check(
         row, jax.jit(lambda fo, x: W.wgmma_forward(fo, x, **kw)), fo, x, params, a
     )
@@ -166,7 +171,7 @@ def wgmma_probe(row, what, params, x, a):
     x3 = jnp.asarray(
         rng.uniform([-0.45, -0.45, 0], [0.45, 0.45, 0.84], (3, 50001, 3)).astype(np.float32)
     )
-    g3 = np.asarray(W.wgmma_forward(F.fold(params, a3), x3, **kw))
+    g3 = np.asarray(W.wgmma_forward(F.fold(params, a3, "float32"), x3, **kw))
     r3 = np.stack(
         [
             np.asarray(xla("float32", "exact")(params, x3[i : i + 1], a3[i : i + 1]))[0]

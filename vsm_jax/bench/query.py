@@ -13,7 +13,14 @@ from vsm_jax.bench.util import on_gpu, timed, write_json
 from vsm_jax.core.model import ModelConfig, init_params, kinematic_features, sdf_from_features
 from vsm_jax.kernels.fused import fused_sdf
 
-FUSED = {"fused": "auto", "fused-triton": "triton", "fused-wgmma": "wgmma"}
+# variant -> fused_sdf's backend and operand type
+FUSED = {
+    "fused": ("auto", "bfloat16"),
+    "fused-f16": ("auto", "float16"),
+    "fused-triton": ("triton", "bfloat16"),
+    "fused-triton-f16": ("triton", "float16"),
+    "fused-wgmma": ("wgmma", "bfloat16"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,7 +28,8 @@ class QueryBenchConfig:
     points: int = 1 << 24  # points per timed call (a CPU: 2^18 unless told)
     chunk: int = 1 << 22  # points per vmapped chunk (lax.map over chunks; a CPU: 2^16)
     # comma list: default, highest, bf16, fastsin, bf16-fastsin, fused (fused_sdf's auto
-    # backend), fused-triton, fused-wgmma (the Pallas kernels: GPU only)
+    # backend), fused-triton, fused-wgmma (the Pallas kernels: GPU only; -f16: float16
+    # operands instead of bfloat16)
     variants: str = "default,highest,bf16,fastsin,bf16-fastsin,fused,fused-triton,fused-wgmma"
     out: str = "bench"  # directory of the JSON record
 
@@ -56,7 +64,7 @@ def run(c: QueryBenchConfig = QueryBenchConfig(), log=print) -> dict:
                 continue
             f = jax.jit(
                 lambda params, x, q, b=FUSED[v]: fused_sdf(
-                    params, x.reshape(1, -1, 3), q[None], backend=b
+                    params, x.reshape(1, -1, 3), q[None], backend=b[0], matmul_dtype=b[1]
                 ).sum()
             )
             first, t, _ = timed(f, params, x, q, repeats=5)

@@ -84,7 +84,9 @@ def build_parser():
         p,
         KernelConfig,
         prefix="kernel-",
-        skip=tuple(f.name for f in dataclasses.fields(KernelConfig) if f.type not in (bool, "bool")),
+        skip=tuple(
+            f.name for f in dataclasses.fields(KernelConfig) if f.type not in (bool, "bool")
+        ),
         defaults={k: v.train.kernel for k, v in presets.items()},
         title="Pallas train-step kernels, --grad-impl fused (KernelConfig)",
     )

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 SINES = ("exact", "fast")
 
@@ -79,6 +80,22 @@ def turn_sin(t):
     r = t - ((t + _ROUND) - _ROUND)
     s = r * r
     c = TURN_SIN_COEFFS
+    p = c[0] * s + c[1]
+    p = p * s + c[2]
+    p = p * s + c[3]
+    return p * r
+
+
+def turn_sin_half(t):
+    """sin(2 pi t) for t in turns, as `turn_sin` but with the polynomial in float16 (t float32
+    in, float16 out): the range reduction t - round(t) stays in f32 (|t| of a few turns
+    would lose its fraction in f16's 11 bits), then the odd polynomial runs on f16 pairs, two
+    values an FMA-pipe instruction. |error| < 1.5e-3, under half of the bf16 rounding of a
+    sine, for |t| < 2**21. For the Mosaic GPU kernel's float16 operands
+    (`WgmmaConfig.poly_half`) and numpy; like `turn_sin`, not under XLA's jit."""
+    r = (t - ((t + _ROUND) - _ROUND)).astype(jnp.float16)
+    s = r * r
+    c = [np.float16(v) for v in TURN_SIN_COEFFS]
     p = c[0] * s + c[1]
     p = p * s + c[2]
     p = p * s + c[3]

@@ -128,6 +128,14 @@ class WgmmaConfig:
     # blocks, then kc + j the head's output blocks in `wgmma.blocks` order. A share of the
     # sines on the FMA pipes runs beside the MUFU's (1 MUFU op against ~9 FMA-pipe ops a sine)
     poly: tuple = ()
+    # the GEMMs' operands (weight chunks and activations), "bfloat16" or "float16": the same
+    # tensor-core rate, and f16's 3 more mantissa bits fit the kernel's values (activations
+    # are sines in [-1, 1], the folded weights far inside f16's range); f32 accumulation
+    operand: str = "bfloat16"
+    # with operand float16: the `poly` blocks' polynomial in f16 pairs (two values an FMA-pipe
+    # instruction, `core.sine.turn_sin_half`) after the range reduction in f32, ~6 FMA-pipe
+    # instructions a sine instead of ~9
+    poly_half: bool = False
     # activations to bf16 by integer rounding (add half an ulp, keep the high 16 bits: ALU
     # ops) instead of the F2FP conversion; rounds half away from zero rather than to even
     int_pack: bool = False
@@ -190,6 +198,14 @@ class WgmmaConfig:
             raise ValueError(
                 f"WgmmaConfig.poly must be a tuple of sine-block indices >= 0, got {self.poly!r}"
             )
+        if self.operand not in ("bfloat16", "float16"):
+            raise ValueError(
+                f"WgmmaConfig.operand must be 'bfloat16' or 'float16', got {self.operand!r}"
+            )
+        if self.int_pack and self.operand != "bfloat16":
+            raise ValueError("WgmmaConfig.int_pack rounds to bfloat16: it needs operand='bfloat16'")
+        if self.poly_half and self.operand != "float16":
+            raise ValueError("WgmmaConfig.poly_half needs operand='float16'")
         if self.relay and self.cluster != 2:
             raise ValueError("WgmmaConfig.relay needs cluster=2 (it relays between CTA pairs)")
         if self.chunk not in (64, 128):

@@ -201,19 +201,22 @@ def _hopper() -> bool:
     return d.platform == "gpu" and str(getattr(d, "compute_capability", "")).startswith("9")
 
 
+_WGMMA_DTYPES = ("bfloat16", "float16")  # the Mosaic GPU kernel's operand types
+
+
 def fused_sdf(
     params: dict, x, a, *, matmul_dtype: str = "bfloat16", interpret=None, backend="auto", **kw
 ):
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
     (use `model.query_sdf` for gradients). backend: "wgmma" (`fused_wgmma`, Hopper GPUs,
-    bf16, the body network at widths of 128 or 256; 1.75e9 points/s on an H100), "triton" (this
+    bf16 or f16 operands, the body network at widths of 128 or 256; 1.75e9 points/s on an H100), "triton" (this
     module's kernel, any GPU, interpreted on the CPU; 8.7e8) or "auto": wgmma where it
     applies, triton elsewhere."""
     if backend not in ("auto", "triton", "wgmma"):
         raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
     if backend == "auto":
-        ok = not interpret and matmul_dtype == "bfloat16" and not kw and _hopper()
+        ok = not interpret and matmul_dtype in _WGMMA_DTYPES and not kw and _hopper()
         backend = "wgmma" if ok and wgmma.supports(params) else "triton"
     x, a = jnp.asarray(x, jnp.float32), jnp.asarray(a, jnp.float32)
     single = x.ndim == 2
@@ -232,11 +235,22 @@ def fused_sdf(
     if backend == "wgmma":
         if not _hopper() or interpret:
             raise ValueError("fused_sdf: the wgmma backend runs on a Hopper GPU only")
-        if matmul_dtype != "bfloat16":
+        if matmul_dtype not in _WGMMA_DTYPES:
             raise ValueError(
-                f"fused_sdf: the wgmma backend multiplies in bfloat16, not {matmul_dtype}"
+                f"fused_sdf: the wgmma backend multiplies in bfloat16 or float16, not "
+                f"{matmul_dtype}"
             )
-        out = wgmma.wgmma_forward(fold(params, a, "bfloat16"), x, **kw)
+        fo = fold(params, a, "float32")  # wgmma.pack rounds the weights to the operand type
+        cfg = kw.pop("cfg", None)
+        if cfg is None:
+            cfg = wgmma.default_config(*fo["w1"].shape, len(fo["hidden"]))
+            cfg = dataclasses.replace(cfg, operand=matmul_dtype)
+        elif cfg.operand != matmul_dtype:
+            raise ValueError(
+                f"fused_sdf: cfg.operand {cfg.operand!r} and matmul_dtype {matmul_dtype!r} "
+                f"disagree (pass the same type to both)"
+            )
+        out = wgmma.wgmma_forward(fo, x, cfg=cfg, **kw)
         return out[0] if single else out
     if interpret is None:
         interpret = not _on_gpu()

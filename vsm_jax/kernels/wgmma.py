@@ -50,7 +50,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from vsm_jax.core.fieldgrad import body_config
-from vsm_jax.core.sine import turn_sin
+from vsm_jax.core.sine import turn_sin, turn_sin_half
 from vsm_jax.kernels.config import WgmmaConfig
 
 _BM = 64  # points per compute warpgroup (the wgmma M)
@@ -366,10 +366,10 @@ def supports(params: dict) -> bool:
     return default_slots(C, H, cfg.head_layers - 1) is not None
 
 
-def pack(folded: dict, ch: int = _CH):
-    """The kernel's operands from `fused.fold`'s weights: the bf16 ch x ch chunks stacked in
-    their order of use, and per pose the small f32 vectors as rows of ch (one TMA box a
-    pose)."""
+def pack(folded: dict, ch: int = _CH, dtype=jnp.bfloat16):
+    """The kernel's operands from `fused.fold`'s weights: the ch x ch chunks (in the GEMMs'
+    operand dtype, bf16 or f16) stacked in their order of use, and per pose the small f32
+    vectors as rows of ch (one TMA box a pose)."""
     C, H = folded["w1"].shape
     hidden = folded["hidden"]
     ws = [folded["w1"]] + [w for w, _ in hidden]
@@ -378,7 +378,7 @@ def pack(folded: dict, ch: int = _CH):
             ws[li][k * ch : (k + 1) * ch, n * ch : (n + 1) * ch]
             for li, k, n in _plan(C, H, len(hidden), ch)
         ]
-    ).astype(jnp.bfloat16)
+    ).astype(dtype)
     P = folded["b1"].shape[0]
     rows = lambda v: jnp.broadcast_to(v, (P, v.shape[-1])).reshape(P, -1, ch)  # noqa: E731
     vec = jnp.concatenate(
@@ -432,7 +432,8 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
     n_chunks = len(plan)
     slots = check_config(C, H, n_hidden, cfg)
     res = cfg.resident
-    chunks, vec = pack(folded, ch)
+    odt = jnp.dtype(cfg.operand)
+    chunks, vec = pack(folded, ch, odt)
     R = vec.shape[1]
     kc, kh = C // ch, H // ch
     r_w0, r_b, r_out = rows(kc, kh, n_hidden)
@@ -441,6 +442,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
     stream = tile_stream(kc, kh, n_hidden, cfg.cross_wait) if cfg.cross_tile else None
     pingpong = cfg.pingpong
     poly = frozenset(cfg.poly)
+    poly_sin = turn_sin_half if cfg.poly_half else turn_sin
     relay = cfg.relay
     smem_act = cfg.smem_act
     mem_regs = 504 - 2 * cfg.regs  # the rest of the launch's 168 x 384 registers
@@ -513,15 +515,15 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
                     v = v * scale
                 return lax.broadcast_in_dim(v, (_BM, ch), [1])
 
-            def to_bf16(a):  # the next GEMM's A operand
-                return bf16_by_bits(a) if cfg.int_pack else a.astype(jnp.bfloat16)
+            def to_operand(a):  # the next GEMM's A operand (poly_half: already f16)
+                return bf16_by_bits(a) if cfg.int_pack else a.astype(odt)
 
             def head_sine(s2, j, acc, bias_row=None):
                 """Block j's sines of acc (+ the bias row, where acc does not hold it yet):
                 the MUFU's, or the FMA pipes' polynomial in turns."""
                 if kc + j in poly:
                     b = 0.0 if bias_row is None else col(s2, bias_row, _INV_2PI)
-                    return turn_sin(acc * _INV_2PI + b)
+                    return poly_sin(acc * _INV_2PI + b)
                 return jnp.sin(acc if bias_row is None else acc + col(s2, bias_row))
 
             def coord_layer(s2):
@@ -539,7 +541,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
                     z = col(s2, r_b[0] + k, sc)
                     for d in range(3):
                         z = z + xs[d] * col(s2, r_w0[d] + k, sc)
-                    h.append(to_bf16(turn_sin(z) if k in poly else jnp.sin(z)))
+                    h.append(to_operand(poly_sin(z) if k in poly else jnp.sin(z)))
                 if not smem_act:
                     return h
                 for k, t in enumerate(h):
@@ -554,7 +556,7 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
                 return a_smem.at[wg, act_buffer(li - 1), k]
 
             def keep(li, n, a):  # layer li's output block n as the next layer's A operand
-                t = to_bf16(a)
+                t = to_operand(a)
                 if cfg.act_split and split_block(li, n, kh):
                     # every GEMM reading the buffer (this layer's) is done by this block's wait
                     a_smem.at[wg][...] = t
@@ -754,12 +756,12 @@ def wgmma_forward(folded: dict, x, *, cfg: WgmmaConfig | None = None, num_sms: i
         scratch_types=[
             plgpu.SMEM((2, 8, tile), jnp.float32),
             plgpu.SMEM((2, R, ch), jnp.float32),
-            plgpu.SMEM((slots, ch, ch), jnp.bfloat16, **w_t),
-            plgpu.SMEM((res, ch, ch), jnp.bfloat16, **w_t) if res else None,
+            plgpu.SMEM((slots, ch, ch), odt, **w_t),
+            plgpu.SMEM((res, ch, ch), odt, **w_t) if res else None,
             plgpu.SMEM((_WGS, _BM), jnp.float32),
-            plgpu.SMEM((_WGS, 2, max(kc, kh), _BM, ch), jnp.bfloat16, **w_t)
+            plgpu.SMEM((_WGS, 2, max(kc, kh), _BM, ch), odt, **w_t)
             if smem_act
-            else plgpu.SMEM((_WGS, _BM, ch), jnp.bfloat16, **w_t)
+            else plgpu.SMEM((_WGS, _BM, ch), odt, **w_t)
             if cfg.act_split
             else None,
             (
