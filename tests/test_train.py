@@ -214,6 +214,11 @@ def test_update_step_is_sgd_on_what_moves():
         s, _ = step(s, 2.0)
     np.testing.assert_allclose(s3.params["net"]["w"], s.params["net"]["w"], rtol=1e-6)
     assert ms["loss"].shape == (3,) and int(s3.step) == 3
+    for unroll in (2, 3):  # steps unrolled a loop iteration: the same steps and keys
+        su, mu = jax.jit(scan_steps(step, 3, unroll))(s0, 2.0)
+        np.testing.assert_allclose(su.params["net"]["w"], s.params["net"]["w"], rtol=1e-6)
+        np.testing.assert_array_equal(su.rng, s.rng)
+        np.testing.assert_allclose(mu["loss"], ms["loss"], rtol=1e-6)
 
 
 def _same(p, q) -> bool:

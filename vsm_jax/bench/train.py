@@ -16,7 +16,7 @@ Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas k
 Pallas kernel (KernelConfig.fuse_coord); wgrad = each layer's weight gradient in one Pallas kernel
 (KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
 x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
-program on 8 warps). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
+program on 8 warps); unroll = the call's steps unrolled in its scan (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
 
 from __future__ import annotations
 
@@ -87,6 +87,7 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         gemm_out_f32="f32out" in v,
         adam_flat="flatadam" in v,
         adam_mu_dtype="bfloat16" if "mu16" in v else None,
+        scan_unroll=cfg.steps_per_call if "unroll" in v else 1,
     )
     # a variant without tile parts runs the default KernelConfig; one with any names all of
     # its layout (unnamed numbers: 8 warps, 128 points, columns = points, 3 stages)

@@ -53,6 +53,9 @@ class TrainConfig:
     schedule: str = "cosine"  # "cosine" (warm-up + cosine decay) or "constant" (paper)
     warmup_steps: int = 100  # steps of linear warm-up before the cosine decay
     steps_per_call: int = 50  # steps per host call, run in lax.scan
+    # steps a scan iteration runs (lax.scan's unroll): the loop's per-iteration work (its
+    # condition, read back by the host) once per this many steps, one flat graph between
+    scan_unroll: int = 1
     val_every: int = 500  # steps between validation losses
     ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
     seed: int = 0  # fixes the initialisation and the batches (and a collected dataset)
@@ -76,6 +79,7 @@ class TrainConfig:
             "surface_points",
             "offsurface_points",
             "steps_per_call",
+            "scan_unroll",
             "val_every",
             "ckpt_every",
         ):
@@ -232,7 +236,8 @@ def make_train_step(
         return batch_loss(params, loss_cfg, batch, compute, impl, mesh, gemm)
 
     step = make_update_step(loss_fn, optimizer, has_aux=True, train_key="net")
-    return jax.jit(scan_steps(step, cfg.steps_per_call), donate_argnums=0)
+    unroll = min(cfg.scan_unroll, cfg.steps_per_call)
+    return jax.jit(scan_steps(step, cfg.steps_per_call, unroll), donate_argnums=0)
 
 
 def make_eval_loss(cfg: TrainConfig, loss_cfg: LossConfig, batches: int = 4):

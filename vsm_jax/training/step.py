@@ -73,11 +73,14 @@ def make_update_step(
     return step
 
 
-def scan_steps(step: Callable, length: int) -> Callable:
+def scan_steps(step: Callable, length: int, unroll: int = 1) -> Callable:
     """`multi(state, *args) -> (state, metrics)`: `length` steps in one lax.scan, the same
-    args every step; metrics stacked per step (a leading axis of `length`)."""
+    args every step; metrics stacked per step (a leading axis of `length`). unroll: steps a
+    loop iteration (lax.scan's unroll)."""
 
     def multi(state, *args):
-        return jax.lax.scan(lambda s, _: step(s, *args), state, None, length=int(length))
+        return jax.lax.scan(
+            lambda s, _: step(s, *args), state, None, length=int(length), unroll=int(unroll)
+        )
 
     return multi
