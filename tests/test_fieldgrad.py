@@ -158,6 +158,7 @@ def test_bad_input(setup):
         {"block_n": 16, "fuse_last": True, "sweeps": True, "sweep_block": 16},
         {"block_n": 16, "fuse_last": True, "fuse_out": True},
         {"block_n": 16, "block_k": 16, "fuse_last": True, "fuse_out": True, "fuse_coord": True},
+        {"block_n": 16, "block_k": 16, "fuse_last": True, "fuse_out": True, "ins_first": True},
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -167,6 +168,7 @@ def test_bad_input(setup):
         "forward-and-x-sweep-kernels",
         "fused-output-layer",
         "fused-coordinate-and-output-layers",
+        "residuals-read-before-the-gemm",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -181,7 +183,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     over all layers (`sweeps`, 16-point tiles: 40 points a pose padded to 48); and with f and
     d_L from the last forward layer's kernel (`fuse_out`: the row sums of 16-column tiles),
     and the coordinate layer inside the first head layer's kernel too (`fuse_coord`: sin z0
-    as the A operand in 16-wide K blocks, its residuals written by the first column tile)."""
+    as the A operand in 16-wide K blocks, its residuals written by the first column tile);
+    and with the residual tiles read before the GEMM (`ins_first`)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

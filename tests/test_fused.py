@@ -3,6 +3,7 @@ the same field as the XLA model (`query_sdf`), for one pose or many, any point c
 
 import dataclasses
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -968,6 +969,51 @@ def test_weight_gradient_kernel_lowers_for_cuda():
     # the a block is transposed into the dot (a^T b), two loops (one a pair), bf16 operands
     assert ttir.count("tt.trans") == 2 and ttir.count("tt.dot") == 2 and ttir.count("scf.for") == 2
     assert "tensor<64x128xbf16>" in ttir
+
+
+def _epilogue_ttir(kind, cfg, n_ins):
+    """The Triton IR of step `kind`'s kernel at the paper batch (256 -> 256, bf16), lowered
+    for CUDA."""
+    from jax._src.pallas.triton import lowering as TL
+    from jax._src.pallas.triton import pallas_call_registration as R
+
+    seen, orig = [], TL.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kw):
+        res = orig(*args, **kw)
+        seen.append(res.module.operation.get_asm(enable_debug_info=False))
+        return res
+
+    act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+    w = jax.ShapeDtypeStruct((256, 256), jnp.bfloat16)
+    f = jax.jit(
+        lambda a, w, *ins: fused.mm_epilogue(
+            kind, a, w, None, ins, jnp.bfloat16, cfg=cfg, interpret=False
+        )
+    )
+    R.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        f.trace(act, w, *[act] * n_ins).lower(lowering_platforms=("cuda",))
+    finally:
+        R.lowering.lower_jaxpr_to_triton_module = orig
+    (ttir,) = seen
+    return ttir
+
+
+def test_residual_tiles_load_before_the_gemm_with_ins_first():
+    """`KernelConfig.ins_first`: the zbar kernel's three residual tiles are loaded before its
+    K loop (their loads precede the loop in the Triton IR); by default after it."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    for first in (False, True):
+        ttir = _epilogue_ttir("zbar", KernelConfig(ins_first=first), 3)
+        loop = ttir.index("scf.for")
+        # each residual: one load of a 64 x 128 bf16 tile (the K loop's are 64 x 64 and 64 x 128)
+        loads = [
+            m.start() for m in re.finditer(r"tt\.load %\d+ : tensor<64x128x!tt\.ptr<bf16>>", ttir)
+        ]
+        before = [i for i in loads if i < loop]
+        assert len(before) == (3 if first else 0), (first, len(before), len(loads))
 
 
 def test_output_layer_kernel_lowers_for_cuda():

@@ -16,7 +16,8 @@ Adam's first moment in bf16; fuselast = the last layer's adjoint in one Pallas k
 Pallas kernel (KernelConfig.fuse_coord); wgrad = each layer's weight gradient in one Pallas kernel
 (KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
 x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
-program on 8 warps); unroll = the call's steps unrolled in its scan (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
+program on 8 warps); insfirst = the epilogue's residual tiles read before the GEMM
+(KernelConfig.ins_first); unroll = the call's steps unrolled in its scan (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
 
 from __future__ import annotations
 
@@ -104,8 +105,14 @@ def variant_configs(v: str, cfg: T.TrainConfig):
             col_sums="-cs" in v,
         )
         vcfg = dataclasses.replace(vcfg, kernel=kcfg)
-    # the last layer's adjoint, f and d_L, the coordinate layer: each in its neighbour's kernel
-    fuse = {"fuselast": "fuse_last", "fuseout": "fuse_out", "fusecoord": "fuse_coord"}
+    # the last layer's adjoint, f and d_L, the coordinate layer: each in its neighbour's kernel;
+    # the residual tiles read before the GEMM
+    fuse = {
+        "fuselast": "fuse_last",
+        "fuseout": "fuse_out",
+        "fusecoord": "fuse_coord",
+        "insfirst": "ins_first",
+    }
     on = {field: True for tag, field in fuse.items() if tag in v}
     if on:
         vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, **on))

@@ -23,6 +23,9 @@ class KernelConfig:
     # the "zbar" kernel also sums z̄ over each pose's points for the bias gradient (saves XLA a
     # pass over the output)
     col_sums: bool = True
+    # the epilogue's input tiles (residuals) read before the GEMM's K loop rather than after
+    # it, so their HBM reads overlap the loop; they then take registers through it
+    ins_first: bool = False
     # the last layer's adjoint in one kernel ("last" step of core.fieldgrad): z̄_L and the
     # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
     # through HBM and three XLA passes over it (on in the gpu training preset)

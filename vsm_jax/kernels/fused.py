@@ -271,6 +271,7 @@ def fused_sdf(
         "stages",
         "col_first",
         "col_sums",
+        "ins_first",
     ),
 )
 def _mm_epilogue(
@@ -288,6 +289,7 @@ def _mm_epilogue(
     stages=1,
     col_first=False,
     col_sums=False,
+    ins_first=False,
 ):
     P, N, K = a.shape
     M = w.shape[1]
@@ -321,6 +323,11 @@ def _mm_epilogue(
     bk = block_k or K
 
     def kernel(*refs):
+        # ins_first: the epilogue's tiles are read before the GEMM, so their HBM latency
+        # overlaps the K loop instead of following it
+        if ins_first:
+            extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
+
         # with block_k < K a loop over K that Triton's pipeliner multi-buffers (`stages`): the
         # next operand tiles load while the current ones multiply
         def body(i, acc):
@@ -332,7 +339,8 @@ def _mm_epilogue(
             acc = jnp.dot(refs[0][...], refs[1][...], preferred_element_type=jnp.float32)
         else:
             acc = jax.lax.fori_loop(0, K // bk, body, jnp.zeros((bm, bn), jnp.float32))
-        extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
+        if not ins_first:
+            extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
         vecs = ()
         if last:
             vecs, extra[-1] = (refs[2][...][None, :],), extra[-1][:, None]
@@ -423,6 +431,7 @@ def mm_epilogue(
         cfg.stages if bk else 1,
         cfg.col_first,
         col_sums,
+        cfg.ins_first,
     )
     if pad:  # the tiles ("out": and f) cut back to the points
         n = FG.N_OUT[kind] + (kind == "out")
