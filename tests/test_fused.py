@@ -52,6 +52,24 @@ def test_fused_bf16_close_to_f32_and_single_pose(trained, split):
     assert got.shape == (200,) and np.median(err) < 3e-4 and err.max() < 2e-3
 
 
+def test_fused_float16_operands_closer_to_f32(trained):
+    """matmul_dtype="float16" in the Triton kernel: weights and activations rounded to f16
+    instead of bf16 (the same f32 accumulation) put the field several times closer to the
+    f32 model's."""
+    rng = np.random.default_rng(2)
+    x = rng.uniform([-0.3, -0.3, 0.0], [0.3, 0.3, 0.6], (200, 3)).astype(np.float32)
+    a = np.array([0.4, -0.3, 0.6, -1.0], np.float32)
+    ref = np.asarray(_reference(trained, x[None], a[None])[0])
+    err = {
+        md: np.abs(np.asarray(fused.fused_sdf(trained, x, a, matmul_dtype=md, interpret=True,
+                                              block=64)) - ref)
+        for md in ("bfloat16", "float16")
+    }  # fmt: skip
+    med = {k: float(np.median(e)) for k, e in err.items()}
+    assert med["float16"] < med["bfloat16"] / 4, med
+    assert err["float16"].max() < err["bfloat16"].max() / 3, err
+
+
 def test_fused_other_widths_and_depths():
     cfg = ModelConfig(
         coord_width=32, kin_width=16, kin_layers=2, head_width=64, head_layers=2, kin_omega0=3.0

@@ -210,9 +210,11 @@ def fused_sdf(
     """Signed distance (metres) at x f32[N, 3] for one pose a f32[J], or x f32[P, N, 3] for
     poses a f32[P, J]: the self-model's field through the fused kernel. Not differentiable
     (use `model.query_sdf` for gradients). backend: "wgmma" (`fused_wgmma`, Hopper GPUs,
-    bf16 or f16 operands, the body network at widths of 128 or 256; 1.75e9 points/s on an H100), "triton" (this
-    module's kernel, any GPU, interpreted on the CPU; 8.7e8) or "auto": wgmma where it
-    applies, triton elsewhere."""
+    bf16 or f16 operands, the body network at widths of 128 or 256; 1.75e9 points/s on an
+    H100), "triton" (this module's kernel, any GPU, interpreted on the CPU; 8.7e8) or
+    "auto": wgmma where it applies, triton elsewhere. matmul_dtype: the GEMMs' operands,
+    "bfloat16" or "float16" (the same tensor-core rate; f16's 3 more mantissa bits bring
+    the field several times closer to the f32 one), or "float32" (triton only)."""
     if backend not in ("auto", "triton", "wgmma"):
         raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
     if backend == "auto":
