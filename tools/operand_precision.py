@@ -80,10 +80,14 @@ def main():
         r = dict(operands=name, max_mm=float(e.max()), median_mm=float(np.median(e)))
         r["p99_mm"] = float(np.percentile(e, 99))
         out.append(r)
-        print(f"  {name:50s} max {r['max_mm']:7.3f}  median {r['median_mm']:.4f}  p99 {r['p99_mm']:.3f}")
+        print(
+            f"  {name:50s} max {r['max_mm']:7.3f}  median {r['median_mm']:.4f}  p99 {r['p99_mm']:.3f}"
+        )
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"points": a.points, "pose": np.asarray(q).tolist(), "rows": out}, f, indent=1)
+            json.dump(
+                {"points": a.points, "pose": np.asarray(q).tolist(), "rows": out}, f, indent=1
+            )
 
 
 if __name__ == "__main__":
