@@ -17,7 +17,9 @@ Pallas kernel (KernelConfig.fuse_coord); wgrad = each layer's weight gradient in
 (KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
 x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
 program on 8 warps); insfirst = the epilogue's residual tiles read before the GEMM
-(KernelConfig.ins_first); unroll = the call's steps unrolled in its scan (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16 peak."""
+(KernelConfig.ins_first); unroll = the call's steps unrolled in its scan
+(TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16
+peak."""
 
 from __future__ import annotations
 

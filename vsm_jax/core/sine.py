@@ -90,8 +90,9 @@ def turn_sin_half(t):
     """sin(2 pi t) for t in turns, as `turn_sin` but with the polynomial in float16 (t float32
     in, float16 out): the range reduction t - round(t) stays in f32 (|t| of a few turns
     would lose its fraction in f16's 11 bits), then the odd polynomial runs on f16 pairs, two
-    values an FMA-pipe instruction. |error| < 1.5e-3, under half of the bf16 rounding of a
-    sine, for |t| < 2**21. For the Mosaic GPU kernel's float16 operands
+    values an FMA-pipe instruction. |error| < 4e-3 for |t| < 2**21, a median of 3.4e-4: at
+    worst twice the bf16 rounding of a sine, in the median a sixth of it (f16 rounding of
+    the intermediate terms). For the Mosaic GPU kernel's float16 operands
     (`WgmmaConfig.poly_half`) and numpy; like `turn_sin`, not under XLA's jit."""
     r = (t - ((t + _ROUND) - _ROUND)).astype(jnp.float16)
     s = r * r

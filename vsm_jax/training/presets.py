@@ -89,8 +89,9 @@ PRESETS: dict[str, TrainPreset] = {
             val_every=2000,
             ckpt_every=5000,
             # the last layer's adjoint, f and d_L, and the coordinate layer each inside a
-            # neighbour's kernel: 4.68 against 5.02 ms a step on an H100 without them, at the
-            # same accuracy (1,000 poses, 2,000 steps, on an H200: 3.18 / 19.75 mm against
+            # neighbour's kernel: 4.68 against 4.88 ms a step with fuse_last alone on an
+            # H100, 3.82 against 3.85 (and 3.99 without any) on an H200, one run each, at the
+            # same accuracy (1,000 poses, 2,000 steps, on the H200: 3.18 / 19.75 mm against
             # 3.18 / 20.27 mm with fuse_last alone; results/fused-kernels/)
             kernel=KernelConfig(fuse_last=True, fuse_out=True, fuse_coord=True),
         ),
