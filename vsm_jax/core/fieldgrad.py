@@ -52,13 +52,15 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 # The four GEMM + elementwise steps of the sweeps, named by their elementwise part:
 #   "sincos"  forward layer      z = h W + b       -> (sin z, cos z)
 #   "out"     the last forward layer and the output layer's two vector products, fused
-#             (`fuse_out`, on in the gpu preset): z_L = h W_L + b_L -> (sin z_L, cos z_L, d_L = cos z_L w)
-#             and f's share sin z_L . w over the step's columns; ins carries w = w_out
+#             (`fuse_out`, on in the gpu preset): z_L = h W_L + b_L -> (sin z_L, cos z_L,
+#             d_L = cos z_L w) and f's share sin z_L . w over the step's columns; ins
+#             carries w = w_out
 #   "mul"     x-sweep            e = d W^T         -> (e, cos z_prev * e)
 #   "mul2"    first adjoint      d̄ = ē W           -> (c̄ = d̄ e, ē' = d̄ cos z)
 #   "zbar"    second adjoint     h̄ = z̄ W^T         -> z̄' = h̄ cos z - c̄ sin z
-#   "last"    the last layer's first adjoint and the start of the second, fused (on in the
-#             gpu preset, `fuse_last`):  d̄ = ē W_L -> z̄_L = w (f̄ cos z_L - d̄ sin z_L), with the sums
+#   "last"    the last layer's first adjoint and the start of the second, fused
+#             (`fuse_last`, on in the gpu preset): d̄ = ē W_L -> z̄_L = w (f̄ cos z_L -
+#             d̄ sin z_L), with the sums
 #             over each pose's points of z̄_L (bias gradient) and of d̄ cos z_L + f̄ sin z_L
 #             (output weights' gradient); b carries w = w_out, ins (cos z_L, sin z_L, f̄)
 # In XLA each is a GEMM and a fusion around it (the GEMM's output goes to HBM and back); with
