@@ -88,6 +88,8 @@ def test_fused_bad_shapes(trained):
         fused.fused_sdf(trained, np.zeros((2, 10, 3)), np.zeros((3, 4)), interpret=True)
     with pytest.raises(ValueError, match="NaN"):
         fused.fused_sdf(trained, np.zeros((10, 3)), np.array([0, np.nan, 0, 0]), interpret=True)
+    with pytest.raises(ValueError, match="matmul_dtype must be"):
+        fused.fused_sdf(trained, np.zeros((10, 3)), np.zeros(4), matmul_dtype="float64")
 
 
 # --- the Mosaic GPU kernel (vsm_jax.fused_wgmma): no interpreter exists for its warpgroup
@@ -946,22 +948,33 @@ def test_weight_gradient_kernel_sums_both_pairs(dt):
         KernelConfig(wgrad_block_m=48)
 
 
+def _lowered_triton(f, *args):
+    """Jitted f lowered for CUDA at args: the module's text and the Triton IR of each Pallas
+    kernel in it, as Pallas' Triton backend builds them."""
+    from jax._src.pallas.triton import lowering as TL
+    from jax._src.pallas.triton import pallas_call_registration as R
+
+    seen, orig = [], TL.lower_jaxpr_to_triton_module
+
+    def capture(*a, **kw):
+        res = orig(*a, **kw)
+        seen.append(res.module.operation.get_asm(enable_debug_info=False))
+        return res
+
+    R.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        text = f.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    finally:
+        R.lowering.lower_jaxpr_to_triton_module = orig
+    return text, seen
+
+
 def test_weight_gradient_kernel_lowers_for_cuda():
     """The weight-gradient kernel at the paper batch lowers through Pallas' Triton backend for
     CUDA: one program per output tile and split (grid x the 2 x 2 tiles of a 256 x 256
     gradient, grid y the splits of 4,800 steps of 64 points over 132 SMs), 8 warps, 3
     stages."""
-    from jax._src.pallas.triton import lowering as TL
-    from jax._src.pallas.triton import pallas_call_registration as R
-
     from vsm_jax.kernels.config import KernelConfig
-
-    seen, orig = [], TL.lower_jaxpr_to_triton_module
-
-    def capture(*args, **kw):
-        res = orig(*args, **kw)
-        seen.append(res.module.operation.get_asm(enable_debug_info=False))
-        return res
 
     act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
     f = jax.jit(
@@ -973,11 +986,7 @@ def test_weight_gradient_kernel_lowers_for_cuda():
             num_sms=132,
         )
     )
-    R.lowering.lower_jaxpr_to_triton_module = capture
-    try:
-        text = f.trace(act, act, act, act).lower(lowering_platforms=("cuda",)).as_text()
-    finally:
-        R.lowering.lower_jaxpr_to_triton_module = orig
+    text, seen = _lowered_triton(f, act, act, act, act)
     splits, per = fused.wgrad_splits(4800, 4, 132)
     assert (splits, per) == (33, 146)
     assert 'name = "weight_grad"' in text and "num_warps = 8" in text and "num_stages = 3" in text
@@ -992,16 +1001,6 @@ def test_weight_gradient_kernel_lowers_for_cuda():
 def _epilogue_ttir(kind, cfg, n_ins):
     """The Triton IR of step `kind`'s kernel at the paper batch (256 -> 256, bf16), lowered
     for CUDA."""
-    from jax._src.pallas.triton import lowering as TL
-    from jax._src.pallas.triton import pallas_call_registration as R
-
-    seen, orig = [], TL.lower_jaxpr_to_triton_module
-
-    def capture(*args, **kw):
-        res = orig(*args, **kw)
-        seen.append(res.module.operation.get_asm(enable_debug_info=False))
-        return res
-
     act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
     w = jax.ShapeDtypeStruct((256, 256), jnp.bfloat16)
     f = jax.jit(
@@ -1009,12 +1008,7 @@ def _epilogue_ttir(kind, cfg, n_ins):
             kind, a, w, None, ins, jnp.bfloat16, cfg=cfg, interpret=False
         )
     )
-    R.lowering.lower_jaxpr_to_triton_module = capture
-    try:
-        f.trace(act, w, *[act] * n_ins).lower(lowering_platforms=("cuda",))
-    finally:
-        R.lowering.lower_jaxpr_to_triton_module = orig
-    (ttir,) = seen
+    _, (ttir,) = _lowered_triton(f, act, w, *[act] * n_ins)
     return ttir
 
 

@@ -26,6 +26,8 @@ def main():
     ap.add_argument("points", nargs="?", type=int, default=200_000)
     ap.add_argument("--json", help="write the table as JSON here")
     a = ap.parse_args()
+    if a.points < 1:
+        ap.error(f"POINTS must be at least 1, got {a.points}")
     params = V.load_pretrained()
     q = jnp.asarray([0.3, -0.2, 0.5, 0.1], jnp.float32)  # the GPU probe's pose
     k = np.asarray(M.kinematic_features(params, q)).reshape(1, -1)

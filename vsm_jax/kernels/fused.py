@@ -217,6 +217,11 @@ def fused_sdf(
     the field several times closer to the f32 one), or "float32" (triton only)."""
     if backend not in ("auto", "triton", "wgmma"):
         raise ValueError(f"fused_sdf: backend must be 'auto', 'triton' or 'wgmma', got {backend!r}")
+    if matmul_dtype not in (*_WGMMA_DTYPES, "float32"):
+        raise ValueError(
+            f"fused_sdf: matmul_dtype must be 'bfloat16', 'float16' or 'float32', got "
+            f"{matmul_dtype!r}"
+        )
     if backend == "auto":
         ok = not interpret and matmul_dtype in _WGMMA_DTYPES and not kw and _hopper()
         backend = "wgmma" if ok and wgmma.supports(params) else "triton"
