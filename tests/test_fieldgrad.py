@@ -159,6 +159,17 @@ def test_bad_input(setup):
         {"block_n": 16, "fuse_last": True, "fuse_out": True},
         {"block_n": 16, "block_k": 16, "fuse_last": True, "fuse_out": True, "fuse_coord": True},
         {"block_n": 16, "block_k": 16, "fuse_last": True, "fuse_out": True, "ins_first": True},
+        {"block_n": 16, "fuse_wgrad": True, "fuse_wgrad_block": 16, "fuse_wgrad_block_n": 16},
+        {
+            "block_n": 16,
+            "block_k": 16,
+            "fuse_last": True,
+            "fuse_out": True,
+            "fuse_coord": True,
+            "fuse_wgrad": True,
+            "fuse_wgrad_block": 16,
+            "fuse_wgrad_block_n": 16,
+        },
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -169,6 +180,8 @@ def test_bad_input(setup):
         "fused-output-layer",
         "fused-coordinate-and-output-layers",
         "residuals-read-before-the-gemm",
+        "weight-grads-in-the-backward-kernels",
+        "every-fusion-and-weight-grads-in-kernels",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -184,7 +197,10 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     d_L from the last forward layer's kernel (`fuse_out`: the row sums of 16-column tiles),
     and the coordinate layer inside the first head layer's kernel too (`fuse_coord`: sin z0
     as the A operand in 16-wide K blocks, its residuals written by the first column tile);
-    and with the residual tiles read before the GEMM (`ins_first`)."""
+    and with the residual tiles read before the GEMM (`ins_first`); and with both terms of
+    each layer's weight gradient summed inside the "mul2"/"last" and "zbar" kernels
+    (`fuse_wgrad`: 16-point row tiles walked in splits, 16-column shares), without and with
+    the other fusions."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

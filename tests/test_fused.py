@@ -998,6 +998,76 @@ def test_weight_gradient_kernel_lowers_for_cuda():
     assert "tensor<64x128xbf16>" in ttir
 
 
+@pytest.mark.parametrize("kind", ["mul2", "last", "zbar"])
+def test_backward_kernels_sum_their_weight_gradient_terms(kind):
+    """mm_epilogue_wgrad (the interpreter here) against numpy in float64: the step's outputs
+    are mm_epilogue's, and its last output is the weight-gradient term over all points of
+    the bf16 operands, a^T (e c) for "mul2", a^T (c w_out) for "last" and h^T a for "zbar".
+    72 points a pose padded to 80 (zero rows), 10 row tiles of 16 cut into 4 splits of 3, 3,
+    3 and 1 over 3 column tiles of 16."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    ks = jax.random.split(jax.random.PRNGKey(11), 6)
+    bf = jnp.bfloat16
+    a = jax.random.normal(ks[0], (2, 72, 32)).astype(bf)
+    w = (0.2 * jax.random.normal(ks[1], (32, 48))).astype(bf)
+    t = [jax.random.normal(k, (2, 72, 48)).astype(bf) for k in ks[2:5]]
+    b = ins = None
+    if kind == "mul2":
+        ins = (t[0], t[1])
+    elif kind == "zbar":
+        ins = (t[0], t[1], t[2])
+    else:  # (c_L, s_L, f̄) and w_out
+        ins, b = (t[0], t[1], jax.random.normal(ks[5], (2, 72))), jnp.linspace(-1.0, 1.0, 48)
+    cfg = KernelConfig(block=16, block_n=16, block_k=16, fuse_wgrad=True, fuse_wgrad_block=16,
+                       fuse_wgrad_block_n=16)  # fmt: skip
+    assert fused.wgrad_splits(10, 3, 12) == (4, 3)
+    got = fused.mm_epilogue_wgrad(kind, a, w, b, ins, bf, cfg=cfg, interpret=True, num_sms=12)
+    want = fused.mm_epilogue(kind, a, w, b, ins, bf, cfg=cfg, interpret=True)
+    assert len(got) == len(want) + 1
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g, np.float32), np.asarray(r, np.float32),
+                                   atol=1e-2 * float(np.abs(np.asarray(r, np.float32)).max()))  # fmt: skip
+    f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    rnd = lambda x: f64(jnp.asarray(x, jnp.float32).astype(bf))  # noqa: E731
+    if kind == "mul2":
+        ref = np.einsum("pnk,pnm->km", f64(a), rnd(f64(t[0]) * f64(t[1])))
+    elif kind == "last":
+        ref = np.einsum("pnk,pnm->km", f64(a), rnd(f64(t[0]) * f64(b)))
+    else:
+        ref = np.einsum("pnm,pnk->mk", f64(t[2]), f64(a))
+    assert got[-1].shape == ref.shape and got[-1].dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got[-1]), ref, atol=1e-4 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="mul2"):
+        fused.mm_epilogue_wgrad("mul", a, w, None, (t[0],), bf, cfg=cfg, interpret=True)
+
+
+def test_backward_kernels_with_weight_gradients_lower_for_cuda():
+    """The "mul2" kernel with its weight-gradient term at the paper batch lowers for CUDA:
+    a program per column tile of 64 and split (4 x 33 on 132 SMs), 8 warps, 2 stages, one
+    loop over the split's row tiles with two products in it (the step's GEMM and a^T d,
+    whose a block is transposed), the splits' (33, 256, 256) f32 shares out."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+    w = jax.ShapeDtypeStruct((256, 256), jnp.bfloat16)
+    cfg = KernelConfig(fuse_wgrad=True)
+    f = jax.jit(
+        lambda a, w, e, c: fused.mm_epilogue_wgrad(
+            "mul2", a, w, None, (e, c), jnp.bfloat16, cfg=cfg, interpret=False, num_sms=132
+        )
+    )
+    text, seen = _lowered_triton(f, act, w, act, act)
+    assert fused.wgrad_splits(4800, 4, 132) == (33, 146)
+    assert 'name = "epilogue_mul2_wgrad"' in text
+    assert "num_warps = 8" in text and "num_stages = 2" in text
+    assert "grid_x = 4 : i32" in text and "grid_y = 33 : i32" in text
+    assert "tensor<33x256x256xf32>" in text
+    (ttir,) = seen
+    assert ttir.count("scf.for") == 1 and ttir.count("tt.dot") == 2 and ttir.count("tt.trans") == 1
+    assert "tensor<64x256xbf16>" in ttir and "tensor<256x64xf32>" in ttir
+
+
 def _epilogue_ttir(kind, cfg, n_ins):
     """The Triton IR of step `kind`'s kernel at the paper batch (256 -> 256, bf16), lowered
     for CUDA."""

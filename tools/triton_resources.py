@@ -61,6 +61,13 @@ def main():
         "program, --block-n its columns (default 128), --stages its pipeline",
     )
     p.add_argument(
+        "--fuse-wgrad",
+        metavar="KIND",
+        help="instead of the forward kernel: the backward kernel with its weight-gradient term "
+        "(mm_epilogue_wgrad: mul2, last, zbar) at the paper batch, 256 -> 256; `block` = its "
+        "row tile, --block-n its columns (default 64), --stages its pipeline",
+    )
+    p.add_argument(
         "--sweeps",
         action="store_true",
         help="instead of the forward kernel: the train step's forward and x-sweep kernels "
@@ -93,6 +100,30 @@ def main():
             )
         )
         fn.trace(ws, bs, w_out, jax.ShapeDtypeStruct((32, 9600, 3), jnp.float32)).lower(
+            lowering_platforms=("cuda",)
+        )
+    elif a.fuse_wgrad:
+        act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+        kcfg = F.KernelConfig(
+            fuse_wgrad=True,
+            fuse_wgrad_block=a.block,
+            fuse_wgrad_block_n=a.block_n or 64,
+            fuse_wgrad_warps=a.warps,
+            fuse_wgrad_stages=a.stages,
+        )
+        last = a.fuse_wgrad == "last"
+        b = jax.ShapeDtypeStruct((256,), jnp.float32) if last else None
+        ins = (
+            (act, act, jax.ShapeDtypeStruct((32, 9600), jnp.float32))
+            if last
+            else ((act,) * {"mul2": 2, "zbar": 3}[a.fuse_wgrad])
+        )
+        fn = jax.jit(
+            lambda a_, w, b, ins: F.mm_epilogue_wgrad(
+                a.fuse_wgrad, a_, w, b, ins, jnp.bfloat16, cfg=kcfg, interpret=False, num_sms=132
+            )
+        )
+        fn.trace(act, jax.ShapeDtypeStruct((256, 256), jnp.bfloat16), b, ins).lower(
             lowering_platforms=("cuda",)
         )
     elif a.wgrad:

@@ -17,7 +17,9 @@ Pallas kernel (KernelConfig.fuse_coord); wgrad = each layer's weight gradient in
 (KernelConfig.wgrad; wgrads4: its loop over 4 stages); sweeps = the forward pass and the
 x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 128 points a
 program on 8 warps); insfirst = the epilogue's residual tiles read before the GEMM
-(KernelConfig.ins_first); unroll = the call's steps unrolled in its scan
+(KernelConfig.ins_first); fusewg = both weight-gradient terms inside the backward kernels
+that hold their operands (KernelConfig.fuse_wgrad; fusewgb128n64s3: its row tile, columns and
+stages); unroll = the call's steps unrolled in its scan
 (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16
 peak."""
 
@@ -124,6 +126,13 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         if wg.group(1):
             kern = dataclasses.replace(kern, wgrad_stages=int(wg.group(1)))
         vcfg = dataclasses.replace(vcfg, kernel=kern)
+    fw = re.search(r"fusewg(?:b(\d+))?(?:n(\d+))?(?:s(\d+))?", v)
+    if fw:  # the weight gradients inside the backward kernels (bN points, nN columns, sN stages)
+        tiles = ("fuse_wgrad_block", "fuse_wgrad_block_n", "fuse_wgrad_stages")
+        kw = {f: int(g) for f, g in zip(tiles, fw.groups()) if g}
+        vcfg = dataclasses.replace(
+            vcfg, kernel=dataclasses.replace(vcfg.kernel, fuse_wgrad=True, **kw)
+        )
     sw = re.search(r"sweeps(?:b(\d+))?(?:w(\d+))?", v)
     if sw:  # the forward pass and the x-sweep each in one kernel (bN points, wN warps)
         kern = dataclasses.replace(vcfg.kernel, sweeps=True)

@@ -191,6 +191,12 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     # layer once both pairs exist
     wgrad = getattr(gemm, "wgrad", None)
     pairs = [[] for _ in range(L + 1)]
+    # a gemm with fuse_wgrad forms both terms in the "mul2"/"last" and "zbar" kernels that
+    # hold their operands, and returns each after the step's outputs
+    fw = getattr(gemm, "fuse_wgrad", False)
+    fuse_last = getattr(gemm, "fuse_last", False)
+    if fw:
+        wgrad = None
 
     # Adjoint of the x-sweep, from g back to d_L: d̄_0 = ḡ W0, then per layer
     # c̄_i = d̄_i e_i (kept for the second sweep) and ē_i = d̄_i c_i, d̄_{i+1} = ē_i W_{i+1}.
@@ -199,22 +205,28 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     c_bar = [(d_bar * f32(es[0])).astype(rdt)]
     e_bar = (d_bar * f32(cs[0])).astype(rdt)
     for i in range(L):
-        if wgrad is None:
+        if fw and (i + 1 < L or fuse_last):
+            pass  # the term comes from the step below (or "last")
+        elif wgrad is None:
             gw[i + 1] = _wgrad(e_bar, ds[i + 1], dt)
         else:
             pairs[i + 1].append((e_bar, ds[i + 1]))
         if i + 1 < L:
-            cb, e_bar = _step(
+            cb, e_bar, *gwt = _step(
                 "mul2", e_bar, ws[i + 1], None, (es[i + 1], cs[i + 1]), dt, rdt, sine, gemm
             )
             c_bar.append(cb)
+            if gwt:
+                gw[i + 1] = gwt[0]
     gbo = jnp.sum(f_bar)
-    if getattr(gemm, "fuse_last", False):
+    if fuse_last:
         # d̄_L, c̄_L = d̄_L w_out, z̄_L and the sums for gb_L and gw_out in one step: d̄_L
         # (f32) never reaches HBM
-        z_bar, z_sum, gwo_sum = _step(
+        z_bar, z_sum, gwo_sum, *gwt = _step(
             "last", e_bar, ws[L], w_out, (cs[L], hs[L], f_bar), dt, rdt, sine, gemm
         )
+        if gwt:
+            gw[L] = gwt[0]
         gwo = jnp.sum(gwo_sum, axis=0)
     else:
         d_bar = _mm(e_bar, ws[L], dt)  # d_L = c_L w_out: w_out is a vector, no epilogue
@@ -230,11 +242,13 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
             z_sum = jnp.sum(zf, axis=1)
         gb[i] = z_sum if bs[i].ndim == 2 else jnp.sum(z_sum, axis=0)
         if i > 0:
-            if wgrad is None:
+            if fw:
+                pass  # h_{i-1}^T z̄_i comes from the step below
+            elif wgrad is None:
                 gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
             else:
                 gw[i] = wgrad(pairs[i] + [(hs[i - 1], z_bar)], dt)
-            z_bar, *z_sum = _step(
+            z_bar, *rest = _step(
                 "zbar",
                 z_bar,
                 ws[i].T,
@@ -245,7 +259,10 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
                 sine,
                 gemm,
             )
-            z_sum = z_sum[0] if z_sum else None
+            if fw:
+                *rest, gwt = rest
+                gw[i] = gw[i] + gwt
+            z_sum = rest[0] if rest else None
         else:
             gw[0] = gw[0] + jnp.einsum("pnk,pnm->km", x, zf)
             x_bar = jnp.einsum("pnm,km->pnk", zf, ws[0])

@@ -55,6 +55,18 @@ class KernelConfig:
     wgrad_block_n: int = 128  # columns of the gradient a program
     wgrad_warps: int = 8
     wgrad_stages: int = 3
+    # each layer's two weight-gradient terms inside the backward kernels that hold their
+    # operands (`kernels.fused.mm_epilogue_wgrad`): e_{i-1}^T d_i in the "mul2" ("last")
+    # kernel, whose input is e_{i-1} and whose epilogue reads c_i and e_i (c_L), and
+    # h_{i-1}^T z̄_i in the "zbar" kernel, whose input is z̄_i and whose epilogue reads
+    # h_{i-1}. Each program walks a split of the points with its share of the sum on chip
+    # (K x fuse_wgrad_block_n f32), so the weight-gradient GEMMs' ~1.7 GB of reads a step
+    # at the paper batch are gone
+    fuse_wgrad: bool = False
+    fuse_wgrad_block: int = 64  # points a row tile
+    fuse_wgrad_block_n: int = 64  # output columns a program (its gradient share: K x this)
+    fuse_wgrad_warps: int = 8
+    fuse_wgrad_stages: int = 2
     # the forward pass and the x-sweep each in one kernel over all layers
     # (`kernels.sweeps.forward_sweeps`): a tile's activations stay on chip between layers,
     # and only the residuals the backward keeps are written, instead of a kernel a layer
@@ -74,13 +86,24 @@ class KernelConfig:
             "wgrad_block_n",
             "wgrad_warps",
             "wgrad_stages",
+            "fuse_wgrad_block",
+            "fuse_wgrad_block_n",
+            "fuse_wgrad_warps",
+            "fuse_wgrad_stages",
             "sweep_block",
             "sweep_warps",
         ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"KernelConfig.{name} must be a positive integer, got {v!r}")
-        for name in ("wgrad_block_k", "wgrad_block_m", "wgrad_block_n", "sweep_block"):
+        for name in (
+            "wgrad_block_k",
+            "wgrad_block_m",
+            "wgrad_block_n",
+            "fuse_wgrad_block",
+            "fuse_wgrad_block_n",
+            "sweep_block",
+        ):
             v = getattr(self, name)
             if v < 16 or v & (v - 1):
                 raise ValueError(

@@ -675,6 +675,189 @@ def wgrad_sum(pairs, dt, *, cfg: KernelConfig = KernelConfig(), interpret=None, 
     )
 
 
+# The backward steps whose kernel can also form a weight-gradient term from tiles it holds:
+# "mul2" and "last" take a^T d with d = c e ("mul2": its ins (e, c)) or c_L w_out ("last"),
+# the x-sweep's product at the output's columns; "zbar" takes h^T a with h = sin z_prev, its
+# third input tile. (gradient rows over a's width, "mul2"/"last"; or over the output's, "zbar")
+WGRAD_KINDS = {"mul2": "aT", "last": "aT", "zbar": "Ta"}
+
+
+def _wgrad_operand(kind, extra, vecs):
+    """The tile the weight-gradient term multiplies with a (f32): d_i = c_i e_i for "mul2",
+    d_L = c_L w_out for "last", h_{i-1} for "zbar"."""
+    if kind == "mul2":
+        return extra[0].astype(jnp.float32) * extra[1].astype(jnp.float32)
+    if kind == "last":
+        return extra[0].astype(jnp.float32) * vecs[0]
+    return extra[2].astype(jnp.float32)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "kind",
+        "out_dtype",
+        "block",
+        "block_n",
+        "num_warps",
+        "stages",
+        "col_sums",
+        "num_sms",
+        "interpret",
+    ),
+)
+def _mm_epilogue_wgrad(
+    kind, a, w, b, ins, out_dtype, block, block_n, num_warps, stages, col_sums, num_sms, interpret
+):
+    P, N, K = a.shape
+    M = w.shape[1]
+    bm, bn = block, min(block_n, M)
+    R, nt = P * N, M // bn
+    chunks = R // bm
+    splits, per = wgrad_splits(chunks, nt, num_sms)
+    last = kind == "last"
+    tn = (((0,), (0,)), ((), ()))  # a^T b: contract the point axis of both
+    a2 = a.reshape(R, K)
+    n_ins = len(ins)
+    args = [a2, w] + ([b.astype(jnp.float32)] if last else [])
+    args += [t.reshape(R, M) for t in (ins[:-1] if last else ins)]
+    if last:
+        args.append(ins[-1].reshape(R).astype(jnp.float32))
+    full = pl.no_block_spec
+    specs = [full, pl.BlockSpec((K, bn), lambda j, s: (0, j))]
+    specs += [pl.BlockSpec((bn,), lambda j, s: (j,))] if last else []
+    specs += [full] * n_ins
+    n_in = len(args)
+    n_out = FG.N_OUT[kind]
+    n_sums = 2 if last else int(col_sums)
+    aT = WGRAD_KINDS[kind] == "aT"
+    wg_shape = (K, bn) if aT else (bn, K)
+
+    def kernel(*refs):
+        # grid x (fastest) runs over the column tiles, so the programs of one split read the
+        # same row tiles of a at about the same time (the second read from L2); each program
+        # walks its split's row tiles, keeping its share of the weight gradient on chip
+        j, s = pl.program_id(0), pl.program_id(1)
+        cols = pl.ds(j * bn, bn)
+        start = s * per
+        n = jnp.minimum(per, chunks - start)
+        w_ = refs[1][...]
+        vecs = (refs[2][...][None, :],) if last else ()
+        ins_refs = refs[n_in - n_ins : n_in]
+        out_refs, sum_refs = refs[n_in : n_in + n_out], refs[n_in + n_out : -1]
+        mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
+
+        def body(c, wg):
+            r = start + c
+            rows = pl.ds(r * bm, bm)
+            a_ = refs[0][rows, :]
+            if last:  # the (c_L, s_L) tiles and f̄, one value a point
+                extra = [t[rows, cols] for t in ins_refs[:-1]] + [ins_refs[-1][rows][:, None]]
+            else:
+                extra = [t[rows, cols] for t in ins_refs]
+            acc = jnp.dot(a_, w_, preferred_element_type=jnp.float32)
+            outs = FG.epilogue(kind, acc, extra, mufu, vecs)
+            for o_ref, o in zip(out_refs, outs):
+                o_ref[rows, cols] = o.astype(o_ref.dtype)
+            for o_ref, o in zip(sum_refs, (outs[0], outs[-1])[:n_sums]):
+                o_ref[pl.ds(r, 1), cols] = jnp.sum(o, axis=0)[None, :]
+            d = _wgrad_operand(kind, extra, vecs).astype(a_.dtype)
+            lhs, rhs = (a_, d) if aT else (d, a_)
+            return wg + jax.lax.dot_general(lhs, rhs, tn, preferred_element_type=jnp.float32)
+
+        refs[-1][...] = jax.lax.fori_loop(0, n, body, jnp.zeros(wg_shape, jnp.float32))
+
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=stages)
+    out_shape = [jax.ShapeDtypeStruct((R, M), out_dtype)] * n_out
+    out_shape += [jax.ShapeDtypeStruct((chunks, M), jnp.float32)] * n_sums
+    out_specs = [full] * (n_out + n_sums)
+    if aT:
+        out_shape.append(jax.ShapeDtypeStruct((splits, K, M), jnp.float32))
+        out_specs.append(pl.BlockSpec((None, K, bn), lambda j, s: (s, 0, j)))
+    else:
+        out_shape.append(jax.ShapeDtypeStruct((splits, M, K), jnp.float32))
+        out_specs.append(pl.BlockSpec((None, bn, K), lambda j, s: (s, j, 0)))
+    outs = pl.pallas_call(
+        kernel,
+        out_shape=out_shape,
+        grid=(nt, splits),
+        in_specs=specs,
+        out_specs=out_specs,
+        interpret=interpret,
+        name=f"epilogue_{kind}_wgrad",
+        **kw,
+    )(*args)
+    res = tuple(o.reshape(P, N, M) for o in outs[:n_out])
+    T = N // bm  # per pose: the tiles of pose p are rows p T .. p T + T - 1
+    res += tuple(o.reshape(P, T, M).sum(axis=1) for o in outs[n_out:-1])
+    return res + (jnp.sum(outs[-1], axis=0),)
+
+
+def mm_epilogue_wgrad(
+    kind: str,
+    a,
+    w,
+    b,
+    ins,
+    out_dtype,
+    *,
+    cfg: KernelConfig = KernelConfig(),
+    interpret=None,
+    num_sms=None,
+):
+    """`mm_epilogue` for a backward step ("mul2", "last", "zbar") that also returns, last, a
+    weight-gradient term summed over all points in f32, from tiles the kernel already holds:
+    a^T d for "mul2" (d = e c, its ins (e, c)) and "last" (d = c_L w_out), (K, M); h^T a for
+    "zbar" (h its third input tile), (M, K). The programs walk splits of the points (about
+    one an SM over the splits and column tiles), each keeping its share of the sum on chip
+    and writing it once; XLA adds the splits'. That term's operands then never go through
+    HBM for a separate weight-gradient GEMM. Tiles: cfg.fuse_wgrad_block points x
+    cfg.fuse_wgrad_block_n columns, K in one block."""
+    if kind not in WGRAD_KINDS:
+        raise ValueError(f"mm_epilogue_wgrad runs {sorted(WGRAD_KINDS)}, not {kind!r}")
+    if interpret is None:
+        interpret = not _on_gpu()
+    P, N, K = a.shape
+    M = w.shape[1]
+    if not interpret and not (pallas_width(K) and pallas_width(M)):
+        raise ValueError(
+            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
+            f"(Triton blocks); got {K} -> {M}: use KernelConfig(fuse_wgrad=False)"
+        )
+    block, bn = cfg.fuse_wgrad_block, min(cfg.fuse_wgrad_block_n, M)
+    if M % bn:  # only the interpreter takes widths a block does not divide
+        bn = M
+    pad = -N % block
+    if pad:  # zero rows: nothing in the sums (the operand tiles are zero there too)
+        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
+        a, ins = padn(a), tuple(padn(t) for t in ins)
+    if num_sms is None:
+        num_sms = getattr(jax.devices()[0], "core_count", None) or 132
+    outs = _mm_epilogue_wgrad(
+        kind,
+        a,
+        w,
+        b,
+        tuple(ins),
+        out_dtype,
+        block,
+        bn,
+        cfg.fuse_wgrad_warps,
+        cfg.fuse_wgrad_stages,
+        cfg.col_sums and kind == "zbar",
+        int(num_sms),
+        interpret,
+    )
+    if pad:
+        n = FG.N_OUT[kind]
+        outs = tuple(o[:, :N] for o in outs[:n]) + outs[n:]
+    return outs
+
+
 @dataclasses.dataclass(frozen=True)
 class PallasGemm:
     """The sweeps' GEMM + elementwise steps of `core.fieldgrad.field_and_grad` as Pallas
@@ -691,6 +874,10 @@ class PallasGemm:
     @property
     def fuse_out(self) -> bool:  # field_and_grad runs the "out" step (KernelConfig)
         return self.cfg.fuse_out
+
+    @property
+    def fuse_wgrad(self) -> bool:  # the backward kernels return weight-gradient terms
+        return self.cfg.fuse_wgrad
 
     @property
     def coord(self):
@@ -732,6 +919,17 @@ class PallasGemm:
 
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         del sine  # the kernels use the GPU's hardware sine
+        if self.cfg.fuse_wgrad and kind in WGRAD_KINDS:
+            return mm_epilogue_wgrad(
+                kind,
+                a.astype(dt),
+                w.astype(dt),
+                b,
+                ins,
+                rdt,
+                cfg=self.cfg,
+                interpret=self.interpret,
+            )
         return mm_epilogue(
             kind, a.astype(dt), w.astype(dt), b, ins, rdt, cfg=self.cfg, interpret=self.interpret
         )
@@ -745,6 +943,7 @@ __all__ = [
     "fused_forward",
     "fused_sdf",
     "mm_epilogue",
+    "mm_epilogue_wgrad",
     "pallas_width",
     "wgrad_sum",
 ]
