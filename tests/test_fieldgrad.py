@@ -170,6 +170,18 @@ def test_bad_input(setup):
             "fuse_wgrad_block": 16,
             "fuse_wgrad_block_n": 16,
         },
+        {"block_n": 16, "block_k": 16, "fuse_coord": True, "coord_recompute": True},
+        {
+            "block_n": 16,
+            "block_k": 16,
+            "fuse_last": True,
+            "fuse_out": True,
+            "fuse_coord": True,
+            "coord_recompute": True,
+            "fuse_wgrad": True,
+            "fuse_wgrad_block": 16,
+            "fuse_wgrad_block_n": 16,
+        },
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -182,6 +194,8 @@ def test_bad_input(setup):
         "residuals-read-before-the-gemm",
         "weight-grads-in-the-backward-kernels",
         "every-fusion-and-weight-grads-in-kernels",
+        "coordinate-sines-formed-again",
+        "every-fusion-and-coordinate-sines-formed-again",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -200,7 +214,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     and with the residual tiles read before the GEMM (`ins_first`); and with both terms of
     each layer's weight gradient summed inside the "mul2"/"last" and "zbar" kernels
     (`fuse_wgrad`: 16-point row tiles walked in splits, 16-column shares), without and with
-    the other fusions."""
+    the other fusions; and with sin z0 and cos z0 not kept but formed again from x by the
+    steps that read them (`coord_recompute`), alone and with every other fusion."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 
@@ -221,11 +236,17 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-5 * float(np.abs(r).max()))
 
 
-@pytest.mark.parametrize("fuse_out", [False, True], ids=["last", "last-and-out"])
-def test_fused_last_step_in_xla_matches_autodiff(setup, fuse_out):
+@pytest.mark.parametrize(
+    "fuse_out,recompute",
+    [(False, False), (True, False), (True, True)],
+    ids=["last", "last-and-out", "last-out-and-coordinate-sines-formed-again"],
+)
+def test_fused_last_step_in_xla_matches_autodiff(setup, fuse_out, recompute):
     """The "last" step (`XlaGemm(fuse_last=True)`), and with it the "out" step (f and d_L
-    from the last forward layer's GEMM): the same gradients as jax.grad of jax.grad, in f32
-    and (as a descent direction) with bf16 GEMMs and residuals."""
+    from the last forward layer's GEMM), and with those the coordinate layer's sines formed
+    again from x where they are read (`coord_recompute`: the "mul0" and "zbar0" steps): the
+    same gradients as jax.grad of jax.grad, in f32 and (as a descent direction) with bf16
+    GEMMs and residuals."""
     from vsm_jax.core.fieldgrad import XlaGemm
 
     p, x, a, _ = setup
@@ -235,7 +256,7 @@ def test_fused_last_step_in_xla_matches_autodiff(setup, fuse_out):
     def grads(fg):
         return jax.value_and_grad(lambda net: _loss(fg, {**p, "net": net}, x, a, wf, wg))(p["net"])
 
-    fused = XlaGemm(fuse_last=True, fuse_out=fuse_out)
+    fused = XlaGemm(fuse_last=True, fuse_out=fuse_out, coord_recompute=recompute)
     got = grads(lambda p, x, k: field_and_grad(p, x, k, gemm=fused))
     ref = grads(_autodiff)
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5)

@@ -1068,6 +1068,47 @@ def test_backward_kernels_with_weight_gradients_lower_for_cuda():
     assert "tensor<64x256xbf16>" in ttir and "tensor<256x64xf32>" in ttir
 
 
+def test_coordinate_sines_formed_again_lower_for_cuda(trained):
+    """With coord_recompute (and every other fusion of the gpu preset, and fuse_wgrad), the
+    whole step's gradient at the paper batch lowers for CUDA with the coordinate kernel
+    writing only layer 1's sin and cos (no 128-wide residuals), and the two steps into layer
+    0 as their own kernels: the x-sweep's ("mul0", MUFU cosine of z0 formed from x's three
+    columns) and the second adjoint's, with layer 1's weight-gradient term ("zbar0")."""
+    from vsm_jax.core.fieldgrad import field_and_grad
+    from vsm_jax.kernels.config import KernelConfig
+
+    cfg = KernelConfig(
+        fuse_last=True, fuse_out=True, fuse_coord=True, coord_recompute=True, fuse_wgrad=True
+    )
+    gemm = fused.PallasGemm(cfg, interpret=False)
+    k = jnp.zeros((32, trained["net"]["head_0"]["kernel"].shape[0] - 128))
+
+    def loss(net, x):
+        f, g = field_and_grad({**trained, "net": net}, x, k, "bfloat16", "bfloat16", gemm=gemm)
+        return jnp.sum(f) + jnp.sum(g**2)
+
+    x = jax.ShapeDtypeStruct((32, 9600, 3), jnp.float32)
+    text, seen = _lowered_triton(jax.jit(jax.grad(loss)), trained["net"], x)
+    calls = {}
+    for line in text.splitlines():
+        name = re.search(r'name = "(epilogue_\w+)"', line)
+        if name:
+            ins, outs = line.rsplit(" : (", 1)[1].split("->")
+            calls[name.group(1)] = (ins, outs)
+    assert {"epilogue_coord", "epilogue_mul0", "epilogue_zbar0_wgrad"} <= set(calls)
+    assert "epilogue_mul" in calls and "epilogue_zbar_wgrad" in calls  # the other layers'
+    assert calls["epilogue_coord"][1].count("tensor<307200x256xbf16>") == 2
+    assert "x128xbf16" not in calls["epilogue_coord"][1]
+    # mul0 reads d1 and x's three columns, no 128-wide tile, and writes e0, d0; zbar0 reads
+    # z̄1, x and c̄0 and writes z̄0, its column sums and layer 1's term (128 x 256)
+    ins, outs = calls["epilogue_mul0"]
+    assert ins.count("tensor<307200xf32>") == 3 and "307200x128xbf16" not in ins
+    assert outs.count("tensor<307200x128xbf16>") == 2
+    ins, outs = calls["epilogue_zbar0_wgrad"]
+    assert ins.count("tensor<307200xf32>") == 3 and ins.count("tensor<307200x128xbf16>") == 1
+    assert "tensor<307200x128xbf16>" in outs and re.search(r"tensor<\d+x128x256xf32>", outs)
+
+
 def _epilogue_ttir(kind, cfg, n_ins):
     """The Triton IR of step `kind`'s kernel at the paper batch (256 -> 256, bf16), lowered
     for CUDA."""

@@ -45,7 +45,7 @@ def main():
     p.add_argument(
         "--epilogue",
         help="instead of the forward kernel: the training GEMM + epilogue kernel of this kind "
-        "(sincos, mul, mul2, zbar; `block` = row tile, K = M = 256)",
+        "(sincos, mul, mul2, zbar, mul0, zbar0; `block` = row tile, K = M = 256)",
     )
     p.add_argument("--block-n", type=int, help="with --epilogue: the column tile (default block)")
     p.add_argument("--block-k", type=int, help="with --epilogue: the K tile of a pipelined loop")
@@ -64,7 +64,7 @@ def main():
         "--fuse-wgrad",
         metavar="KIND",
         help="instead of the forward kernel: the backward kernel with its weight-gradient term "
-        "(mm_epilogue_wgrad: mul2, last, zbar) at the paper batch, 256 -> 256; `block` = its "
+        "(mm_epilogue_wgrad: mul2, last, zbar, zbar0) at the paper batch, 256 -> 256; `block` = its "
         "row tile, --block-n its columns (default 64), --stages its pipeline",
     )
     p.add_argument(
@@ -104,6 +104,11 @@ def main():
         )
     elif a.fuse_wgrad:
         act = jax.ShapeDtypeStruct((32, 9600, 256), jnp.bfloat16)
+        coord = (
+            jax.ShapeDtypeStruct((32, 9600, 3), jnp.float32),
+            jax.ShapeDtypeStruct((3, 128), jnp.float32),
+            jax.ShapeDtypeStruct((128,), jnp.float32),
+        )
         kcfg = F.KernelConfig(
             fuse_wgrad=True,
             fuse_wgrad_block=a.block,
@@ -113,17 +118,19 @@ def main():
         )
         last = a.fuse_wgrad == "last"
         b = jax.ShapeDtypeStruct((256,), jnp.float32) if last else None
-        ins = (
-            (act, act, jax.ShapeDtypeStruct((32, 9600), jnp.float32))
-            if last
-            else ((act,) * {"mul2": 2, "zbar": 3}[a.fuse_wgrad])
-        )
+        if last:
+            ins = (act, act, jax.ShapeDtypeStruct((32, 9600), jnp.float32))
+        elif a.fuse_wgrad == "zbar0":  # into the 128-wide coordinate layer: (x, W0, b0), c̄0
+            ins = (coord, jax.ShapeDtypeStruct((32, 9600, 128), jnp.bfloat16))
+        else:
+            ins = (act,) * {"mul2": 2, "zbar": 3}[a.fuse_wgrad]
         fn = jax.jit(
             lambda a_, w, b, ins: F.mm_epilogue_wgrad(
                 a.fuse_wgrad, a_, w, b, ins, jnp.bfloat16, cfg=kcfg, interpret=False, num_sms=132
             )
         )
-        fn.trace(act, jax.ShapeDtypeStruct((256, 256), jnp.bfloat16), b, ins).lower(
+        w_ = (256, 128) if a.fuse_wgrad == "zbar0" else (256, 256)
+        fn.trace(act, jax.ShapeDtypeStruct(w_, jnp.bfloat16), b, ins).lower(
             lowering_platforms=("cuda",)
         )
     elif a.wgrad:
@@ -144,9 +151,12 @@ def main():
         )
         fn.trace(act, out, act, out).lower(lowering_platforms=("cuda",))
     elif a.epilogue:
-        n_in = {"sincos": 0, "mul": 1, "mul2": 2, "zbar": 3}[a.epilogue]
+        n_in = {"sincos": 0, "mul": 1, "mul2": 2, "zbar": 3, "mul0": 0, "zbar0": 1}[a.epilogue]
         act = jnp.zeros((2, 1024, 256), jnp.bfloat16)
         b = jnp.zeros((2, 256)) if a.epilogue == "sincos" else None
+        # a step into the coordinate layer: (x, W0, b0) first, z0 formed in the kernel
+        coord = (jnp.zeros((2, 1024, 3)), jnp.zeros((3, 256)), jnp.zeros(256))
+        pre = (coord,) if a.epilogue in ("mul0", "zbar0") else ()
         fn = jax.jit(
             lambda a_, w, b, ins: F._mm_epilogue(
                 a.epilogue,
@@ -165,7 +175,7 @@ def main():
                 a.col_sums,
             )
         )
-        fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, (act,) * n_in).lower(
+        fn.trace(act, jnp.zeros((256, 256), jnp.bfloat16), b, pre + (act,) * n_in).lower(
             lowering_platforms=("cuda",)
         )
     else:

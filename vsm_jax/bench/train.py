@@ -19,7 +19,8 @@ x-sweep each in one kernel over all layers (KernelConfig.sweeps; sweepsb128w8: 1
 program on 8 warps); insfirst = the epilogue's residual tiles read before the GEMM
 (KernelConfig.ins_first); fusewg = both weight-gradient terms inside the backward kernels
 that hold their operands (KernelConfig.fuse_wgrad; fusewgb128n64s3: its row tile, columns and
-stages); unroll = the call's steps unrolled in its scan
+stages); recoord = sin z0 and cos z0 formed again from x where they are read
+(KernelConfig.coord_recompute); unroll = the call's steps unrolled in its scan
 (TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16
 peak."""
 
@@ -116,6 +117,7 @@ def variant_configs(v: str, cfg: T.TrainConfig):
         "fuseout": "fuse_out",
         "fusecoord": "fuse_coord",
         "insfirst": "ins_first",
+        "recoord": "coord_recompute",
     }
     on = {field: True for tag, field in fuse.items() if tag in v}
     if on:

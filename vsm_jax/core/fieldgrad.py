@@ -69,7 +69,16 @@ def _wgrad(a, b, dt):  # sum over poses and points of a^T b: (K, M)
 # The weight gradients are sums over all points of a^T b (K = the point batch): XLA GEMMs, or,
 # with a gemm that has a `wgrad(pairs, dt)` (the Pallas kernels' `wgrad_sum`), one call a
 # layer over both of its pairs.
-N_OUT = {"sincos": 2, "out": 3, "mul": 2, "mul2": 2, "zbar": 1, "last": 1}
+#   "mul0", "zbar0"  the x-sweep's and the second adjoint's steps into the coordinate layer
+#             with its sin z0 and cos z0 formed again from x (`coord_recompute`): ins[0] is
+#             (x, W0, b0), which the step turns into z0 = x W0 + b0 for the epilogue, instead
+#             of the c0 (and s0) tiles a forward step wrote
+N_OUT = {"sincos": 2, "out": 3, "mul": 2, "mul2": 2, "zbar": 1, "last": 1, "mul0": 2, "zbar0": 1}
+COORD_KINDS = ("mul0", "zbar0")
+
+
+def _sincos_exact(z):
+    return jnp.sin(z), jnp.cos(z)
 
 
 def epilogue(kind, acc, ins, sincos=None, vecs=()):
@@ -88,9 +97,14 @@ def epilogue(kind, acc, ins, sincos=None, vecs=()):
         (w,) = vecs
         return w * (fb * c - acc * h), acc * c + fb * h
     if kind == "sincos":
-        return (sincos or (lambda z: (jnp.sin(z), jnp.cos(z))))(acc)
+        return (sincos or _sincos_exact)(acc)
     if kind == "mul":
         return acc, ins[0].astype(f32) * acc
+    if kind == "mul0":  # ins[0] is z0 (f32): cos z0 formed here, not read
+        return acc, (sincos or _sincos_exact)(ins[0])[1] * acc
+    if kind == "zbar0":  # ins (z0, c̄0): sin z0 and cos z0 formed here, not read
+        s, c = (sincos or _sincos_exact)(ins[0])
+        return (acc * c - ins[1].astype(f32) * s,)
     if kind == "mul2":
         return acc * ins[0].astype(f32), acc * ins[1].astype(f32)
     if kind == "zbar":
@@ -113,6 +127,9 @@ class XlaGemm:
     out_f32: bool = False
     fuse_last: bool = False  # the "last" step: z̄_L and its sums from the GEMM in one pass
     fuse_out: bool = False  # the "out" step: f and d_L from the last layer's GEMM
+    # sin z0 and cos z0 not kept: the steps that read them form them again from x ("mul0",
+    # "zbar0")
+    coord_recompute: bool = False
 
     def __call__(self, kind, a, w, b, ins, dt, rdt, sine):
         if kind == "last":  # b is w_out; ins (cos z_L, sin z_L, f̄ (P, N))
@@ -123,6 +140,9 @@ class XlaGemm:
             acc = _mm(a, w, dt) + (b[:, None, :] if b.ndim == 2 else b)
             *hcd, f = epilogue(kind, acc, (), lambda z: sincos(z, sine), vecs=ins)
             return (*(t.astype(rdt) for t in hcd), f)
+        if kind in COORD_KINDS:  # (x, W0, b0) -> z0, fused by XLA into the epilogue
+            x, w0, b0 = ins[0]
+            ins = (_coord_mm(x, w0) + b0, *ins[1:])
         out = jnp.float32 if (kind == "sincos" or self.out_f32) else rdt
         acc = _mm(a, w, dt, out).astype(jnp.float32)
         if b is not None:
@@ -147,6 +167,7 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
     f32 = jnp.float32
     n_sc = len(ws) - 1 if getattr(gemm, "fuse_out", False) else len(ws)
     coord = getattr(gemm, "coord", None) if n_sc > 1 else None
+    recompute = getattr(gemm, "coord_recompute", False)
     if coord is not None:  # layers 0 and 1 in one step: sin z0 not read back from HBM
         s0, c0, s1, c1 = coord(x, ws[0], bs[0], ws[1], bs[1], dt, rdt)
         hs, cs = [s0, s1], [c0, c1]
@@ -168,10 +189,15 @@ def _forward(ws, bs, w_out, x, dt, rdt, sine, gemm):
         d = (cs[-1].astype(f32) * w_out).astype(rdt)
     es, ds = [], [d]
     for i in range(len(ws) - 1, 0, -1):
-        e, d = _step("mul", d, ws[i].T, None, (cs[i - 1],), dt, rdt, sine, gemm)
+        if i == 1 and recompute:  # cos z0 from x in the step
+            e, d = _step("mul0", d, ws[1].T, None, ((x, ws[0], bs[0]),), dt, rdt, sine, gemm)
+        else:
+            e, d = _step("mul", d, ws[i].T, None, (cs[i - 1],), dt, rdt, sine, gemm)
         es.insert(0, e)
         ds.insert(0, d)
     g = jnp.einsum("pnm,km->pnk", d.astype(f32), ws[0], precision=_F32)  # full f32 too
+    if recompute:  # not kept: the backward forms them again from x
+        hs[0] = cs[0] = None
     return f, g, (hs, cs, es, ds)
 
 
@@ -203,7 +229,12 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     d_bar = _coord_mm(g_bar, ws[0])  # fused into c̄_0 and ē_0 below: d̄_0 not in HBM
     gw[0] = jnp.einsum("pnk,pnm->km", g_bar, f32(ds[0]))  # g = d_0 W0^T
     c_bar = [(d_bar * f32(es[0])).astype(rdt)]
-    e_bar = (d_bar * f32(cs[0])).astype(rdt)
+    recompute = cs[0] is None  # sin z0, cos z0 formed again from x where they are read
+    if recompute:  # fused by XLA into this product: z0 not in HBM
+        h0, c0 = sincos(_coord_mm(x, ws[0]) + bs[0], sine)
+    else:
+        h0, c0 = hs[0], cs[0]
+    e_bar = (d_bar * f32(c0)).astype(rdt)
     for i in range(L):
         if fw and (i + 1 < L or fuse_last):
             pass  # the term comes from the step below (or "last")
@@ -245,20 +276,14 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
             if fw:
                 pass  # h_{i-1}^T z̄_i comes from the step below
             elif wgrad is None:
-                gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
+                gw[i] = gw[i] + _wgrad(h0 if i == 1 else hs[i - 1], z_bar, dt)
             else:
-                gw[i] = wgrad(pairs[i] + [(hs[i - 1], z_bar)], dt)
-            z_bar, *rest = _step(
-                "zbar",
-                z_bar,
-                ws[i].T,
-                None,
-                (cs[i - 1], c_bar[i - 1], hs[i - 1]),
-                dt,
-                rdt,
-                sine,
-                gemm,
-            )
+                gw[i] = wgrad(pairs[i] + [(h0 if i == 1 else hs[i - 1], z_bar)], dt)
+            if i == 1 and recompute:  # sin z0 and cos z0 from x in the step
+                kind, ins = "zbar0", ((x, ws[0], bs[0]), c_bar[0])
+            else:
+                kind, ins = "zbar", (cs[i - 1], c_bar[i - 1], hs[i - 1])
+            z_bar, *rest = _step(kind, z_bar, ws[i].T, None, ins, dt, rdt, sine, gemm)
             if fw:
                 *rest, gwt = rest
                 gw[i] = gw[i] + gwt

@@ -41,6 +41,12 @@ class KernelConfig:
     # 4.87; one run) at the same held-out accuracy; all three are on in the gpu training
     # preset (docs/speed.md)
     fuse_coord: bool = False
+    # the coordinate layer's residuals sin z0 and cos z0 not kept: the steps that read them
+    # (the x-sweep's and the second adjoint's kernels into layer 0, XLA's first adjoint
+    # product) form them again from x (12 bytes a point) and W0, in f32, instead of the
+    # coordinate kernel writing two 128-wide bf16 tensors and those steps reading them back
+    # (by count ~0.5 GB a step at the paper batch)
+    coord_recompute: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one
     # accumulator, the points split over the SMs, instead of two XLA GEMMs a layer with

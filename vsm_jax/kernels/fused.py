@@ -196,6 +196,15 @@ def _tile_grid(P, T, M, bn, col_first):
     return grid, spec, 0 if col_first else 1
 
 
+def _coord_args(coord, R):
+    """A coordinate step's (x, W0, b0) as kernel inputs: x's three coordinates (R,) f32,
+    W0 padded to 4 rows (a Triton block) and b0, f32."""
+    x, w0, b0 = coord
+    x2 = x.reshape(R, 3).astype(jnp.float32)
+    w0p = jnp.pad(w0.astype(jnp.float32), ((0, 1), (0, 0)))
+    return [x2[:, 0], x2[:, 1], x2[:, 2], w0p, b0.astype(jnp.float32)]
+
+
 def _hopper() -> bool:
     d = jax.devices()[0]
     return d.platform == "gpu" and str(getattr(d, "compute_capability", "")).startswith("9")
@@ -318,6 +327,13 @@ def _mm_epilogue(
     if out:
         specs.append(spec((bn,), lambda i, j: (j,)))
         args.append(ins[0].astype(jnp.float32))
+    coord = kind in FG.COORD_KINDS  # ins[0] is (x, W0, b0): z0's tile formed in the kernel
+    if coord:
+        n_c = len(args)
+        pts = spec((bm,), lambda i, j: (i,))
+        specs += [pts, pts, pts, spec((4, bn), lambda i, j: (0, j)), spec((bn,), lambda i, j: (j,))]
+        args += _coord_args(ins[0], P * N)
+        ins = ins[1:]
     for t in ins[:-1] if last else () if out else ins:
         specs.append(tile)
         args.append(t.reshape(P * N, M))
@@ -348,6 +364,9 @@ def _mm_epilogue(
             acc = jax.lax.fori_loop(0, K // bk, body, jnp.zeros((bm, bn), jnp.float32))
         if not ins_first:
             extra = [r[...] for r in refs[n_in - len(ins) : n_in]]
+        if coord:  # z0 of this tile, as the coordinate kernel forms it
+            xs = tuple(r[...] for r in refs[n_c : n_c + 3])
+            extra = [coord_tile(xs, refs[n_c + 3], refs[n_c + 4], pl.ds(0, bn)), *extra]
         vecs = ()
         if last:
             vecs, extra[-1] = (refs[2][...][None, :],), extra[-1][:, None]
@@ -398,6 +417,14 @@ def _mm_epilogue(
     return res
 
 
+def _pad_ins(kind, ins, padn):
+    """A step's input tiles padded to the row tile (a coordinate step's (x, W0, b0): x)."""
+    if kind in FG.COORD_KINDS:
+        x, w0, b0 = ins[0]
+        return ((padn(x), w0, b0), *(padn(t) for t in ins[1:]))
+    return tuple(padn(t) for t in ins)
+
+
 def mm_epilogue(
     kind: str, a, w, b, ins, out_dtype, *, cfg: KernelConfig = KernelConfig(), interpret=None
 ):
@@ -409,7 +436,7 @@ def mm_epilogue(
     kernel also returns its output's sums over each pose's points, (P, M) f32, taken in the
     kernel from the f32 values (saves XLA a pass over the output for a bias gradient)."""
     block = cfg.block
-    col_sums = cfg.col_sums and kind == "zbar"  # ("last" always returns its two sums)
+    col_sums = cfg.col_sums and kind in ("zbar", "zbar0")  # ("last" always returns its two)
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
@@ -421,7 +448,7 @@ def mm_epilogue(
     pad = -N % block
     if pad:  # zero rows: nothing in the sums ("last": f̄ (P, N) too; "out": w_out is a vector)
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
-        a, ins = padn(a), ins if kind == "out" else tuple(padn(t) for t in ins)
+        a, ins = padn(a), ins if kind == "out" else _pad_ins(kind, ins, padn)
     bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
     outs = _mm_epilogue(
         kind,
@@ -457,10 +484,24 @@ def mm_epilogue(
         "stages",
         "col_first",
         "interpret",
+        "residuals",
     ),
 )
 def _coord_sincos(
-    x, w0, b0, w1, b1, out_dtype, block, block_n, block_k, num_warps, stages, col_first, interpret
+    x,
+    w0,
+    b0,
+    w1,
+    b1,
+    out_dtype,
+    block,
+    block_n,
+    block_k,
+    num_warps,
+    stages,
+    col_first,
+    interpret,
+    residuals=True,
 ):
     P, N, _ = x.shape
     C, M = w1.shape
@@ -482,9 +523,7 @@ def _coord_sincos(
         else (functools.partial(_mufu, "sin"), functools.partial(_mufu, "cos"))
     )
 
-    def kernel(
-        x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref, s1_ref, c1_ref, s0_ref, c0_ref
-    ):
+    def kernel(x0_ref, x1_ref, x2_ref, w0_ref, b0_ref, w1_ref, b1_ref, s1_ref, c1_ref, *res):
         xs = (x0_ref[...], x1_ref[...], x2_ref[...])
         z0 = functools.partial(coord_tile, xs, w0_ref, b0_ref)
 
@@ -498,13 +537,16 @@ def _coord_sincos(
         s1_ref[...] = sin_cos[0](acc).astype(s1_ref.dtype)
         c1_ref[...] = sin_cos[1](acc).astype(c1_ref.dtype)
 
+        if not residuals:  # the steps that read sin z0 and cos z0 form them again from x
+            return
+
         # the coordinate layer's residuals, once a row tile: by its first column tile (the
         # same f32 sines as the A operand, so the same bf16 values)
         @pl.when(pl.program_id(j_axis) == 0)
         def _():
             z = z0(pl.ds(0, C))
-            s0_ref[...] = sin_cos[0](z).astype(s0_ref.dtype)
-            c0_ref[...] = sin_cos[1](z).astype(c0_ref.dtype)
+            res[0][...] = sin_cos[0](z).astype(res[0].dtype)
+            res[1][...] = sin_cos[1](z).astype(res[1].dtype)
 
     kw = {}
     if not interpret:
@@ -515,27 +557,40 @@ def _coord_sincos(
         )
     tile = spec((bm, bn), lambda i, j: (i, j))
     row0 = spec((bm, C), lambda i, j: (i, 0))
-    s1, c1, s0, c0 = pl.pallas_call(
+    n_res = 2 if residuals else 0
+    s1, c1, *s0c0 = pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct((P * N, M), out_dtype)] * 2
-        + [jax.ShapeDtypeStruct((P * N, C), out_dtype)] * 2,
+        + [jax.ShapeDtypeStruct((P * N, C), out_dtype)] * n_res,
         grid=grid,
         in_specs=specs,
-        out_specs=[tile, tile, row0, row0],
+        out_specs=[tile, tile] + [row0] * n_res,
         interpret=interpret,
         name="epilogue_coord",
         **kw,
     )(*args)
-    return tuple(t.reshape(P, N, -1) for t in (s0, c0, s1, c1))
+    s0, c0 = s0c0 or (None, None)
+    return tuple(None if t is None else t.reshape(P, N, -1) for t in (s0, c0, s1, c1))
 
 
 def coord_sincos(
-    x, w0, b0, w1, b1, out_dtype, *, cfg: KernelConfig = KernelConfig(), interpret=None
+    x,
+    w0,
+    b0,
+    w1,
+    b1,
+    out_dtype,
+    *,
+    cfg: KernelConfig = KernelConfig(),
+    interpret=None,
+    residuals=True,
 ):
     """The coordinate layer and the first head layer in one Pallas kernel: z0 = x W0 + b0 on
     the FMA pipes in f32, its sine as the GEMM's A operand (never read from HBM), z1 = sin z0
     W1 + b1 (b1 one row per pose, (P, M)); returns (sin z0, cos z0, sin z1, cos z1) in
-    out_dtype, x (P, N, 3), points padded to the tile. cfg: the tiles (`mm_epilogue`'s)."""
+    out_dtype, x (P, N, 3), points padded to the tile. cfg: the tiles (`mm_epilogue`'s).
+    residuals=False: sin z0 and cos z0 are not written (None in their place), for steps that
+    form them again from x."""
     if interpret is None:
         interpret = not _on_gpu()
     C, M = w1.shape
@@ -566,8 +621,9 @@ def coord_sincos(
         cfg.stages,
         cfg.col_first,
         interpret,
+        residuals,
     )
-    return tuple(t[:, :N] for t in outs) if pad else outs
+    return tuple(t if t is None else t[:, :N] for t in outs) if pad else outs
 
 
 def wgrad_splits(chunks: int, tiles: int, num_sms: int) -> tuple[int, int]:
@@ -679,16 +735,18 @@ def wgrad_sum(pairs, dt, *, cfg: KernelConfig = KernelConfig(), interpret=None, 
 # "mul2" and "last" take a^T d with d = c e ("mul2": its ins (e, c)) or c_L w_out ("last"),
 # the x-sweep's product at the output's columns; "zbar" takes h^T a with h = sin z_prev, its
 # third input tile. (gradient rows over a's width, "mul2"/"last"; or over the output's, "zbar")
-WGRAD_KINDS = {"mul2": "aT", "last": "aT", "zbar": "Ta"}
+WGRAD_KINDS = {"mul2": "aT", "last": "aT", "zbar": "Ta", "zbar0": "Ta"}
 
 
-def _wgrad_operand(kind, extra, vecs):
+def _wgrad_operand(kind, extra, vecs, sin):
     """The tile the weight-gradient term multiplies with a (f32): d_i = c_i e_i for "mul2",
-    d_L = c_L w_out for "last", h_{i-1} for "zbar"."""
+    d_L = c_L w_out for "last", h_{i-1} for "zbar", sin z0 for "zbar0" (extra[0] is z0)."""
     if kind == "mul2":
         return extra[0].astype(jnp.float32) * extra[1].astype(jnp.float32)
     if kind == "last":
         return extra[0].astype(jnp.float32) * vecs[0]
+    if kind == "zbar0":
+        return sin(extra[0])
     return extra[2].astype(jnp.float32)
 
 
@@ -716,16 +774,23 @@ def _mm_epilogue_wgrad(
     chunks = R // bm
     splits, per = wgrad_splits(chunks, nt, num_sms)
     last = kind == "last"
+    coord = kind in FG.COORD_KINDS  # ins[0] is (x, W0, b0): z0's tile formed in the kernel
     tn = (((0,), (0,)), ((), ()))  # a^T b: contract the point axis of both
     a2 = a.reshape(R, K)
-    n_ins = len(ins)
+    full = pl.no_block_spec
     args = [a2, w] + ([b.astype(jnp.float32)] if last else [])
+    specs = [full, pl.BlockSpec((K, bn), lambda j, s: (0, j))]
+    specs += [pl.BlockSpec((bn,), lambda j, s: (j,))] if last else []
+    if coord:
+        n_c = len(args)
+        args += _coord_args(ins[0], R)
+        specs += [full] * 3 + [pl.BlockSpec((4, bn), lambda j, s: (0, j))]
+        specs.append(pl.BlockSpec((bn,), lambda j, s: (j,)))
+        ins = ins[1:]
+    n_ins = len(ins)
     args += [t.reshape(R, M) for t in (ins[:-1] if last else ins)]
     if last:
         args.append(ins[-1].reshape(R).astype(jnp.float32))
-    full = pl.no_block_spec
-    specs = [full, pl.BlockSpec((K, bn), lambda j, s: (0, j))]
-    specs += [pl.BlockSpec((bn,), lambda j, s: (j,))] if last else []
     specs += [full] * n_ins
     n_in = len(args)
     n_out = FG.N_OUT[kind]
@@ -755,13 +820,17 @@ def _mm_epilogue_wgrad(
                 extra = [t[rows, cols] for t in ins_refs[:-1]] + [ins_refs[-1][rows][:, None]]
             else:
                 extra = [t[rows, cols] for t in ins_refs]
+            if coord:  # z0 of this tile, as the coordinate kernel forms it
+                xs = tuple(r[rows] for r in refs[n_c : n_c + 3])
+                extra = [coord_tile(xs, refs[n_c + 3], refs[n_c + 4], pl.ds(0, bn)), *extra]
             acc = jnp.dot(a_, w_, preferred_element_type=jnp.float32)
             outs = FG.epilogue(kind, acc, extra, mufu, vecs)
             for o_ref, o in zip(out_refs, outs):
                 o_ref[rows, cols] = o.astype(o_ref.dtype)
             for o_ref, o in zip(sum_refs, (outs[0], outs[-1])[:n_sums]):
                 o_ref[pl.ds(r, 1), cols] = jnp.sum(o, axis=0)[None, :]
-            d = _wgrad_operand(kind, extra, vecs).astype(a_.dtype)
+            sin = jnp.sin if interpret else functools.partial(_mufu, "sin")
+            d = _wgrad_operand(kind, extra, vecs, sin).astype(a_.dtype)
             lhs, rhs = (a_, d) if aT else (d, a_)
             return wg + jax.lax.dot_general(lhs, rhs, tn, preferred_element_type=jnp.float32)
 
@@ -832,9 +901,9 @@ def mm_epilogue_wgrad(
     if M % bn:  # only the interpreter takes widths a block does not divide
         bn = M
     pad = -N % block
-    if pad:  # zero rows: nothing in the sums (the operand tiles are zero there too)
+    if pad:  # zero rows: nothing in the sums (a and z̄'s tiles are zero there too)
         padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
-        a, ins = padn(a), tuple(padn(t) for t in ins)
+        a, ins = padn(a), _pad_ins(kind, ins, padn)
     if num_sms is None:
         num_sms = getattr(jax.devices()[0], "core_count", None) or 132
     outs = _mm_epilogue_wgrad(
@@ -848,7 +917,7 @@ def mm_epilogue_wgrad(
         bn,
         cfg.fuse_wgrad_warps,
         cfg.fuse_wgrad_stages,
-        cfg.col_sums and kind == "zbar",
+        cfg.col_sums and kind in ("zbar", "zbar0"),
         int(num_sms),
         interpret,
     )
@@ -880,6 +949,10 @@ class PallasGemm:
         return self.cfg.fuse_wgrad
 
     @property
+    def coord_recompute(self) -> bool:  # sin z0, cos z0 formed again from x where read
+        return self.cfg.coord_recompute
+
+    @property
     def coord(self):
         """field_and_grad's coordinate layer and first head layer (`coord_sincos`), or None:
         the coordinate layer in XLA."""
@@ -888,7 +961,15 @@ class PallasGemm:
 
         def run(x, w0, b0, w1, b1, dt, rdt):
             return coord_sincos(
-                x, w0, b0, w1.astype(dt), b1, rdt, cfg=self.cfg, interpret=self.interpret
+                x,
+                w0,
+                b0,
+                w1.astype(dt),
+                b1,
+                rdt,
+                cfg=self.cfg,
+                interpret=self.interpret,
+                residuals=not self.cfg.coord_recompute,
             )
 
         return run
