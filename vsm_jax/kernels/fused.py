@@ -821,7 +821,7 @@ def _mm_epilogue_wgrad(
             else:
                 extra = [t[rows, cols] for t in ins_refs]
             if coord:  # z0 of this tile, as the coordinate kernel forms it
-                xs = tuple(r[rows] for r in refs[n_c : n_c + 3])
+                xs = tuple(t[rows] for t in refs[n_c : n_c + 3])
                 extra = [coord_tile(xs, refs[n_c + 3], refs[n_c + 4], pl.ds(0, bn)), *extra]
             acc = jnp.dot(a_, w_, preferred_element_type=jnp.float32)
             outs = FG.epilogue(kind, acc, extra, mufu, vecs)
@@ -878,14 +878,15 @@ def mm_epilogue_wgrad(
     interpret=None,
     num_sms=None,
 ):
-    """`mm_epilogue` for a backward step ("mul2", "last", "zbar") that also returns, last, a
+    """`mm_epilogue` for a backward step ("mul2", "last", "zbar", "zbar0") that also returns a
     weight-gradient term summed over all points in f32, from tiles the kernel already holds:
     a^T d for "mul2" (d = e c, its ins (e, c)) and "last" (d = c_L w_out), (K, M); h^T a for
-    "zbar" (h its third input tile), (M, K). The programs walk splits of the points (about
-    one an SM over the splits and column tiles), each keeping its share of the sum on chip
-    and writing it once; XLA adds the splits'. That term's operands then never go through
-    HBM for a separate weight-gradient GEMM. Tiles: cfg.fuse_wgrad_block points x
-    cfg.fuse_wgrad_block_n columns, K in one block."""
+    "zbar" (h its third input tile) and "zbar0" (h = sin z0, formed from x), (M, K), after
+    the step's outputs. The programs walk splits of the points (about one an SM over the
+    splits and column tiles), each keeping its share of the sum on chip and writing it once;
+    XLA adds the splits'. That term's operands then never go through HBM for a separate
+    weight-gradient GEMM. Tiles: cfg.fuse_wgrad_block points x cfg.fuse_wgrad_block_n
+    columns, K in one block."""
     if kind not in WGRAD_KINDS:
         raise ValueError(f"mm_epilogue_wgrad runs {sorted(WGRAD_KINDS)}, not {kind!r}")
     if interpret is None:
