@@ -45,7 +45,8 @@ class KernelConfig:
     # (the x-sweep's and the second adjoint's kernels into layer 0, XLA's first adjoint
     # product) form them again from x (12 bytes a point) and W0, in f32, instead of the
     # coordinate kernel writing two 128-wide bf16 tensors and those steps reading them back
-    # (by count ~0.5 GB a step at the paper batch)
+    # (by count ~0.5 GB a step at the paper batch). Measured no faster on an H200 (3.81
+    # against 3.81-3.84 ms a step with the gpu preset's fusions, one run)
     coord_recompute: bool = False
     # the weight gradients (sums over all points of a^T b, K = the point batch) in one Pallas
     # kernel a layer (`kernels.fused.wgrad_sum`): both terms of a layer's gradient in one
@@ -67,7 +68,8 @@ class KernelConfig:
     # h_{i-1}^T z̄_i in the "zbar" kernel, whose input is z̄_i and whose epilogue reads
     # h_{i-1}. Each program walks a split of the points with its share of the sum on chip
     # (K x fuse_wgrad_block_n f32), so the weight-gradient GEMMs' ~1.7 GB of reads a step
-    # at the paper batch are gone
+    # at the paper batch are gone. Measured slower on an H200 (4.89 against 3.77 ms a step
+    # with the gpu preset's fusions, one run; 128-point rows 4.49 against 3.81)
     fuse_wgrad: bool = False
     fuse_wgrad_block: int = 64  # points a row tile
     fuse_wgrad_block_n: int = 64  # output columns a program (its gradient share: K x this)
@@ -162,7 +164,9 @@ class WgmmaConfig:
     poly: tuple = ()
     # the GEMMs' operands (weight chunks and activations), "bfloat16" or "float16": the same
     # tensor-core rate, and f16's 3 more mantissa bits fit the kernel's values (activations
-    # are sines in [-1, 1], the folded weights far inside f16's range); f32 accumulation
+    # are sines in [-1, 1], the folded weights far inside f16's range); f32 accumulation.
+    # float16 puts the field ~7x closer to f32 but measured slower on an H200 (1.65e9
+    # against 1.73-1.75e9 points/s through fused_sdf, one run)
     operand: str = "bfloat16"
     # with operand float16: the `poly` blocks' polynomial in f16 pairs (two values an FMA-pipe
     # instruction, `core.sine.turn_sin_half`) after the range reduction in f32, ~6 FMA-pipe
