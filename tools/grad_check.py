@@ -54,8 +54,12 @@ def main():
 
         return jax.jit(jax.grad(loss))(p["net"])
 
-    got = grads(gemm=PallasGemm(dataclasses.replace(base, **over)))
-    ref = grads(gemm=PallasGemm(dataclasses.replace(base, **ref_over)))
+    try:  # a field KernelConfig lacks, or a bad value, named in one line
+        cfgs = [dataclasses.replace(base, **o) for o in (over, ref_over)]
+    except (TypeError, ValueError) as e:
+        ap.error(f"not a KernelConfig: {e}")
+    got = grads(gemm=PallasGemm(cfgs[0]))
+    ref = grads(gemm=PallasGemm(cfgs[1]))
     xla = grads()  # XLA's hand-written backward, bf16
     rec = {"device": jax.devices()[0].device_kind, "config": over, "reference": ref_over}
     for name, g, r, x_ in zip(

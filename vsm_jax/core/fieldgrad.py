@@ -230,11 +230,10 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
     gw[0] = jnp.einsum("pnk,pnm->km", g_bar, f32(ds[0]))  # g = d_0 W0^T
     c_bar = [(d_bar * f32(es[0])).astype(rdt)]
     recompute = cs[0] is None  # sin z0, cos z0 formed again from x where they are read
-    if recompute:  # fused by XLA into this product: z0 not in HBM
+    if recompute:  # XLA fuses them into their consumers here: z0 not in HBM
         h0, c0 = sincos(_coord_mm(x, ws[0]) + bs[0], sine)
-    else:
-        h0, c0 = hs[0], cs[0]
-    e_bar = (d_bar * f32(c0)).astype(rdt)
+        hs, cs = [h0, *hs[1:]], [c0, *cs[1:]]
+    e_bar = (d_bar * f32(cs[0])).astype(rdt)
     for i in range(L):
         if fw and (i + 1 < L or fuse_last):
             pass  # the term comes from the step below (or "last")
@@ -276,9 +275,9 @@ def _field_grad_bwd(dt, rdt, sine, gemm, saved, cot):
             if fw:
                 pass  # h_{i-1}^T z̄_i comes from the step below
             elif wgrad is None:
-                gw[i] = gw[i] + _wgrad(h0 if i == 1 else hs[i - 1], z_bar, dt)
+                gw[i] = gw[i] + _wgrad(hs[i - 1], z_bar, dt)
             else:
-                gw[i] = wgrad(pairs[i] + [(h0 if i == 1 else hs[i - 1], z_bar)], dt)
+                gw[i] = wgrad(pairs[i] + [(hs[i - 1], z_bar)], dt)
             if i == 1 and recompute:  # sin z0 and cos z0 from x in the step
                 kind, ins = "zbar0", ((x, ws[0], bs[0]), c_bar[0])
             else:

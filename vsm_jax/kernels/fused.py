@@ -417,12 +417,30 @@ def _mm_epilogue(
     return res
 
 
-def _pad_ins(kind, ins, padn):
-    """A step's input tiles padded to the row tile (a coordinate step's (x, W0, b0): x)."""
+def _pad_points(kind, a, ins, block):
+    """(pad, a, ins) with a step's point axis padded by zero rows to a multiple of block:
+    a, its input tiles ("last": f̄ (P, N) too) and a coordinate step's x; "out"'s ins is
+    w_out, a vector. Zero rows add nothing to the sums (a and the adjoints are zero there)."""
+    pad = -a.shape[1] % block
+    if not pad:
+        return 0, a, ins
+    padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
+    if kind == "out":
+        return pad, padn(a), ins
     if kind in FG.COORD_KINDS:
         x, w0, b0 = ins[0]
-        return ((padn(x), w0, b0), *(padn(t) for t in ins[1:]))
-    return tuple(padn(t) for t in ins)
+        return pad, padn(a), ((padn(x), w0, b0), *(padn(t) for t in ins[1:]))
+    return pad, padn(a), tuple(padn(t) for t in ins)
+
+
+def _check_widths(interpret, k, m, fix):
+    """The Triton blocks of the Pallas training kernels take layer widths that are powers of
+    two >= 16 (the interpreter takes any)."""
+    if not interpret and not (pallas_width(k) and pallas_width(m)):
+        raise ValueError(
+            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
+            f"(Triton blocks); got {k} -> {m}: use {fix}"
+        )
 
 
 def mm_epilogue(
@@ -440,22 +458,15 @@ def mm_epilogue(
     if interpret is None:
         interpret = not _on_gpu()
     P, N, K = a.shape
-    if not interpret and not (pallas_width(K) and pallas_width(w.shape[1])):
-        raise ValueError(
-            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
-            f"(Triton blocks); got {K} -> {w.shape[1]}: use grad_impl='manual'"
-        )
-    pad = -N % block
-    if pad:  # zero rows: nothing in the sums ("last": f̄ (P, N) too; "out": w_out is a vector)
-        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
-        a, ins = padn(a), ins if kind == "out" else _pad_ins(kind, ins, padn)
+    _check_widths(interpret, K, w.shape[1], "grad_impl='manual'")
+    pad, a, ins = _pad_points(kind, a, tuple(ins), block)
     bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
     outs = _mm_epilogue(
         kind,
         a,
         w,
         b,
-        tuple(ins),
+        ins,
         out_dtype,
         block,
         cfg.num_warps,
@@ -515,8 +526,7 @@ def _coord_sincos(
     # the pose's row of b1
     specs = [pts, pts, pts, full((4, C)), full((C,)), spec((C, bn), lambda i, j: (0, j))]
     specs.append(spec((None, bn), lambda i, j: (i // T, j)))
-    x2 = x.reshape(P * N, 3)
-    args = [x2[:, 0], x2[:, 1], x2[:, 2], jnp.pad(w0, ((0, 1), (0, 0))), b0, w1, b1]
+    args = _coord_args((x, w0, b0), P * N) + [w1, b1]
     sin_cos = (
         (jnp.sin, jnp.cos)
         if interpret
@@ -600,11 +610,7 @@ def coord_sincos(
             f"{x.shape}, w0 {w0.shape}, b0 {b0.shape}, w1 {w1.shape}"
         )
     P, N, _ = x.shape
-    if not interpret and not (pallas_width(C) and pallas_width(M)):
-        raise ValueError(
-            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
-            f"(Triton blocks); got {C} -> {M}: use KernelConfig(fuse_coord=False)"
-        )
+    _check_widths(interpret, C, M, "KernelConfig(fuse_coord=False)")
     pad = -N % cfg.block
     xp = jnp.pad(x, ((0, 0), (0, pad), (0, 0))) if pad else x
     outs = _coord_sincos(
@@ -718,7 +724,7 @@ def wgrad_sum(pairs, dt, *, cfg: KernelConfig = KernelConfig(), interpret=None, 
         return jnp.pad(t, ((0, pad), (0, 0))) if pad else t
 
     if num_sms is None:
-        num_sms = getattr(jax.devices()[0], "core_count", None) or 132
+        num_sms = wgmma._num_sms()
     return _wgrad_sum(
         tuple((rows(a), rows(b)) for a, b in pairs),
         bk,
@@ -811,6 +817,7 @@ def _mm_epilogue_wgrad(
         ins_refs = refs[n_in - n_ins : n_in]
         out_refs, sum_refs = refs[n_in : n_in + n_out], refs[n_in + n_out : -1]
         mufu = None if interpret else (lambda z: (_mufu("sin", z), _mufu("cos", z)))
+        sin = jnp.sin if interpret else functools.partial(_mufu, "sin")
 
         def body(c, wg):
             r = start + c
@@ -829,7 +836,6 @@ def _mm_epilogue_wgrad(
                 o_ref[rows, cols] = o.astype(o_ref.dtype)
             for o_ref, o in zip(sum_refs, (outs[0], outs[-1])[:n_sums]):
                 o_ref[pl.ds(r, 1), cols] = jnp.sum(o, axis=0)[None, :]
-            sin = jnp.sin if interpret else functools.partial(_mufu, "sin")
             d = _wgrad_operand(kind, extra, vecs, sin).astype(a_.dtype)
             lhs, rhs = (a_, d) if aT else (d, a_)
             return wg + jax.lax.dot_general(lhs, rhs, tn, preferred_element_type=jnp.float32)
@@ -893,26 +899,19 @@ def mm_epilogue_wgrad(
         interpret = not _on_gpu()
     P, N, K = a.shape
     M = w.shape[1]
-    if not interpret and not (pallas_width(K) and pallas_width(M)):
-        raise ValueError(
-            f"the Pallas training kernels need layer widths that are powers of two >= 16 "
-            f"(Triton blocks); got {K} -> {M}: use KernelConfig(fuse_wgrad=False)"
-        )
+    _check_widths(interpret, K, M, "KernelConfig(fuse_wgrad=False)")
     block, bn = cfg.fuse_wgrad_block, min(cfg.fuse_wgrad_block_n, M)
     if M % bn:  # only the interpreter takes widths a block does not divide
         bn = M
-    pad = -N % block
-    if pad:  # zero rows: nothing in the sums (a and z̄'s tiles are zero there too)
-        padn = lambda t: jnp.pad(t, ((0, 0), (0, pad)) + ((0, 0),) * (t.ndim - 2))  # noqa: E731
-        a, ins = padn(a), _pad_ins(kind, ins, padn)
+    pad, a, ins = _pad_points(kind, a, tuple(ins), block)
     if num_sms is None:
-        num_sms = getattr(jax.devices()[0], "core_count", None) or 132
+        num_sms = wgmma._num_sms()
     outs = _mm_epilogue_wgrad(
         kind,
         a,
         w,
         b,
-        tuple(ins),
+        ins,
         out_dtype,
         block,
         bn,
