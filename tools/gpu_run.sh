@@ -84,6 +84,10 @@
 #   rate [ITERS]         tools/wgmma_rate.py: the tensor cores' and the MUFU's rates for the
 #                        forward kernel's blocks alone, and GEMMs beside another warpgroup's
 #                        sines (ITERS: 4000) -> wgmma_rate.jsonl
+#   tune [ARGS]          tools/tile_tune.py: every Pallas step of the train step timed alone under
+#                        each candidate tile layout (ARGS e.g. --budget 300), then the step
+#                        through the fastest (bench-train, VARIANTS default
+#                        P,P-tiles,P with P the gpu preset's) -> tile_tune.json, bench JSON
 #   ncu [CONFIG...]      the forward kernel under Nsight Compute, one process per configuration
 #                        (default: wgmma wgmma:serial:cl2:r232), NCU_POINTS (4194304) points: the
 #                        third launch's speed of light, pipe and warp-stall sections and the
@@ -115,7 +119,7 @@ while [ $# -gt 0 ]; do
 done
 [ $# -ge 1 ] || { echo "gpu_run.sh: error: name a job (--list shows them)" >&2; exit 2; }
 JOB=$1; shift
-JOBS=" ncu rate warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
+JOBS=" tune ncu rate warp info test collect-10k bench-render train-gpu losses precision bench-collect bench-train xla-flags bench-query bench-eval bench-plan bench-damage bench-scaling damage profile probe speed robots depth-check "
 case $JOBS in
   *" $JOB "*) ;;
   *) echo "gpu_run.sh: error: unknown job '$JOB' (--list shows the jobs)" >&2; exit 2 ;;
@@ -341,6 +345,11 @@ case $JOB in
     pack ;;
   speed)
     step speed.log "$PY" tools/gpu_speed.py "$W" --budget "${BUDGET:-400}" "$@" ;;
+  tune)
+    step tune.log "$PY" tools/tile_tune.py "$W/tile_tune.json" "$@"
+    P=bf16-pallas-fuselast-fuseout-fusecoord
+    [ -e "$W/tile_tune.json" ] && step bench.log "$PY" -m experiments.bench train --steps-per-call 5 \
+      --variants "${VARIANTS:-$P,$P-tiles,$P}" --tiles "$W/tile_tune.json" --out "$W" ;;
   rate)
     step rate.log "$PY" tools/wgmma_rate.py "$W" "${1:-4000}" ;;
   ncu)

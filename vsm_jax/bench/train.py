@@ -21,7 +21,8 @@ program on 8 warps); insfirst = the epilogue's residual tiles read before the GE
 that hold their operands (KernelConfig.fuse_wgrad; fusewgb128n64s3: its row tile, columns and
 stages); recoord = sin z0 and cos z0 formed again from x where they are read
 (KernelConfig.coord_recompute); unroll = the call's steps unrolled in its scan
-(TrainConfig.scan_unroll). Each row reports its GEMM TFLOP/s and the fraction of the bf16
+(TrainConfig.scan_unroll); tiles = the per-step tiles of a tools/tile_tune.py record
+(KernelConfig.tiles, from --tiles FILE). Each row reports its GEMM TFLOP/s and the fraction of the bf16
 peak."""
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import numpy as np
 from vsm_jax.bench.util import fake_dataset, on_gpu, timed, write_json
 from vsm_jax.core.losses import LossConfig
 from vsm_jax.core.model import ModelConfig
-from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.kernels.config import KernelConfig, load_tiles
 from vsm_jax.training import loop as T
 
 # dense bf16 tensor-core peak of an H100 SXM (and an H200: the same chip), TFLOP/s
@@ -58,6 +59,8 @@ class TrainBenchConfig:
     loss: str = "metric"  # "metric" or "paper"
     variants: str = "default,bf16,bf16-fastsin,autodiff,autodiff-bf16-fastsin"  # comma list
     out: str = "bench"  # directory of the JSON record
+    # a tile table of tools/tile_tune.py, for the variants with "-tiles" in their name
+    tiles: str = ""
 
 
 def bench_step(model_cfg, cfg, loss_cfg, ds, precision=None):
@@ -159,10 +162,18 @@ def run(c: TrainBenchConfig = TrainBenchConfig(), log=print) -> dict:
     )
     loss_cfg = LossConfig(kind=c.loss)
     loss_cfg.weights()  # an unknown loss kind fails before any compile
+    variants = c.variants.split(",")
+    table = ()
+    if any("-tiles" in v for v in variants):  # a bad table fails before any compile
+        if not c.tiles:
+            raise ValueError("the -tiles variants need --tiles FILE (a tools/tile_tune.py record)")
+        table = load_tiles(c.tiles)
     ds = fake_dataset()
     rows = []
-    for v in c.variants.split(","):
+    for v in variants:
         mcfg, vcfg, prec = variant_configs(v, cfg)
+        if "-tiles" in v:  # the per-step tiles measured on this card
+            vcfg = dataclasses.replace(vcfg, kernel=dataclasses.replace(vcfg.kernel, tiles=table))
         try:
             first, step_s, loss = bench_step(mcfg, vcfg, loss_cfg, ds, prec)
         except Exception as e:  # one variant failing (e.g. a kernel that does not compile)

@@ -23,7 +23,7 @@ from vsm_jax.core.model import ModelConfig
 from vsm_jax.data.collect import CollectConfig
 from vsm_jax.data.render import BACKENDS
 from vsm_jax.evaluation.runs import summary_lines, train_run
-from vsm_jax.kernels.config import KernelConfig
+from vsm_jax.kernels.config import KernelConfig, load_tiles
 from vsm_jax.training.loop import GRAD_IMPLS, TrainConfig
 from vsm_jax.training.presets import PRESETS, TrainPreset
 
@@ -90,6 +90,13 @@ def build_parser():
         defaults={k: v.train.kernel for k, v in presets.items()},
         title="Pallas train-step kernels, --grad-impl fused (KernelConfig)",
     )
+    p.add_argument(
+        "--kernel-tiles",
+        dest="kernel_tile_table",  # not config_from_args' kernel_tiles: a file, not the table
+        metavar="FILE",
+        help="per-step tiles of the Pallas kernels measured on this card: the JSON record of "
+        "tools/tile_tune.py (KernelConfig.tiles)",
+    )
     add_config_args(
         p,
         CollectConfig,
@@ -110,7 +117,10 @@ def preset_from_args(a) -> TrainPreset:
         loss=config_from_args(a, pre.loss, "loss-"),
         train=dataclasses.replace(
             config_from_args(a, pre.train),
-            kernel=config_from_args(a, pre.train.kernel, "kernel-"),
+            kernel=dataclasses.replace(
+                config_from_args(a, pre.train.kernel, "kernel-"),
+                **({"tiles": load_tiles(a.kernel_tile_table)} if a.kernel_tile_table else {}),
+            ),
         ),
         collect=config_from_args(a, pre.collect, "collect-"),
     )

@@ -5,6 +5,52 @@ from __future__ import annotations
 
 import dataclasses
 
+TILE_FIELDS = ("block", "block_n", "block_k", "num_warps", "stages")  # a `tiles` entry's values
+
+
+def _check_tiles(tiles) -> None:
+    if not isinstance(tiles, tuple):
+        raise ValueError(f"KernelConfig.tiles must be a tuple of entries, got {tiles!r}")
+    for t in tiles:
+        ok = isinstance(t, tuple) and len(t) == 6 and isinstance(t[0], str) and t[0]
+        pow2 = lambda v: isinstance(v, int) and v >= 16 and not v & (v - 1)  # noqa: E731
+        ok = ok and pow2(t[1]) and all(v is None or pow2(v) for v in t[2:4])
+        ok = ok and all(isinstance(v, int) and v >= 1 for v in t[4:6])
+        if not ok:
+            raise ValueError(
+                f"KernelConfig.tiles entries are (step, block, block_n, block_k, num_warps, "
+                f"stages) with powers of two >= 16 for the blocks (None: the whole width); "
+                f"got {t!r}"
+            )
+
+
+def load_tiles(path) -> tuple:
+    """The `tiles` table of a `tools/tile_tune.py` record (JSON: {"tiles": [[key, block,
+    block_n, block_k, num_warps, stages], ...], ...}), checked; a clear error for a missing,
+    corrupt or foreign file."""
+    import json
+
+    try:
+        with open(path) as f:
+            rec = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the tile table ({e.strerror or e})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"{path}: not a tile table, invalid JSON ({e.msg}, line {e.lineno})"
+        ) from None
+    rows = rec.get("tiles") if isinstance(rec, dict) else None
+    if not isinstance(rows, list):
+        raise ValueError(
+            f"{path}: not a tile table (no 'tiles' list; tools/tile_tune.py writes one)"
+        )
+    tiles = tuple(tuple(r) if isinstance(r, list) else r for r in rows)
+    try:
+        _check_tiles(tiles)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return tiles
+
 
 @dataclasses.dataclass(frozen=True)
 class KernelConfig:
@@ -83,8 +129,25 @@ class KernelConfig:
     sweeps: bool = False
     sweep_block: int = 64  # points a program
     sweep_warps: int = 4
+    # per-step tiles that replace the ones above for one step of the sweeps: entries (key,
+    # block, block_n, block_k, num_warps, stages), key a step's kind ("zbar", "coord" for
+    # the coordinate kernel, ...) or kind:KxM for one GEMM shape of it ("zbar:256x128");
+    # block_n or block_k None for the whole width. `tools/tile_tune.py` times each step's
+    # kernel alone on the card and writes the fastest as this table (`load_tiles`)
+    tiles: tuple = ()
+
+    def for_step(self, kind: str, k: int, m: int) -> KernelConfig:
+        """This config with the tiles that `tiles` names for step `kind` of a K x M GEMM
+        (kind:KxM before kind), or itself."""
+        table = {t[0]: t[1:] for t in self.tiles}
+        hit = table.get(f"{kind}:{k}x{m}", table.get(kind))
+        if hit is None:
+            return self
+        fields = dict(zip(TILE_FIELDS, hit))
+        return dataclasses.replace(self, tiles=(), **fields)
 
     def __post_init__(self):
+        _check_tiles(self.tiles)
         for name in (
             "block",
             "num_warps",

@@ -453,11 +453,12 @@ def mm_epilogue(
     (zero rows, which add nothing to col_sums); cfg: the tiles. With cfg.col_sums the "zbar"
     kernel also returns its output's sums over each pose's points, (P, M) f32, taken in the
     kernel from the f32 values (saves XLA a pass over the output for a bias gradient)."""
+    P, N, K = a.shape
+    cfg = cfg.for_step(kind, K, w.shape[1])  # a tile table's entry for this step, if any
     block = cfg.block
     col_sums = cfg.col_sums and kind in ("zbar", "zbar0")  # ("last" always returns its two)
     if interpret is None:
         interpret = not _on_gpu()
-    P, N, K = a.shape
     _check_widths(interpret, K, w.shape[1], "grad_impl='manual'")
     pad, a, ins = _pad_points(kind, a, tuple(ins), block)
     bk = cfg.block_k if cfg.block_k and K % cfg.block_k == 0 and K > cfg.block_k else None
@@ -611,6 +612,7 @@ def coord_sincos(
         )
     P, N, _ = x.shape
     _check_widths(interpret, C, M, "KernelConfig(fuse_coord=False)")
+    cfg = cfg.for_step("coord", C, M)
     pad = -N % cfg.block
     xp = jnp.pad(x, ((0, 0), (0, pad), (0, 0))) if pad else x
     outs = _coord_sincos(
