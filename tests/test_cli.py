@@ -128,6 +128,8 @@ def test_bad_training_options_are_refused_upfront(env, data, tmp_path, capsys):
         (["--max-minutes", "0"], "max_minutes must be > 0; got 0.0"),
         (["--steps", "x"], "argument --steps: invalid int value: 'x'"),
         (["--resume", "--overwrite"], "argument --overwrite: not allowed with argument --resume"),
+        (["--kernel-tiles", str(tmp_path / "none.json")], "cannot read the tile table"),
+        (["--kernel-tiles", str(data / "meta.json")], "not a tile table (no 'tiles' list"),
     ):
         with pytest.raises(SystemExit) as e:
             train_cli.entrypoint(["--data", str(data), "--out", str(out), *TINY, *args])
@@ -193,6 +195,12 @@ def test_help_exits_zero_and_names_the_command(env, capsys):
     with pytest.raises(SystemExit) as e:
         bench.entrypoint(["train", "--help"])
     assert e.value.code == 0 and capsys.readouterr().out.startswith("usage: vsm-jax bench train")
+    # a -tiles variant without its table fails before any compile, in one line
+    with pytest.raises(SystemExit) as e:
+        bench.entrypoint(["train", "--variants", "bf16-pallas-tiles", "--out", "/nonexistent"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "the -tiles variants need --tiles FILE" in err, err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_import_prints_nothing(env):

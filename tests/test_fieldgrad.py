@@ -182,6 +182,21 @@ def test_bad_input(setup):
             "fuse_wgrad_block": 16,
             "fuse_wgrad_block_n": 16,
         },
+        {
+            "block_n": 16,
+            "block_k": 16,
+            "fuse_last": True,
+            "fuse_out": True,
+            "fuse_coord": True,
+            # a table entry per kind and one for a GEMM shape: other tiles and paddings
+            # (40 points a pose to 64 for the 32-point steps) than their neighbours'
+            "tiles": (
+                ("zbar", 32, 16, None, 4, 1),
+                ("mul2:32x48", 16, 16, 16, 4, 2),
+                ("coord", 32, 16, 16, 4, 2),
+                ("last", 16, None, None, 4, 1),
+            ),
+        },
     ],
     ids=[
         "one-k-row-first-xla-sums",
@@ -196,6 +211,7 @@ def test_bad_input(setup):
         "every-fusion-and-weight-grads-in-kernels",
         "coordinate-sines-formed-again",
         "every-fusion-and-coordinate-sines-formed-again",
+        "per-step-tiles",
     ],
 )
 def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
@@ -215,7 +231,8 @@ def test_pallas_epilogue_kernels_match_autodiff(setup, tile):
     each layer's weight gradient summed inside the "mul2"/"last" and "zbar" kernels
     (`fuse_wgrad`: 16-point row tiles walked in splits, 16-column shares), without and with
     the other fusions; and with sin z0 and cos z0 not kept but formed again from x by the
-    steps that read them (`coord_recompute`), alone and with every other fusion."""
+    steps that read them (`coord_recompute`), alone and with every other fusion; and with
+    a per-step tile table (`tiles`)."""
     from vsm_jax.kernels.config import KernelConfig
     from vsm_jax.kernels.fused import PallasGemm
 

@@ -1139,6 +1139,145 @@ def test_residual_tiles_load_before_the_gemm_with_ins_first():
         assert len(before) == (3 if first else 0), (first, len(before), len(loads))
 
 
+def _kernel_launches(text):
+    """(name, grid_x, grid_y, num_stages, num_warps) of each Pallas Triton call in lowered text."""
+    pat = (
+        r"grid_x = (\d+) : i32, grid_y = (\d+) : i32.*?name = \"(\w+)\", "
+        r"num_stages = (\d+) : i32, num_warps = (\d+) : i32"
+    )
+    return [(n, int(x), int(y), int(st), int(w)) for x, y, n, st, w in re.findall(pat, text)]
+
+
+def test_tile_table_reaches_each_step_kernel_for_cuda():
+    """`KernelConfig.tiles` at the paper batch, lowered for CUDA: the entry for one GEMM shape
+    of a step ("zbar:256x256": 128-point, 64-column tiles, 8 warps, 2 stages) sets that
+    kernel's grid (307,200 / 128 row tiles, 256 / 64 column tiles) and launch, the same step
+    at another shape (256 -> 128) keeps the defaults (64 x 128 tiles, 4 warps, 3 stages), and
+    a kind's entry ("coord") sets the coordinate kernel's."""
+    from vsm_jax.kernels.config import KernelConfig
+
+    cfg = KernelConfig(
+        fuse_coord=True, tiles=(("zbar:256x256", 128, 64, 64, 8, 2), ("coord", 32, 256, 32, 8, 4))
+    )
+    sd = jax.ShapeDtypeStruct
+    act = sd((32, 9600, 256), jnp.bfloat16)
+
+    def zbar(a, w, *ins):
+        return fused.mm_epilogue("zbar", a, w, None, ins, jnp.bfloat16, cfg=cfg, interpret=False)
+
+    wide = jax.jit(zbar).trace(act, sd((256, 256), jnp.bfloat16), act, act, act)
+    half = sd((32, 9600, 128), jnp.bfloat16)
+    narrow = jax.jit(zbar).trace(act, sd((256, 128), jnp.bfloat16), half, half, half)
+    coord = jax.jit(
+        lambda *o: fused.coord_sincos(*o, jnp.bfloat16, cfg=cfg, interpret=False)
+    ).trace(
+        sd((32, 9600, 3), jnp.float32),
+        sd((3, 128), jnp.float32),
+        sd((128,), jnp.float32),
+        sd((128, 256), jnp.bfloat16),
+        sd((32, 256), jnp.float32),
+    )
+    got = [
+        _kernel_launches(t.lower(lowering_platforms=("cuda",)).as_text())
+        for t in (wide, narrow, coord)
+    ]
+    # column-first order: grid x the column tiles, grid y the row tiles
+    assert got[0] == [("epilogue_zbar", 256 // 64, 307200 // 128, 2, 8)]
+    assert got[1] == [("epilogue_zbar", 307200 // 64, 1, 3, 4)]  # one column tile: rows in x
+    # one column tile of 256 (grid x 1; then the row tiles run first), 32-point rows
+    assert got[2] == [("epilogue_coord", 307200 // 32, 1, 4, 8)]
+
+
+def test_tile_tables_from_files_and_bad_entries(tmp_path):
+    """`load_tiles` reads the tuner's record; a missing, corrupt or foreign file and a bad
+    entry each fail in one line that names the problem."""
+    import json
+
+    from vsm_jax.kernels.config import KernelConfig, load_tiles
+
+    good = tmp_path / "tiles.json"
+    good.write_text(json.dumps({"tiles": [["zbar:256x128", 64, 64, None, 4, 1]], "sites": []}))
+    assert load_tiles(good) == (("zbar:256x128", 64, 64, None, 4, 1),)
+    cfg = KernelConfig(tiles=load_tiles(good))
+    assert (
+        cfg.for_step("zbar", 256, 128).block_n == 64 and cfg.for_step("zbar", 256, 128).tiles == ()
+    )
+    assert cfg.for_step("zbar", 256, 256) is cfg
+    (tmp_path / "corrupt.json").write_text('{"tiles": [')
+    (tmp_path / "foreign.json").write_text('{"results": []}')
+    (tmp_path / "bad.json").write_text('{"tiles": [["zbar", 48, 64, 64, 4, 3]]}')
+    for name, msg in [
+        ("missing.json", "cannot read"),
+        ("corrupt.json", "invalid JSON"),
+        ("foreign.json", "no 'tiles' list"),
+        ("bad.json", "powers of two"),
+    ]:
+        with pytest.raises(ValueError, match=msg) as e:
+            load_tiles(tmp_path / name)
+        assert "\n" not in str(e.value) and name in str(e.value)
+    for bad in [
+        (("zbar", 64, 128, 64, 0, 3),),
+        ("zbar", 64, 128, 64, 4, 3),
+        (("", 64, 64, 64, 4, 3),),
+    ]:
+        with pytest.raises(ValueError, match="KernelConfig.tiles"):
+            KernelConfig(tiles=bad)
+
+
+def test_tile_tuner_rejects_layouts_that_differ_from_xla(trained, monkeypatch):
+    """tools/tile_tune.py at a small batch (interpreted): it finds the preset's ten step kinds
+    and shapes (the counts the step calls them), checks every layout against XLA's form of
+    the step, and a layout whose kernel is wrong (its first output scaled by 1.1 here) is
+    rejected and never chosen, however fast."""
+    import sys
+    from pathlib import Path
+
+    from vsm_jax.kernels.fused import PallasGemm
+    from vsm_jax.training.presets import get_preset
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    try:
+        import tile_tune
+    finally:
+        sys.path.pop(0)
+    broken = (32, 64, 64, 4, 2)
+    monkeypatch.setattr(tile_tune, "CANDIDATES", ((64, 128, 64, 4, 3), broken))
+    call = PallasGemm.__call__
+
+    def wrong(self, kind, a, w, b, ins, dt, rdt, sine):
+        out = call(self, kind, a, w, b, ins, dt, rdt, sine)
+        if self.cfg.tiles and tuple(self.cfg.tiles[0][1:]) == broken:
+            out = (out[0] * 1.1, *out[1:])
+        return out
+
+    monkeypatch.setattr(PallasGemm, "__call__", wrong)
+    rec = tile_tune.tune(
+        trained, get_preset("gpu").train.kernel, 1, 64, 1e9, 1, 0.03, log=lambda s: None
+    )
+    keys = {r["key"]: r["calls"] for r in rec["sites"]}
+    assert keys == {
+        "coord:128x256": 1,
+        "sincos:256x256": 1,
+        "out:256x256": 1,
+        "mul:256x256": 2,
+        "mul:256x128": 1,
+        "mul2:128x256": 1,
+        "mul2:256x256": 1,
+        "last:256x256": 1,
+        "zbar:256x256": 2,
+        "zbar:256x128": 1,
+    }
+    for r in rec["sites"]:
+        default, other = r["candidates"]
+        assert default["ok"] and default["rel_err"] < 0.03, r
+        if r["key"].startswith("coord"):  # the coordinate kernel is no PallasGemm call: right
+            assert other["ok"]
+        else:
+            assert not other["ok"] and other["rel_err"] > 0.05, r
+            assert (r["best"]["block"], r["best"]["block_n"]) == (64, 128)
+    assert len(rec["tiles"]) == 10
+
+
 def test_output_layer_kernel_lowers_for_cuda():
     """The "out" step's kernel (KernelConfig.fuse_out) at the paper batch lowers through
     Pallas' Triton backend for CUDA: three bf16 tiles out (sin z, cos z, d_L) and a row of

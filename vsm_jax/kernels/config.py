@@ -70,7 +70,9 @@ class KernelConfig:
     # pass over the output)
     col_sums: bool = True
     # the epilogue's input tiles (residuals) read before the GEMM's K loop rather than after
-    # it, so their HBM reads overlap the loop; they then take registers through it
+    # it, so their HBM reads overlap the loop; they then take registers through it.
+    # Measured slower on an H200 (4.07 against 3.88-3.97 ms a step with the gpu preset's
+    # fusions, one run)
     ins_first: bool = False
     # the last layer's adjoint in one kernel ("last" step of core.fieldgrad): z̄_L and the
     # sums for its bias and the output weights straight from the GEMM, instead of d̄_L in f32
@@ -233,7 +235,9 @@ class WgmmaConfig:
     operand: str = "bfloat16"
     # with operand float16: the `poly` blocks' polynomial in f16 pairs (two values an FMA-pipe
     # instruction, `core.sine.turn_sin_half`) after the range reduction in f32, ~6 FMA-pipe
-    # instructions a sine instead of ~9
+    # instructions a sine instead of ~9. Measured slower on an H200 (1.51e9 points/s on three
+    # of the seven sine blocks, 1.68e9 on the coordinate layer's, against 1.78-1.80e9 for the
+    # default, one run)
     poly_half: bool = False
     # activations to bf16 by integer rounding (add half an ulp, keep the high 16 bits: ALU
     # ops) instead of the F2FP conversion; rounds half away from zero rather than to even

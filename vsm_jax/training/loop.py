@@ -54,7 +54,8 @@ class TrainConfig:
     warmup_steps: int = 100  # steps of linear warm-up before the cosine decay
     steps_per_call: int = 50  # steps per host call, run in lax.scan
     # steps a scan iteration runs (lax.scan's unroll): the loop's per-iteration work (its
-    # condition, read back by the host) once per this many steps, one flat graph between
+    # condition, read back by the host) once per this many steps, one flat graph between.
+    # Measured slower on an H200 (5 steps unrolled: 4.90 against 3.88-3.97 ms a step, one run)
     scan_unroll: int = 1
     val_every: int = 500  # steps between validation losses
     ckpt_every: int = 1000  # steps between checkpoints (and one at the end)
