@@ -1252,8 +1252,17 @@ def test_tile_tuner_rejects_layouts_that_differ_from_xla(trained, monkeypatch):
 
     monkeypatch.setattr(PallasGemm, "__call__", wrong)
     rec = tile_tune.tune(
-        trained, get_preset("gpu").train.kernel, 1, 64, 1e9, 1, 0.03, log=lambda s: None
+        trained,
+        get_preset("gpu").train.kernel,
+        1,
+        64,
+        1e9,
+        1,
+        0.03,
+        log=lambda s: None,
+        stream_bytes=1 << 20,
     )
+    assert rec["stream_gb_per_s"] > 0
     keys = {r["key"]: r["calls"] for r in rec["sites"]}
     assert keys == {
         "coord:128x256": 1,

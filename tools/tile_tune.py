@@ -8,7 +8,8 @@ checked against XLA's form of the same step, and the fastest layout per step bec
         [--budget 300] [--reps 20]
 
 --config: KernelConfig fields over the gpu preset's (fuse_last, fuse_out, fuse_coord). OUT
-holds every site's timings, its bytes by count and the rate they give, and "tiles", which
+holds the card's streaming rate (XLA's y = 2 x, the same timing), every site's timings, its
+bytes by count, the rate they give and its fraction of the streaming rate, and "tiles", which
 `KernelConfig.tiles` / `kernels.config.load_tiles`, `vsm-jax train --kernel-tiles OUT` and
 the train bench's `-tiles` variants (`--tiles OUT`) read. On a CPU the kernels run in Pallas'
 interpreter: the check of each layout against XLA holds there, the timings mean nothing.
@@ -185,9 +186,19 @@ def _nbytes(tree):
     return sum(int(np.prod(t.shape)) * jnp.dtype(t.dtype).itemsize for t in jax.tree.leaves(tree))
 
 
-def tune(p, base, poses, points, budget, reps, tol, log=print):
+def stream_rate(nbytes, reps):
+    """The card's streaming rate by the same timing: bytes read and written a second by XLA's
+    y = 2 x over nbytes of bf16 (one read, one write), the reference for the kernels' rates."""
+    x = jnp.ones((nbytes // 2,), jnp.bfloat16)
+    sec, _ = _seconds(jax.jit(lambda t: t * 2), (x,), reps)
+    return 2 * nbytes / sec
+
+
+def tune(p, base, poses, points, budget, reps, tol, log=print, stream_bytes=1 << 30):
     """The record tools/tile_tune.py writes (see the module docstring)."""
     t_end = time.perf_counter() + budget
+    stream = stream_rate(stream_bytes, reps)
+    log(f"streaming rate (XLA, y = 2 x over {stream_bytes / 1e9:.2f} GB): {stream / 1e9:.0f} GB/s")
     sites = step_sites(p, base, poses, points)
     rows, tiles = [], []
     for i, (kind, key, specs, dt, rdt, calls) in enumerate(sites):
@@ -215,6 +226,7 @@ def tune(p, base, poses, points, budget, reps, tol, log=print):
                 row["bytes"] = _nbytes(ops) + _nbytes(out)
             entry.update(ms=sec * 1e3, rel_err=err, ok=err <= tol)
             entry["gb_per_s"] = row["bytes"] / sec / 1e9
+            entry["of_stream"] = row["bytes"] / sec / stream
             row["candidates"].append(entry)
             log(
                 f"{key:18s} {cand}  {sec * 1e3:7.3f} ms  {entry['gb_per_s']:7.0f} GB/s by "
@@ -238,6 +250,7 @@ def tune(p, base, poses, points, budget, reps, tol, log=print):
         "poses": poses,
         "points_per_pose": points,
         "base": {k: v for k, v in dataclasses.asdict(base).items() if k != "tiles"},
+        "stream_gb_per_s": stream / 1e9,
         "sites": rows,
         "kernels_ms_default": total(lambda r: r["candidates"][0]["ms"]),
         "kernels_ms_tuned": total(lambda r: r.get("best", r["candidates"][0])["ms"]),
