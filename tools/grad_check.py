@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vsm_jax
+from vsm_jax.bench.util import model_batch
 from vsm_jax.core import model as M
 from vsm_jax.core.fieldgrad import field_and_grad
 from vsm_jax.kernels.fused import PallasGemm
@@ -36,13 +37,8 @@ def main():
     out, over, ref_over = args.out, args.config, args.reference
     p = vsm_jax.load_pretrained()
     base = get_preset("gpu").train.kernel
-    kx, ka, kw = jax.random.split(jax.random.PRNGKey(0), 3)
-    lo, hi = p["norm"]["box_min"], p["norm"]["box_max"]
-    x = jax.random.uniform(kx, (args.poses, args.points, 3), minval=lo, maxval=hi)
-    n_j = p["net"]["kin_0"]["kernel"].shape[0]
-    a = jax.random.uniform(
-        ka, (args.poses, n_j), minval=p["norm"]["joint_lower"], maxval=p["norm"]["joint_upper"]
-    )
+    kb, kw = jax.random.split(jax.random.PRNGKey(0))
+    x, a = model_batch(p, args.poses, args.points, kb)
     wf = jax.random.normal(kw, x.shape[:2])
 
     def grads(**fg):

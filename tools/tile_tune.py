@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vsm_jax
+from vsm_jax.bench.util import model_batch
 from vsm_jax.core import fieldgrad as FG
 from vsm_jax.core import model as M
 from vsm_jax.kernels.config import TILE_FIELDS
@@ -83,22 +84,10 @@ def _specs(tree):
     return jax.tree.map(lambda t: jax.ShapeDtypeStruct(t.shape, t.dtype), tree)
 
 
-def _batch(p, poses, points, seed=0):
-    """The shipped model's points in the scene box and random poses, as grad_check takes them."""
-    kx, ka = jax.random.split(jax.random.PRNGKey(seed))
-    lo, hi = p["norm"]["box_min"], p["norm"]["box_max"]
-    x = jax.random.uniform(kx, (poses, points, 3), minval=lo, maxval=hi)
-    n_j = p["net"]["kin_0"]["kernel"].shape[0]
-    a = jax.random.uniform(
-        ka, (poses, n_j), minval=p["norm"]["joint_lower"], maxval=p["norm"]["joint_upper"]
-    )
-    return x, a
-
-
 def step_sites(p, base, poses, points):
     """The train step's Pallas steps: [(kind, key "kind:KxM", operand specs, dt, rdt, calls)],
     one entry per distinct kind and shapes, calls = how often the step makes it."""
-    x, a = _batch(p, poses, points)
+    x, a = model_batch(p, poses, points, jax.random.PRNGKey(0))
     rec = _Recorder(base)
 
     def loss(net):

@@ -1,6 +1,6 @@
 """What every benchmark shares: the machine's name, timing with compile apart, the JSON
-record, and a synthetic dataset of the training arrays' shapes (the step's cost does not
-depend on the values)."""
+record, a synthetic dataset of the training arrays' shapes (the step's cost does not
+depend on the values), and a model's random batch."""
 
 from __future__ import annotations
 
@@ -87,3 +87,14 @@ def fake_dataset(n_poses=64, P=8192, M=8192, J=4, seed=0):
         index=np.arange(n_poses),
         path="<fake>",
     )
+
+
+def model_batch(params: dict, poses: int, points: int, key):
+    """Points uniform in a model's scene box (P, N, 3) metres and joint vectors uniform within
+    its joint limits (P, J) radians: a batch for the kernel tools' checks and timings."""
+    kx, ka = jax.random.split(key)
+    n = params["norm"]
+    x = jax.random.uniform(kx, (poses, points, 3), minval=n["box_min"], maxval=n["box_max"])
+    j = params["net"]["kin_0"]["kernel"].shape[0]
+    a = jax.random.uniform(ka, (poses, j), minval=n["joint_lower"], maxval=n["joint_upper"])
+    return x, a
