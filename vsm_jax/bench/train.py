@@ -22,8 +22,8 @@ that hold their operands (KernelConfig.fuse_wgrad; fusewgb128n64s3: its row tile
 stages); recoord = sin z0 and cos z0 formed again from x where they are read
 (KernelConfig.coord_recompute); unroll = the call's steps unrolled in its scan
 (TrainConfig.scan_unroll); tiles = the per-step tiles of a tools/tile_tune.py record
-(KernelConfig.tiles, from --tiles FILE). Each row reports its GEMM TFLOP/s and the fraction of the bf16
-peak."""
+(KernelConfig.tiles, from --tiles FILE). Each row reports its GEMM TFLOP/s and the fraction
+of the bf16 peak."""
 
 from __future__ import annotations
 

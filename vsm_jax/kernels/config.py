@@ -4,8 +4,17 @@ cache sees it, so two configs never share a compiled step."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 TILE_FIELDS = ("block", "block_n", "block_k", "num_warps", "stages")  # a `tiles` entry's values
+
+
+def _num(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _pow2(v) -> bool:  # a Triton block
+    return _num(v) and v >= 16 and not v & (v - 1)
 
 
 def _check_tiles(tiles) -> None:
@@ -13,13 +22,13 @@ def _check_tiles(tiles) -> None:
         raise ValueError(f"KernelConfig.tiles must be a tuple of entries, got {tiles!r}")
     for t in tiles:
         ok = isinstance(t, tuple) and len(t) == 6 and isinstance(t[0], str) and t[0]
-        pow2 = lambda v: isinstance(v, int) and v >= 16 and not v & (v - 1)  # noqa: E731
-        ok = ok and pow2(t[1]) and all(v is None or pow2(v) for v in t[2:4])
-        ok = ok and all(isinstance(v, int) and v >= 1 for v in t[4:6])
+        ok = ok and _pow2(t[1]) and all(v is None or _pow2(v) for v in t[2:4])
+        ok = ok and all(_num(v) and v >= 1 for v in t[4:6])
         if not ok:
             raise ValueError(
                 f"KernelConfig.tiles entries are (step, block, block_n, block_k, num_warps, "
-                f"stages) with powers of two >= 16 for the blocks (None: the whole width); "
+                f"stages) with powers of two >= 16 for the blocks (block_n None: as many as "
+                f"block, block_k None: K in one block); "
                 f"got {t!r}"
             )
 
@@ -28,8 +37,6 @@ def load_tiles(path) -> tuple:
     """The `tiles` table of a `tools/tile_tune.py` record (JSON: {"tiles": [[key, block,
     block_n, block_k, num_warps, stages], ...], ...}), checked; a clear error for a missing,
     corrupt or foreign file."""
-    import json
-
     try:
         with open(path) as f:
             rec = json.load(f)
@@ -131,11 +138,14 @@ class KernelConfig:
     sweeps: bool = False
     sweep_block: int = 64  # points a program
     sweep_warps: int = 4
-    # per-step tiles that replace the ones above for one step of the sweeps: entries (key,
-    # block, block_n, block_k, num_warps, stages), key a step's kind ("zbar", "coord" for
-    # the coordinate kernel, ...) or kind:KxM for one GEMM shape of it ("zbar:256x128");
-    # block_n or block_k None for the whole width. `tools/tile_tune.py` times each step's
-    # kernel alone on the card and writes the fastest as this table (`load_tiles`)
+    # per-step tiles that replace the ones above for one of the train step's GEMM +
+    # epilogue kernels: entries (key, block, block_n, block_k, num_warps, stages), key a
+    # step's kind ("zbar", "coord" for the coordinate kernel, ...) or kind:KxM for one GEMM
+    # shape of it ("zbar:256x128"); block_n None as many columns as points, block_k None K
+    # in one block. `tools/tile_tune.py` times each step's kernel alone on the card and
+    # writes the fastest as this table (`load_tiles`); the tuned table ran the gpu preset's
+    # step no faster on an H200 (3.82 against 3.83-3.89 ms, one run: the defaults are within
+    # 5 % of each step's fastest layout)
     tiles: tuple = ()
 
     def for_step(self, kind: str, k: int, m: int) -> KernelConfig:
