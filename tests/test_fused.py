@@ -1206,9 +1206,11 @@ def test_tile_tables_from_files_and_bad_entries(tmp_path):
     (tmp_path / "corrupt.json").write_text('{"tiles": [')
     (tmp_path / "foreign.json").write_text('{"results": []}')
     (tmp_path / "bad.json").write_text('{"tiles": [["zbar", 48, 64, 64, 4, 3]]}')
+    (tmp_path / "binary.json").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     for name, msg in [
         ("missing.json", "cannot read"),
         ("corrupt.json", "invalid JSON"),
+        ("binary.json", "invalid JSON"),
         ("foreign.json", "no 'tiles' list"),
         ("bad.json", "powers of two"),
     ]:

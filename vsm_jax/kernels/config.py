@@ -46,6 +46,8 @@ def load_tiles(path) -> tuple:
         raise ValueError(
             f"{path}: not a tile table, invalid JSON ({e.msg}, line {e.lineno})"
         ) from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a tile table, not text (invalid JSON)") from None
     rows = rec.get("tiles") if isinstance(rec, dict) else None
     if not isinstance(rows, list):
         raise ValueError(
